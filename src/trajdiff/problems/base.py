@@ -1,0 +1,163 @@
+"""The interface every benchmark problem implements, plus the shared normaliser."""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+# Tolerance inside every hinge of V and the feasibility threshold (spec §1, the authors' code).
+HINGE_TOL = 1e-3
+FEASIBLE_TOL = 1e-3
+AGENT_RADIUS = 0.2
+GOAL_RADIUS = 0.2
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """Affine maps x <-> [-1, 1] and physical parameters -> condition y in [0, 1].
+
+    Attributes:
+        x_lo, x_hi: per-component bounds of x, shape [D].
+        y_lo, y_hi: per-component bounds of the condition vector, shape [d_y].
+    """
+
+    x_lo: np.ndarray
+    x_hi: np.ndarray
+    y_lo: np.ndarray
+    y_hi: np.ndarray
+
+    def x_to_unit(self, x):
+        """Physical x [..., D] -> normalised [-1, 1] (numpy or torch)."""
+        lo, hi = self._like(x, self.x_lo), self._like(x, self.x_hi)
+        return 2.0 * (x - lo) / (hi - lo) - 1.0
+
+    def x_from_unit(self, z):
+        """Normalised [-1, 1] [..., D] -> physical x (numpy or torch)."""
+        lo, hi = self._like(z, self.x_lo), self._like(z, self.x_hi)
+        return lo + (z + 1.0) * 0.5 * (hi - lo)
+
+    def y_to_unit(self, y):
+        """Condition features in physical units [..., d_y] -> [0, 1]."""
+        lo, hi = self._like(y, self.y_lo), self._like(y, self.y_hi)
+        return (y - lo) / (hi - lo)
+
+    @staticmethod
+    def _like(ref, arr: np.ndarray):
+        if isinstance(ref, torch.Tensor):
+            return torch.as_tensor(arr, dtype=ref.dtype, device=ref.device)
+        return arr
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in ("x_lo", "x_hi", "y_lo", "y_hi")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Normaliser":
+        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ("x_lo", "x_hi", "y_lo", "y_hi")})
+
+
+@dataclass
+class SolveResult:
+    """What one NLP solve returns: x in the stored order, and how the solve went."""
+
+    x: np.ndarray
+    objective: float
+    status: str
+    success: bool
+    iterations: int
+    cpu_s: float
+    wall_s: float
+
+
+class Problem(abc.ABC):
+    """A parametric trajectory optimisation problem P_y (paper Eq. 1).
+
+    x = (t_f, controls) with N piecewise-constant control steps of C channels,
+    stored as (t_f, u^1_1..u^1_C, u^2_1, ...). p is the physical parameter
+    vector (the CasADi parameters); y is the condition features derived from p.
+    """
+
+    name: str
+    n_steps: int
+    n_channels: int
+    param_dim: int
+    cond_dim: int
+    tf_nlp_bounds: tuple[float, float]
+    tf_filter: float
+    tf_guess: tuple[float, float]
+
+    @property
+    def x_dim(self) -> int:
+        return 1 + self.n_steps * self.n_channels
+
+    # ---- instances -----------------------------------------------------------------
+    @abc.abstractmethod
+    def sample_instance(self, rng: np.random.Generator) -> np.ndarray:
+        """One parameter vector p [param_dim], with the spec's rejection rules."""
+
+    def sample_instances(self, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Instances with seeds seed..seed+n-1, each from its own generator.
+
+        Returns:
+            seeds [n] int64 and parameters p [n, param_dim] float64. Instance i does
+            not depend on n, so splits from disjoint seed ranges never overlap.
+        """
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        seeds = np.arange(seed, seed + n, dtype=np.int64)
+        params = np.stack([self.sample_instance(np.random.default_rng(int(s))) for s in seeds]) if n else np.zeros((0, self.param_dim))
+        return seeds, params
+
+    @abc.abstractmethod
+    def condition_features(self, p):
+        """Physical parameters p [..., param_dim] -> condition features [..., cond_dim]."""
+
+    @abc.abstractmethod
+    def cond_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fixed physical bounds of the condition features (lo, hi), shape [cond_dim]."""
+
+    def normaliser(self, tf_lo: float | None = None) -> Normaliser:
+        """Normaliser with t_f in [tf_lo (data minimum), tf_filter] and controls in [-1, 1]."""
+        lo = np.full(self.x_dim, -1.0)
+        hi = np.full(self.x_dim, 1.0)
+        lo[0] = self.tf_guess[0] if tf_lo is None else tf_lo
+        hi[0] = self.tf_filter
+        if not lo[0] < hi[0]:
+            raise ValueError(f"tf_lo={lo[0]} must be below the objective filter {hi[0]}")
+        y_lo, y_hi = self.cond_bounds()
+        return Normaliser(lo, hi, y_lo, y_hi)
+
+    def random_guesses(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n uniform random initial guesses: t_f in tf_guess, controls in [-1, 1]."""
+        x = rng.uniform(-1.0, 1.0, size=(n, self.x_dim))
+        x[:, 0] = rng.uniform(*self.tf_guess, size=n)
+        return x
+
+    # ---- torch violation -------------------------------------------------------------
+    @abc.abstractmethod
+    def rollout(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """States at n = 0..N, [B, N+1, n_agents, state_dim], batched over B."""
+
+    @abc.abstractmethod
+    def violation_terms(self, x: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-term violation, each [B], physical units, differentiable."""
+
+    def violation(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """V(x, y) = sum of hinge terms (paper's V), [B]."""
+        return sum(self.violation_terms(x, p).values())
+
+    # ---- CasADi ------------------------------------------------------------------------
+    @abc.abstractmethod
+    def casadi_violation(self):
+        """casadi.Function (x [D], p [P]) -> (V, term_1, ...), built from the NLP's pieces."""
+
+    @abc.abstractmethod
+    def build_solver(self, *, method: str = "ipopt", options: dict | None = None):
+        """A parametric solver object with .solve(p, x0) -> SolveResult."""
+
+    # ---- plotting --------------------------------------------------------------------
+    @abc.abstractmethod
+    def plot(self, ax, p: np.ndarray, xs: np.ndarray | None = None, *, colors=None, alpha: float = 0.6):
+        """Draw one instance p and any number of trajectories xs [M, D] onto ax."""

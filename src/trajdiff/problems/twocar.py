@@ -1,0 +1,251 @@
+"""Two-car reach-avoid: two unicycles swap corners past 2 discs without touching each other."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import torch
+
+from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem
+from .nlp import LiftedNLP, ParametricSolver, hinge
+
+# Car c starts at rest with heading 0 at STARTS[c] and must reach GOALS[c] [C].
+STARTS = np.array([[0.0, 10.0], [10.0, 10.0]])
+GOALS = np.array([[10.0, 0.0], [0.0, 0.0]])
+MAX_SPEED = 2.0
+CAR_CAR_DIST = 2 * AGENT_RADIUS
+
+
+def _unicycle(s, u, cos, sin, stack):
+    """f(s, u) for s = (px, py, v, theta), u = (a, omega)."""
+    return stack([s[2] * cos(s[3]), s[2] * sin(s[3]), u[0], u[1]])
+
+
+class TwoCar(Problem):
+    """Spec §3. Parameters p = (o1_x, o1_y, o1_r, o2_x, o2_y, o2_r).
+
+    x = (t_f, a_1^1, w_1^1, a_2^1, w_2^1, a_1^2, ...): per step car 1 then car 2.
+    Condition features (6): 2 obstacle centres, 2 radii; scaled to [0, 1].
+    """
+
+    name = "twocar"
+    n_channels = 4
+    n_obstacles = 2
+    param_dim = 6
+    cond_dim = 6
+    tf_nlp_bounds = (1.0, 20.0)
+    tf_filter = 12.0
+    tf_guess = (7.0, 12.0)
+
+    def __init__(self, *, n_steps: int = 40, radius_range: tuple[float, float] = (0.5, 1.5),
+                 centre_range: tuple[float, float] = (2.0, 8.0), clearance_margin: float = 0.8,
+                 min_gap: float = 0.2, max_tries: int = 100_000):
+        if n_steps < 2:
+            raise ValueError(f"twocar n_steps must be >= 2, got {n_steps}")
+        if not 0 < radius_range[0] <= radius_range[1]:
+            raise ValueError(f"twocar radius_range must satisfy 0 < lo <= hi, got {radius_range}")
+        self.n_steps = n_steps
+        self.radius_range = tuple(radius_range)
+        self.centre_range = tuple(centre_range)
+        self.clearance_margin = clearance_margin
+        self.min_gap = min_gap
+        self.max_tries = max_tries
+
+    # ===================================================================================
+    # Instances
+    # ===================================================================================
+    def sample_instance(self, rng: np.random.Generator, batch: int = 64) -> np.ndarray:
+        points = np.concatenate([STARTS, GOALS])
+        for _ in range(max(1, self.max_tries // batch)):
+            centres = rng.uniform(*self.centre_range, size=(batch, 2, 2))
+            radii = rng.uniform(*self.radius_range, size=(batch, 2))
+            # No obstacle within margin + r of any start or goal [C] ...
+            d_pts = np.linalg.norm(centres[:, :, None] - points[None, None], axis=-1)  # [b, 2, 4]
+            ok = np.all(d_pts >= (self.clearance_margin + radii)[..., None], axis=(1, 2))
+            # ... and inflated discs neither overlap nor leave a gap < min_gap [ours].
+            d = np.linalg.norm(centres[:, 0] - centres[:, 1], axis=-1)
+            ok &= d >= radii.sum(1) + 2 * AGENT_RADIUS + self.min_gap
+            idx = np.flatnonzero(ok)
+            if idx.size:
+                i = idx[0]
+                return np.column_stack([centres[i], radii[i]]).ravel()
+        raise RuntimeError(f"no twocar instance accepted in {self.max_tries} draws")
+
+    @staticmethod
+    def split_params(p):
+        """p [..., 6] -> obstacles [..., 2, 3] (x, y, r)."""
+        return p.reshape(*p.shape[:-1], 2, 3)
+
+    def condition_features(self, p):
+        obs = self.split_params(p)
+        cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate
+        return cat([obs[..., :2].reshape(*obs.shape[:-2], 4), obs[..., 2]], -1)
+
+    def cond_bounds(self):
+        lo = np.concatenate([np.full(4, self.centre_range[0]), np.full(2, self.radius_range[0])])
+        hi = np.concatenate([np.full(4, self.centre_range[1]), np.full(2, self.radius_range[1])])
+        if self.radius_range[0] == self.radius_range[1]:
+            hi[4:] += 1.0
+        return lo, hi
+
+    # ===================================================================================
+    # Torch violation (batched RK4 roll-out over both cars at once)
+    # ===================================================================================
+    @staticmethod
+    def _f_torch(s, u):
+        return _unicycle(s.unbind(-1), u.unbind(-1), torch.cos, torch.sin, lambda v: torch.stack(v, -1))
+
+    def rollout(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        B, N = x.shape[0], self.n_steps
+        dt = (x[:, 0] / N).view(B, 1, 1)
+        u = x[:, 1:].reshape(B, N, 2, 2)  # [B, n, car, (a, omega)]
+        s = torch.zeros(B, 2, 4, dtype=x.dtype, device=x.device)
+        s = s + torch.nn.functional.pad(torch.as_tensor(STARTS, dtype=x.dtype, device=x.device), (0, 2))
+        states = [s]
+        for n in range(N):  # a loop over time steps, vectorised over the batch and the cars
+            s = self._rk4(s, u[:, n], dt, self._f_torch)
+            states.append(s)
+        return torch.stack(states, 1)  # [B, N+1, 2, 4]
+
+    @staticmethod
+    def _rk4(s, u, dt, f):
+        """One classical RK4 step with zero-order-hold control u."""
+        k1 = f(s, u)
+        k2 = f(s + 0.5 * dt * k1, u)
+        k3 = f(s + 0.5 * dt * k2, u)
+        k4 = f(s + dt * k3, u)
+        return s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def violation_terms(self, x: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        st = self.rollout(x, p)  # [B, N+1, 2, 4]
+        pos, v = st[..., :2], st[..., 2]
+        obs = self.split_params(p)  # [B, 2, 3]
+        goals = torch.as_tensor(GOALS, dtype=x.dtype, device=x.device)
+        # goal, per car: max(0, |p_N - goal|^2 - r_goal^2 - tol)
+        goal_term = torch.relu(((pos[:, -1] - goals) ** 2).sum(-1) - GOAL_RADIUS**2 - HINGE_TOL).sum(-1)
+        # obstacle j, car c, state n: max(0, (r_a + r_j)^2 - |p - o_j|^2 - tol)
+        d_obs = ((pos[:, :, :, None] - obs[:, None, None, :, :2]) ** 2).sum(-1)  # [B, N+1, car, obs]
+        r2 = (AGENT_RADIUS + obs[:, None, None, :, 2]) ** 2
+        obs_term = torch.relu(r2 - d_obs - HINGE_TOL).sum((1, 2, 3))
+        # car-car at every state, counted once: max(0, (2 r_a)^2 - |p^1 - p^2|^2 - tol)
+        d_cc = ((pos[:, :, 0] - pos[:, :, 1]) ** 2).sum(-1)
+        cc_term = torch.relu(CAR_CAR_DIST**2 - d_cc - HINGE_TOL).sum(-1)
+        # speed at every state: max(0, v^2 - v_max^2 - tol)
+        speed_term = torch.relu(v**2 - MAX_SPEED**2 - HINGE_TOL).sum((1, 2))
+        return {"goal": goal_term, "obstacle": obs_term, "car_car": cc_term, "speed": speed_term}
+
+    # ===================================================================================
+    # CasADi: dynamics step, violation and the lifted NLP
+    # ===================================================================================
+    def _step_function(self) -> ca.Function:
+        """RK4 step of one car, (s [4], u [2], dt) -> s+, shared by V and the NLP."""
+        s, u, dt = ca.SX.sym("s", 4), ca.SX.sym("u", 2), ca.SX.sym("dt")
+        f = lambda s_, u_: _unicycle([s_[i] for i in range(4)], [u_[0], u_[1]], ca.cos, ca.sin, lambda v: ca.vertcat(*v))
+        return ca.Function("rk4", [s, u, dt], [self._rk4(s, u, dt, f)])
+
+    def _symbols(self):
+        N = self.n_steps
+        tf = ca.SX.sym("tf")
+        U = ca.SX.sym("u", 4, N)  # column n = (a_1, w_1, a_2, w_2) at step n
+        p = ca.SX.sym("p", self.param_dim)
+        return tf, U, p
+
+    @staticmethod
+    def _start(c):
+        return ca.DM([STARTS[c, 0], STARTS[c, 1], 0.0, 0.0])
+
+    def casadi_violation(self):
+        N, step = self.n_steps, self._step_function()
+        tf, U, p = self._symbols()
+        dt = tf / N
+        traj = []
+        for c in range(2):
+            s, states = self._start(c), [self._start(c)]
+            for n in range(N):
+                s = step(s, U[2 * c: 2 * c + 2, n], dt)
+                states.append(s)
+            traj.append(states)
+        goal_term = sum(hinge(ca.sumsqr(traj[c][-1][:2] - GOALS[c]) - GOAL_RADIUS**2 - HINGE_TOL) for c in range(2))
+        obs_term, cc_term, speed_term = 0, 0, 0
+        for j in range(2):
+            ox, oy, r = p[3 * j], p[3 * j + 1], p[3 * j + 2]
+            for c in range(2):
+                for s in traj[c]:
+                    obs_term += hinge((AGENT_RADIUS + r) ** 2 - ((s[0] - ox) ** 2 + (s[1] - oy) ** 2) - HINGE_TOL)
+        for s1, s2 in zip(*traj):
+            cc_term += hinge(CAR_CAR_DIST**2 - ca.sumsqr(s1[:2] - s2[:2]) - HINGE_TOL)
+            speed_term += hinge(s1[2] ** 2 - MAX_SPEED**2 - HINGE_TOL) + hinge(s2[2] ** 2 - MAX_SPEED**2 - HINGE_TOL)
+        x = ca.vertcat(tf, ca.vec(U))
+        total = goal_term + obs_term + cc_term + speed_term
+        return ca.Function("V_twocar", [x, p], [total, goal_term, obs_term, cc_term, speed_term],
+                           ["x", "p"], ["V", "goal", "obstacle", "car_car", "speed"])
+
+    def lifted_nlp(self) -> LiftedNLP:
+        """min t_f s.t. lifted RK4 dynamics, p_N = goal per car, clearances, |v| <= 2."""
+        N, step = self.n_steps, self._step_function()
+        tf, U, p = self._symbols()
+        S = ca.SX.sym("s", 8, N)  # lifted states s_1..s_N: car 1 (px, py, v, th), car 2 (...)
+        dt = tf / N
+        g, lbg, ubg = [], [], []
+
+        def add(expr, lo, hi):
+            g.append(expr)
+            lbg.extend([lo] * expr.numel())
+            ubg.extend([hi] * expr.numel())
+
+        # --- dynamics: s_n = RK4(s_{n-1}, u_n, dt) for each car (defect = 0) -------------
+        for c in range(2):
+            prev = self._start(c)
+            for n in range(N):
+                cur = S[4 * c: 4 * c + 4, n]
+                add(cur - step(prev, U[2 * c: 2 * c + 2, n], dt), 0.0, 0.0)
+                prev = cur
+        # --- goal: each car's terminal position equals its goal (the paper's h) ----------
+        for c in range(2):
+            add(S[4 * c: 4 * c + 2, N - 1] - GOALS[c], 0.0, 0.0)
+        # --- obstacles: sqrt(|p - o_j|^2 + 1e-8) - (r_a + r_j) >= 0 per car, n = 1..N ----
+        for j in range(2):
+            ox, oy, r = p[3 * j], p[3 * j + 1], p[3 * j + 2]
+            for c in range(2):
+                d = ca.sqrt((S[4 * c, :] - ox) ** 2 + (S[4 * c + 1, :] - oy) ** 2 + 1e-8) - (AGENT_RADIUS + r)
+                add(d.T, 0.0, np.inf)
+        # --- car-car: the cars stay 2 r_a apart at every state -----------------------------
+        d_cc = ca.sqrt((S[0, :] - S[4, :]) ** 2 + (S[1, :] - S[5, :]) ** 2 + 1e-8) - CAR_CAR_DIST
+        add(d_cc.T, 0.0, np.inf)
+        w = ca.vertcat(tf, ca.vec(U), ca.vec(S))
+        # --- box bounds: t_f range, controls in [-1, 1], speeds |v| <= 2, rest free --------
+        s_lo = np.tile([-np.inf, -np.inf, -MAX_SPEED, -np.inf] * 2, N)
+        lbw = np.concatenate([[self.tf_nlp_bounds[0]], -np.ones(4 * N), s_lo])
+        ubw = np.concatenate([[self.tf_nlp_bounds[1]], np.ones(4 * N), -s_lo])
+
+        def init_w(x0, p0):
+            st = self.rollout(torch.as_tensor(x0[None]), torch.as_tensor(p0[None]))[0, 1:].numpy()  # [N, 2, 4]
+            return np.concatenate([x0, st.reshape(N, 8).ravel()])
+
+        return LiftedNLP(w=w, p=p, f=tf, g=ca.vertcat(*g), lbg=np.array(lbg), ubg=np.array(ubg),
+                         lbw=lbw, ubw=ubw, x_dim=self.x_dim, init_w=init_w)
+
+    def build_solver(self, *, method: str = "ipopt", options: dict | None = None) -> ParametricSolver:
+        return ParametricSolver(self.lifted_nlp(), method=method, options=options)
+
+    # ===================================================================================
+    # Plot
+    # ===================================================================================
+    def plot(self, ax, p, xs=None, *, colors=("tab:blue", "tab:orange"), alpha=0.6):
+        import matplotlib.patches as mpatches
+
+        for ox, oy, r in self.split_params(np.asarray(p, float)):
+            ax.add_patch(mpatches.Circle((ox, oy), r, color="tab:red", alpha=0.45))
+            ax.add_patch(mpatches.Circle((ox, oy), r + AGENT_RADIUS, fill=False, ls=":", color="tab:red"))
+        for c in range(2):
+            ax.plot(*STARTS[c], "s", color=colors[c], ms=6)
+            ax.add_patch(mpatches.Circle(GOALS[c], GOAL_RADIUS, color=colors[c], alpha=0.5))
+        if xs is not None and len(xs):
+            xt = torch.as_tensor(np.asarray(xs, float))
+            pos = self.rollout(xt, torch.as_tensor(np.asarray(p, float)).expand(len(xt), -1))[..., :2].numpy()
+            for traj in pos:
+                for c in range(2):
+                    ax.plot(traj[:, c, 0], traj[:, c, 1], lw=1.0, alpha=alpha, color=colors[c])
+        ax.set_xlim(-1, 11)
+        ax.set_ylim(-1, 11)
+        ax.set_aspect("equal")
+        return ax
