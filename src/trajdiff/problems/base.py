@@ -111,6 +111,10 @@ class Problem(abc.ABC):
         return seeds, params
 
     @abc.abstractmethod
+    def obstacles(self, p):
+        """Obstacle discs of p [..., param_dim] -> [..., n_obstacles, 3] (x, y, r)."""
+
+    @abc.abstractmethod
     def condition_features(self, p):
         """Physical parameters p [..., param_dim] -> condition features [..., cond_dim]."""
 

@@ -76,6 +76,9 @@ class Tabletop(Problem):
         """p [..., 14] -> goal [..., 2], obstacles [..., 4, 3] (x, y, r)."""
         return p[..., :2], p[..., 2:].reshape(*p.shape[:-1], 4, 3)
 
+    def obstacles(self, p):
+        return self.split_params(p)[1]
+
     def condition_features(self, p):
         goal, obs = self.split_params(p)
         centres = obs[..., :2].reshape(*obs.shape[:-2], 8)

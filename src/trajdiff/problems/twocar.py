@@ -75,6 +75,9 @@ class TwoCar(Problem):
         """p [..., 6] -> obstacles [..., 2, 3] (x, y, r)."""
         return p.reshape(*p.shape[:-1], 2, 3)
 
+    def obstacles(self, p):
+        return self.split_params(p)
+
     def condition_features(self, p):
         obs = self.split_params(p)
         cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate

@@ -1,0 +1,33 @@
+# Two commands on a fresh machine:  `make run` (set up + pipeline, default profile)  and  `make test`.
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+PROFILE ?= default
+export PATH := $(abspath $(BIN)):$(PATH)
+
+.PHONY: setup run test smoke ui bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(BIN)/.installed
+
+run: setup  ## render the profile into params.yaml and run the whole pipeline
+	$(BIN)/python -m trajdiff.config use $(PROFILE)
+	TRAJDIFF_PIPELINE_ID=$(PROFILE)-$$(date +%Y%m%d-%H%M%S) $(BIN)/dvc repro
+
+smoke:
+	$(MAKE) run PROFILE=smoke
+
+test: setup  ## the whole test suite
+	$(BIN)/python -m pytest -q
+
+ui: setup  ## the MLflow UI over the project's store
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000
+
+bench: setup
+	$(BIN)/python benchmarks/solve_speed.py
+	$(BIN)/python benchmarks/train_step.py

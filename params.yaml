@@ -1,0 +1,40 @@
+# Rendered from profiles/ by `python -m trajdiff.config use default`; sweep with dvc exp run -S key=value.
+profile: default
+problems: [tabletop, twocar]
+seeds: [0, 1, 2]
+problem:
+  tabletop:
+    n_steps: 80
+    radius_range: [0.3, 1.0]
+  twocar:
+    n_steps: 40
+    radius_range: [0.5, 1.5]
+generate:
+  tabletop: {n_train: 1000, n_val: 60, n_test: 200, starts: 6, test_starts: 4, seed: 0, dedupe_tol: 0.001,
+    max_iter: 500}
+  twocar: {n_train: 700, n_val: 50, n_test: 200, starts: 5, test_starts: 4, seed: 0, dedupe_tol: 0.001,
+    max_iter: 500}
+solver: {method: ipopt, workers: 2}
+gt_violation: {n_points: 128, n_draws: 20, seed: 0}
+model:
+  denoiser: mlp
+  prediction: v
+  diffusion_steps: 500
+  base_width: 32
+  mults: [1, 2, 4]
+  mlp_width: 256
+  mlp_blocks: 3
+  cond_hidden: [256, 512]
+  null_token: learned
+train: {epochs: 40, batch_size: 256, lr: 0.001, grad_clip: 1.0, ema_decay: 0.995, p_uncond: 0.1, lam: 0.1,
+  mu_mode: curve, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false, guide_scale: 6.0, guide_rescale: 0.7,
+  threads: 2, log_every: 25}
+sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000,
+  seed: 0}
+sample:
+  tabletop: {n_problems: 200, n_samples: 10}
+  twocar: {n_problems: 200, n_samples: 10}
+evaluate: {bootstrap: 2000, seed: 0}
+warmstart:
+  tabletop: {n_problems: 20, n_samples: 10}
+  twocar: {n_problems: 20, n_samples: 10}

@@ -1,0 +1,14 @@
+# The `paper` profile: the paper's full sizes (a GPU and many cores). Overrides default.yaml.
+generate:
+  tabletop: {n_train: 2700, n_val: 100, n_test: 200, starts: 100, test_starts: 20}
+  twocar: {n_train: 3000, n_val: 100, n_test: 500, starts: 100, test_starts: 20}
+solver: {workers: 16}
+gt_violation: {n_points: 128, n_draws: 100}
+model: {denoiser: unet, prediction: eps, base_width: 128, mults: [4, 4, 8]}
+train: {epochs: 200, batch_size: 512, lr: 8.0e-5}
+sample:
+  tabletop: {n_problems: 200, n_samples: 10}
+  twocar: {n_problems: 500, n_samples: 10}
+warmstart:
+  tabletop: {n_problems: 20, n_samples: 10}
+  twocar: {n_problems: 20, n_samples: 10}

@@ -1,0 +1,14 @@
+# The `smoke` profile (CI): the whole pipeline in a few minutes on 2 CPUs. Overrides default.yaml.
+generate:
+  tabletop: {n_train: 16, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
+  twocar: {n_train: 12, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
+gt_violation: {n_points: 16, n_draws: 4}
+model: {mlp_width: 64, mlp_blocks: 2, base_width: 8, cond_hidden: [32, 64]}
+train: {epochs: 2, batch_size: 32, log_every: 5}
+sample:
+  tabletop: {n_problems: 6, n_samples: 4}
+  twocar: {n_problems: 6, n_samples: 4}
+evaluate: {bootstrap: 200}
+warmstart:
+  tabletop: {n_problems: 3, n_samples: 2}
+  twocar: {n_problems: 3, n_samples: 2}

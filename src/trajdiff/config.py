@@ -1,0 +1,229 @@
+"""Typed, validated params and the profiles (smoke / default / paper) that produce params.yaml."""
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+PROBLEM_NAMES = ("tabletop", "twocar")
+VARIANTS = ("vanilla", "constrained")
+PROFILES = ("smoke", "default", "paper")
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+class ParamsError(ValueError):
+    """Bad params: the message names each offending key and what is allowed."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---- per-problem sections ----------------------------------------------------------------
+class ProblemParams(_Strict):
+    n_steps: int = Field(ge=2, le=1000)
+    radius_range: tuple[float, float]
+
+
+class GenerateParams(_Strict):
+    n_train: int = Field(ge=1)
+    n_val: int = Field(ge=1)
+    n_test: int = Field(ge=1)
+    starts: int = Field(ge=1, description="random starts per train/val instance")
+    test_starts: int = Field(ge=1, description="random starts per test instance (best-known optimum)")
+    seed: int = Field(ge=0, description="train seeds seed.., val seed+1e6.., test seed+2e6..")
+    dedupe_tol: float = Field(gt=0, description="max |dx| (physical) under which two optima are one")
+    max_iter: int = Field(ge=1)
+
+
+class SampleParams(_Strict):
+    n_problems: int = Field(ge=1, description="unseen test problems for Table 1")
+    n_samples: int = Field(ge=1, description="samples per problem and model seed")
+
+
+class WarmstartParams(_Strict):
+    n_problems: int = Field(ge=1)
+    n_samples: int = Field(ge=1)
+
+
+# ---- shared sections ----------------------------------------------------------------------
+class SolverParams(_Strict):
+    method: Literal["ipopt", "sqpmethod"]
+    workers: int = Field(ge=1, le=256)
+
+
+class GTParams(_Strict):
+    n_points: int = Field(ge=1)
+    n_draws: int = Field(ge=1)
+    seed: int = Field(ge=0)
+
+
+class ModelParams(_Strict):
+    denoiser: Literal["unet", "mlp"]
+    prediction: Literal["eps", "v"]
+    diffusion_steps: int = Field(ge=2, le=10_000)
+    base_width: int = Field(ge=4)
+    mults: tuple[int, ...] = Field(min_length=1)
+    mlp_width: int = Field(ge=8)
+    mlp_blocks: int = Field(ge=1)
+    cond_hidden: tuple[int, int]
+    null_token: Literal["learned", "zeros"]
+
+
+class TrainParams(_Strict):
+    epochs: int = Field(ge=1)
+    batch_size: int = Field(ge=2)
+    lr: float = Field(gt=0, lt=1)
+    grad_clip: float = Field(gt=0)
+    ema_decay: float = Field(ge=0, lt=1)
+    p_uncond: float = Field(ge=0, lt=1)
+    lam: float = Field(ge=0)
+    mu_mode: Literal["curve", "per_sample"]
+    mu_draws: int = Field(ge=1)
+    mu_floor: float = Field(gt=0)
+    vio_variance: Literal["beta", "posterior"]
+    guided: bool
+    guide_scale: float = Field(ge=0)
+    guide_rescale: float = Field(ge=0, le=1)
+    threads: int = Field(ge=1, le=256)
+    log_every: int = Field(ge=1)
+
+
+class SamplingParams(_Strict):
+    guidance: float = Field(ge=0)
+    rescale: float = Field(ge=0, le=1)
+    sampler: Literal["ddpm", "ddim"]
+    ddim_steps: int = Field(ge=1)
+    use_ema: bool
+    batch_size: int = Field(ge=1)
+    seed: int = Field(ge=0)
+
+
+class EvaluateParams(_Strict):
+    bootstrap: int = Field(ge=10)
+    seed: int = Field(ge=0)
+
+
+class Params(_Strict):
+    profile: Literal["smoke", "default", "paper"]
+    problems: tuple[Literal["tabletop", "twocar"], ...] = Field(min_length=1)
+    seeds: tuple[int, ...] = Field(min_length=1)
+    problem: dict[Literal["tabletop", "twocar"], ProblemParams]
+    generate: dict[Literal["tabletop", "twocar"], GenerateParams]
+    solver: SolverParams
+    gt_violation: GTParams
+    model: ModelParams
+    train: TrainParams
+    sampling: SamplingParams
+    sample: dict[Literal["tabletop", "twocar"], SampleParams]
+    evaluate: EvaluateParams
+    warmstart: dict[Literal["tabletop", "twocar"], WarmstartParams]
+
+    @model_validator(mode="after")
+    def _every_problem_configured(self):
+        for section in ("problem", "generate", "sample", "warmstart"):
+            missing = [p for p in self.problems if p not in getattr(self, section)]
+            if missing:
+                raise ValueError(f"section '{section}' lacks entries for problems {missing}")
+        for p in self.problems:
+            if self.sample[p].n_problems > self.generate[p].n_test:
+                raise ValueError(f"sample.{p}.n_problems={self.sample[p].n_problems} exceeds generate.{p}.n_test")
+            if self.warmstart[p].n_problems > self.sample[p].n_problems:
+                raise ValueError(f"warmstart.{p}.n_problems exceeds sample.{p}.n_problems")
+            if self.warmstart[p].n_samples > self.sample[p].n_samples:
+                raise ValueError(f"warmstart.{p}.n_samples exceeds sample.{p}.n_samples")
+        return self
+
+
+def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(part) for part in e["loc"]) or "<root>"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = f"unknown key; allowed here: {_allowed_keys(model, e['loc'][:-1])}"
+        elif "input" in e and e["type"] != "missing":
+            msg += f" (got {e['input']!r})"
+        lines.append(f"  {key}: {msg}")
+    return "invalid params:\n" + "\n".join(lines)
+
+
+def _allowed_keys(model: type[BaseModel], loc) -> list[str]:
+    for part in loc:
+        if isinstance(part, str) and part in getattr(model, "model_fields", {}):
+            ann = model.model_fields[part].annotation
+            args = getattr(ann, "__args__", ())
+            model = args[-1] if args and isinstance(args[-1], type) and issubclass(args[-1], BaseModel) else ann
+    return sorted(getattr(model, "model_fields", {}))
+
+
+def validate(raw: dict) -> Params:
+    """Validate a params mapping, raising ParamsError that names each bad key."""
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as err:
+        raise ParamsError(_format_error(err, Params)) from None
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Load and validate params.yaml (relative to the working directory, as DVC runs stages)."""
+    path = Path(path)
+    if not path.exists():
+        raise ParamsError(f"params file not found: {path}")
+    return validate(yaml.safe_load(path.read_text()) or {})
+
+
+# ---- profiles -------------------------------------------------------------------------------
+def _deep_merge(base: dict, override: dict, prefix: str = "") -> dict:
+    out = copy.deepcopy(base)
+    for key, val in (override or {}).items():
+        if key not in out:
+            raise ParamsError(f"profile override has unknown key {prefix}{key}; allowed: {sorted(out)}")
+        out[key] = _deep_merge(out[key], val, f"{prefix}{key}.") if isinstance(val, dict) and isinstance(out[key], dict) else val
+    return out
+
+
+def render_profile(name: str, profiles_dir: Path = PROJECT_ROOT / "profiles") -> dict:
+    """profiles/default.yaml, with profiles/<name>.yaml merged over it (validated)."""
+    if name not in PROFILES:
+        raise ParamsError(f"unknown profile {name!r}; allowed: {list(PROFILES)}")
+    raw = yaml.safe_load((profiles_dir / "default.yaml").read_text())
+    if name != "default":
+        raw = _deep_merge(raw, yaml.safe_load((profiles_dir / f"{name}.yaml").read_text()))
+    raw["profile"] = name
+    validate(raw)
+    return raw
+
+
+def write_profile(name: str, out: Path = PROJECT_ROOT / "params.yaml") -> Path:
+    """Write the rendered profile to params.yaml, which DVC tracks value by value."""
+    raw = render_profile(name)
+    header = f"# Rendered from profiles/ by `python -m trajdiff.config use {name}`; sweep with dvc exp run -S key=value.\n"
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(header + yaml.safe_dump(raw, sort_keys=False, default_flow_style=None, width=100))
+    tmp.replace(out)
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m trajdiff.config", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    use = sub.add_parser("use", help="render a profile into params.yaml")
+    use.add_argument("profile", choices=PROFILES)
+    sub.add_parser("check", help="validate params.yaml")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "use":
+            print(f"wrote {write_profile(args.profile)} (profile {args.profile})")
+        else:
+            print(f"params.yaml OK (profile {load_params().profile})")
+    except ParamsError as err:
+        raise SystemExit(str(err)) from None
+
+
+if __name__ == "__main__":
+    main()

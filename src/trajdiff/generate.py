@@ -1,0 +1,162 @@
+"""Offline data: sample instances per split, solve each from many random starts, keep the optima."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import torch
+
+from .io import write_parquet
+from .problems import FEASIBLE_TOL, Problem
+from .solve import SolverSpec, solve_many
+
+SPLIT_OFFSETS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+
+
+def split_instances(problem: Problem, *, seed: int, n_train: int, n_val: int, n_test: int) -> pd.DataFrame:
+    """Instances from disjoint seed ranges, one row each: problem_id (= seed), split, seed, p."""
+    rows = []
+    for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
+        seeds, params = problem.sample_instances(n, seed + SPLIT_OFFSETS[split])
+        rows += [{"problem_id": int(s), "split": split, "seed": int(s), "p": p} for s, p in zip(seeds, params)]
+    return pd.DataFrame(rows)
+
+
+def random_starts(problem: Problem, instances: pd.DataFrame, *, starts: int, test_starts: int, seed: int):
+    """Uniform random guesses per instance, each instance from its own generator."""
+    ids, start_idx, guesses = [], [], []
+    for pid, split in zip(instances.problem_id, instances.split):
+        n = test_starts if split == "test" else starts
+        guesses.append(problem.random_guesses(np.random.default_rng([seed, int(pid)]), n))
+        ids.append(np.full(n, pid))
+        start_idx.append(np.arange(n))
+    return np.concatenate(ids), np.concatenate(start_idx), np.concatenate(guesses)
+
+
+def violation_of(problem: Problem, x: np.ndarray, p: np.ndarray, batch: int = 4096) -> np.ndarray:
+    """Torch V in float64 for many (x, p) pairs; NaN rows give NaN."""
+    out = []
+    for i in range(0, len(x), batch):
+        with torch.no_grad():
+            out.append(problem.violation(torch.as_tensor(x[i: i + batch]), torch.as_tensor(p[i: i + batch])).numpy())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def dedupe_mask(ids: np.ndarray, x: np.ndarray, keep: np.ndarray, tol: float) -> np.ndarray:
+    """keep & not a duplicate (max |dx| < tol) of an earlier kept solution of the same instance."""
+    out = keep.copy()
+    for pid in np.unique(ids[keep]):
+        rows = np.flatnonzero((ids == pid) & keep)
+        chosen: list[int] = []
+        for r in rows:
+            if chosen and np.min(np.abs(x[chosen] - x[r]).max(1)) < tol:
+                out[r] = False
+            else:
+                chosen.append(r)
+    return out
+
+
+def instances_table(problem: Problem, instances: pd.DataFrame) -> pa.Table:
+    """problems.parquet: problem_id, split, seed and the parameters in physical units."""
+    cols = {"problem_id": instances.problem_id.to_numpy(np.int64), "split": instances.split.tolist(),
+            "seed": instances.seed.to_numpy(np.int64)}
+    P = np.stack(instances.p.to_numpy()) if len(instances) else np.zeros((0, problem.param_dim))
+    if problem.name == "tabletop":
+        cols["goal"] = P[:, :2].tolist()
+    cols["obstacles"] = problem.obstacles(P).tolist()
+    return pa.table(cols)
+
+
+def params_from_table(problem: Problem, table: pd.DataFrame) -> np.ndarray:
+    """The inverse of instances_table: rows -> p [n, param_dim]."""
+    obs = np.stack([np.stack(o) for o in table.obstacles]).reshape(len(table), -1)
+    if problem.name == "tabletop":
+        return np.concatenate([np.stack(table.goal.to_numpy()), obs], 1)
+    return obs
+
+
+def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int, n_val: int, n_test: int,
+             starts: int, test_starts: int, seed: int, dedupe_tol: float, workers: int,
+             progress: bool = True) -> tuple[dict, pa.Table]:
+    """Run the whole generate stage for one problem; writes its parquet files atomically.
+
+    Writes out_dir/problems.parquet, solutions.parquet and attempts.parquet (every start:
+    status, iterations, objective, V, kept), all independent of the worker count.
+    Returns:
+        metrics dict and the per-solve timings (CPU and wall seconds, measured in the worker).
+    """
+    t0 = time.perf_counter()
+    instances = split_instances(problem, seed=seed, n_train=n_train, n_val=n_val, n_test=n_test)
+    ids, start_idx, guesses = random_starts(problem, instances, starts=starts, test_starts=test_starts, seed=seed)
+    p_by_id = dict(zip(instances.problem_id, instances.p))
+    params = np.stack([p_by_id[i] for i in ids])
+    results = solve_many(spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress)
+
+    x = np.stack([r.x for r in results])
+    success = np.array([r.success for r in results])
+    V = violation_of(problem, np.nan_to_num(x, nan=0.0), params)
+    V[~np.isfinite(x).all(1)] = np.nan
+    tf_ok = x[:, 0] <= problem.tf_filter + 1e-9
+    keep = success & (V < FEASIBLE_TOL) & tf_ok
+    kept = dedupe_mask(ids, x, keep, dedupe_tol)
+
+    attempts = pa.table({
+        "problem_id": ids.astype(np.int64), "start_idx": start_idx.astype(np.int64),
+        "status": [r.status for r in results], "success": success,
+        "objective": np.array([r.objective for r in results]), "iterations": np.array([r.iterations for r in results], np.int64),
+        "violation": V, "kept": kept,
+    })
+    sel = np.flatnonzero(kept)
+    solutions = pa.table({
+        "problem_id": ids[sel].astype(np.int64), "start_idx": start_idx[sel].astype(np.int64),
+        "x": [row.tolist() for row in x[sel]], "objective": x[sel, 0],
+        "iterations": np.array([results[i].iterations for i in sel], np.int64),
+        "status": [results[i].status for i in sel],
+    })
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_parquet(instances_table(problem, instances), out_dir / "problems.parquet")
+    write_parquet(solutions, out_dir / "solutions.parquet")
+    write_parquet(attempts, out_dir / "attempts.parquet")
+
+    cpu = np.array([r.cpu_s for r in results])
+    wall = time.perf_counter() - t0
+    split_of = dict(zip(instances.problem_id, instances.split))
+    per_inst = pd.Series(ids[sel]).value_counts()
+    train_ids = [i for i, s in split_of.items() if s == "train"]
+    metrics = {
+        "n_instances": int(len(instances)), "n_solves": int(len(results)),
+        "success_rate": float(success.mean()) if len(results) else 0.0,
+        "kept_rate": float(keep.mean()) if len(results) else 0.0,
+        "n_solutions": int(len(sel)),
+        "n_train_solutions": int(sum(split_of[i] == "train" for i in ids[sel])),
+        "solutions_per_instance": float(per_inst.reindex(list(split_of), fill_value=0).mean()),
+        "train_instances_without_solution": int(sum(1 for i in train_ids if i not in per_inst.index)),
+        "solve_cpu_median_s": float(np.median(cpu)), "solve_cpu_p90_s": float(np.quantile(cpu, 0.9)),
+        "wall_s": wall, "solves_per_s": len(results) / wall, "workers": workers,
+    }
+    timings = pa.table({"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])})
+    return metrics, timings
+
+
+def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solutions of one split: (x [M, D] physical, p [M, P], problem_id [M])."""
+    probs = pd.read_parquet(data_dir / "problems.parquet")
+    sols = pd.read_parquet(data_dir / "solutions.parquet")
+    probs = probs[probs.split == split]
+    sols = sols[sols.problem_id.isin(probs.problem_id)]
+    p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
+    x = np.stack(sols.x.to_numpy()) if len(sols) else np.zeros((0, problem.x_dim))
+    p = np.stack([p_by_id[i] for i in sols.problem_id]) if len(sols) else np.zeros((0, problem.param_dim))
+    return x, p, sols.problem_id.to_numpy()
+
+
+def normalisation_from(problem: Problem, data_dir: Path):
+    """Normaliser with t_f's lower bound at the training data minimum (spec §1)."""
+    x, _, _ = load_split(problem, data_dir, "train")
+    if not len(x):
+        raise RuntimeError(f"no training solutions in {data_dir}: cannot fix the normalisation")
+    tf_lo = float(np.floor(x[:, 0].min() * 100) / 100)
+    return problem.normaliser(min(tf_lo, problem.tf_filter - 0.1))

@@ -1,0 +1,111 @@
+"""The generate stage: stored optima are feasible, bytes do not depend on workers, failures leave nothing half-written."""
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+import yaml
+
+from trajdiff.config import render_profile
+from trajdiff.generate import generate, load_split, normalisation_from
+from trajdiff.problems import get_problem
+from trajdiff.solve import SolverSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", ["tabletop", "twocar"])
+def test_stored_solutions_are_feasible_by_both_implementations(small_data, name):
+    problem = get_problem(name)
+    sols = pd.read_parquet(small_data[name] / "solutions.parquet")
+    assert len(sols) > 0
+    assert list(sols.columns) == ["problem_id", "start_idx", "x", "objective", "iterations", "status"]
+    for split in ("train", "val", "test"):
+        x, p, ids = load_split(problem, small_data[name], split)
+        if not len(x):
+            continue
+        V = problem.violation(torch.as_tensor(x), torch.as_tensor(p)).numpy()
+        f = problem.casadi_violation()
+        Vc = np.array([float(f(xi, pi)[0]) for xi, pi in zip(x, p)])
+        assert (V < 1e-3).all() and (Vc < 1e-3).all()
+        assert (x[:, 0] <= problem.tf_filter).all()
+        assert (np.abs(x[:, 1:]) <= 1 + 1e-9).all()
+    probs = pd.read_parquet(small_data[name] / "problems.parquet")
+    assert set(probs.split) == {"train", "val", "test"}
+    assert len(set(probs.seed)) == len(probs)  # disjoint seed ranges
+    attempts = pd.read_parquet(small_data[name] / "attempts.parquet")
+    assert len(attempts) == 6 * 3 + 2 * 3 + 2 * 2 and attempts.kept.sum() == len(sols)
+
+
+def test_duplicates_are_dropped_within_an_instance(small_data):
+    sols = pd.read_parquet(small_data["tabletop"] / "solutions.parquet")
+    for _, grp in sols.groupby("problem_id"):
+        x = np.stack(grp.x.to_numpy())
+        for i in range(len(x)):
+            for j in range(i):
+                assert np.abs(x[i] - x[j]).max() >= 1e-3
+
+
+def test_normalisation_uses_the_data_minimum(small_data):
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    x, _, _ = load_split(problem, small_data["tabletop"], "train")
+    assert norm.x_lo[0] <= x[:, 0].min() < norm.x_lo[0] + 0.01
+    assert norm.x_hi[0] == problem.tf_filter
+
+
+def _digest(d: Path) -> dict[str, str]:
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted(d.glob("*.parquet"))}
+
+
+def test_one_and_two_workers_give_identical_bytes(tmp_path):
+    problem = get_problem("twocar")
+    kw = dict(n_train=4, n_val=1, n_test=1, starts=3, test_starts=2, seed=5, dedupe_tol=1e-3, progress=False)
+    generate(problem, SolverSpec("twocar"), tmp_path / "w1", workers=1, **kw)
+    generate(problem, SolverSpec("twocar"), tmp_path / "w2", workers=2, **kw)
+    d1, d2 = _digest(tmp_path / "w1"), _digest(tmp_path / "w2")
+    assert set(d1) == {"problems.parquet", "solutions.parquet", "attempts.parquet"}
+    assert d1 == d2
+
+
+def _project(tmp_path: Path, **generate_overrides) -> Path:
+    raw = render_profile("smoke")
+    raw["generate"]["tabletop"].update(generate_overrides)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(raw))
+    return tmp_path
+
+
+def test_interrupted_generate_leaves_no_partial_output(tmp_path):
+    proj = _project(tmp_path, n_train=400)
+    log = tmp_path.parent / f"{tmp_path.name}-stderr.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"], cwd=proj,
+                                stderr=err, stdout=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        deadline = time.time() + 120
+        while time.time() < deadline and "generate tabletop" not in log.read_text():
+            time.sleep(0.2)
+        assert "generate tabletop" in log.read_text(), "the stage never started solving"
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    assert proc.returncode != 0
+    leftovers = [p for p in proj.rglob("*") if p.is_file() and p.name != "params.yaml"]
+    assert leftovers == [], leftovers
+
+
+def test_bad_params_stop_the_stage_with_the_key_named(tmp_path):
+    proj = _project(tmp_path, n_train=-3)
+    out = subprocess.run([sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"], cwd=proj,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    assert "generate.tabletop.n_train" in out.stderr and "greater than or equal to 1" in out.stderr
+    assert not (proj / "data").exists()
