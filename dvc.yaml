@@ -45,3 +45,67 @@ stages:
       metrics:
         - metrics/gt_violation/${item}.json:
             cache: false
+
+  train:
+    matrix:
+      problem: ${problems}
+      variant: [vanilla, constrained]
+      seed: ${seeds}
+    cmd: python stages/train.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
+    deps:
+      - stages/train.py
+      - src/trajdiff/diffusion
+      - src/trajdiff/models.py
+      - data/${item.problem}
+      - gt/${item.problem}/curve.parquet
+    params:
+      - model
+      - train
+    outs:
+      - models/${item.problem}/${item.variant}-${item.seed}.pt
+      - plots/train/${item.problem}-${item.variant}-${item.seed}.png
+    plots:
+      - plots/train/${item.problem}-${item.variant}-${item.seed}.csv:
+          x: step
+          y: l_diff
+          cache: false
+    metrics:
+      - metrics/train/${item.problem}-${item.variant}-${item.seed}.json:
+          cache: false
+
+  sample:
+    matrix:
+      problem: ${problems}
+      variant: [vanilla, constrained]
+      seed: ${seeds}
+    cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
+    deps:
+      - stages/sample.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/diffusion/sampling.py
+      - models/${item.problem}/${item.variant}-${item.seed}.pt
+    params:
+      - sampling
+      - sample.${item.problem}
+    outs:
+      - samples/${item.problem}/${item.variant}-${item.seed}.parquet
+    metrics:
+      - metrics/sample/${item.problem}-${item.variant}-${item.seed}.json:
+          cache: false
+
+  sample_uniform:
+    foreach: ${problems}
+    do:
+      cmd: python stages/sample.py --problem ${item} --method uniform
+      deps:
+        - stages/sample.py
+        - src/trajdiff/sampler.py
+        - data/${item}
+      params:
+        - sampling.seed
+        - sample.${item}
+      outs:
+        - samples/${item}/uniform.parquet
+      metrics:
+        - metrics/sample/${item}-uniform.json:
+            cache: false

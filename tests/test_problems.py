@@ -143,6 +143,12 @@ def test_normaliser_round_trip_and_bounds(name):
     _, p = problem.sample_instances(20, 0)
     y = norm.y_to_unit(problem.condition_features(p))
     assert y.shape == (20, problem.cond_dim) and (y >= 0).all() and (y <= 1).all()
+    np.testing.assert_allclose(problem.params_from_condition(norm.y_from_unit(y)), p)
+    pt = problem.params_from_condition(norm.y_from_unit(torch.as_tensor(y)))
+    np.testing.assert_allclose(pt.numpy(), p)
+    # the model's view of V equals V in physical units
+    V = problem.model_violation(norm)(torch.as_tensor(z), torch.as_tensor(y[:5]))
+    torch.testing.assert_close(V, problem.violation(torch.as_tensor(x), torch.as_tensor(p[:5])))
 
 
 def test_bad_problem_options_raise_named_errors():

@@ -44,6 +44,11 @@ class Normaliser:
         lo, hi = self._like(y, self.y_lo), self._like(y, self.y_hi)
         return (y - lo) / (hi - lo)
 
+    def y_from_unit(self, u):
+        """[0, 1] condition [..., d_y] -> features in physical units."""
+        lo, hi = self._like(u, self.y_lo), self._like(u, self.y_hi)
+        return lo + u * (hi - lo)
+
     @staticmethod
     def _like(ref, arr: np.ndarray):
         if isinstance(ref, torch.Tensor):
@@ -119,6 +124,10 @@ class Problem(abc.ABC):
         """Physical parameters p [..., param_dim] -> condition features [..., cond_dim]."""
 
     @abc.abstractmethod
+    def params_from_condition(self, c):
+        """The inverse of condition_features: [..., cond_dim] -> p [..., param_dim]."""
+
+    @abc.abstractmethod
     def cond_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Fixed physical bounds of the condition features (lo, hi), shape [cond_dim]."""
 
@@ -151,6 +160,12 @@ class Problem(abc.ABC):
     def violation(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """V(x, y) = sum of hinge terms (paper's V), [B]."""
         return sum(self.violation_terms(x, p).values())
+
+    def model_violation(self, norm: Normaliser):
+        """V as the diffusion model sees it: (x in [-1, 1] [B, D], y in [0, 1] [B, d_y]) -> V [B]."""
+        def violation_fn(x_unit: torch.Tensor, y_unit: torch.Tensor) -> torch.Tensor:
+            return self.violation(norm.x_from_unit(x_unit), self.params_from_condition(norm.y_from_unit(y_unit)))
+        return violation_fn
 
     # ---- CasADi ------------------------------------------------------------------------
     @abc.abstractmethod

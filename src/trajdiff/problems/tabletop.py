@@ -85,6 +85,13 @@ class Tabletop(Problem):
         cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate
         return cat([centres, obs[..., 2], goal], -1)
 
+    def params_from_condition(self, c):
+        B = c.shape[:-1]
+        cat = torch.cat if isinstance(c, torch.Tensor) else np.concatenate
+        centres = c[..., :8].reshape(*B, 4, 2)
+        obs = cat([centres, c[..., 8:12, None]], -1).reshape(*B, 12)
+        return cat([c[..., 12:14], obs], -1)
+
     def cond_bounds(self):
         lo = np.concatenate([np.full(8, TABLE[0]), np.full(4, self.radius_range[0]), np.full(2, TABLE[0])])
         hi = np.concatenate([np.full(8, TABLE[1]), np.full(4, self.radius_range[1]), np.full(2, TABLE[1])])

@@ -83,6 +83,11 @@ class TwoCar(Problem):
         cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate
         return cat([obs[..., :2].reshape(*obs.shape[:-2], 4), obs[..., 2]], -1)
 
+    def params_from_condition(self, c):
+        B = c.shape[:-1]
+        cat = torch.cat if isinstance(c, torch.Tensor) else np.concatenate
+        return cat([c[..., :4].reshape(*B, 2, 2), c[..., 4:6, None]], -1).reshape(*B, 6)
+
     def cond_bounds(self):
         lo = np.concatenate([np.full(4, self.centre_range[0]), np.full(2, self.radius_range[0])])
         hi = np.concatenate([np.full(4, self.centre_range[1]), np.full(2, self.radius_range[1])])

@@ -1,0 +1,86 @@
+"""Classifier-free-guided sampling: K-step ancestral DDPM (the paper) or deterministic DDIM."""
+import torch
+
+from .losses import _randn, cfg_combine
+from .schedule import _check_prediction
+
+
+def guided_output(model, x, t, y, *, guidance, rescale=0.0):
+    """Guided model output (w + 1) out(x, t, y) - w out(x, t, null), conditional and null in ONE forward of 2B rows.
+
+    Guidance is applied to the raw model output (eps or v; the combination is the same in either space since eps
+    is affine in v); the CFG-rescale is applied in that space too (as in the authors' code). guidance == 0 does
+    only the conditional pass.
+
+    Args:
+        x: [B, D].  t: [B] long.  y: [B, d_y].  guidance: w.  rescale: phi.
+    Returns:
+        [B, D].
+    """
+    B = x.shape[0]
+    if guidance == 0:
+        return model(x, t, y, torch.zeros(B, dtype=torch.bool, device=x.device))
+    drop = torch.cat([torch.zeros(B, dtype=torch.bool, device=x.device), torch.ones(B, dtype=torch.bool, device=x.device)])
+    out = model(torch.cat([x, x]), torch.cat([t, t]), torch.cat([y, y]), drop)
+    return cfg_combine(out[:B], out[B:], guidance, rescale)
+
+
+def _progress(iterable, progress, total):
+    if progress is True:
+        from tqdm.auto import tqdm
+        return tqdm(iterable, total=total, desc="sampling", leave=False)
+    if callable(progress):
+        return ((progress(i, total), item)[1] for i, item in enumerate(iterable))
+    return iterable
+
+
+@torch.no_grad()
+def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4.0, rescale=0.0, sampler="ddpm",
+           ddim_steps=50, clip_x0=True, variance="beta", progress=False):
+    """Draw one sample per condition row.
+
+    ddpm: from x_{K-1} ~ N(0, I), for t = K-1 .. 0 apply the paper's reverse step with the guided noise
+    eps_bar = (w + 1) eps(x, t, y) - w eps(x, t, null) (paper Eq. guided noise predictor), sigma_t^2 = beta_t
+    (variance="beta", the paper) or the posterior variance ("posterior", the authors). With clip_x0 the mean is the
+    posterior mean of the clean estimate clipped to [-1, 1] (authors' code); without, the paper's formula verbatim.
+    ddim: deterministic DDIM (eta = 0) over `ddim_steps` steps of the same K-step schedule; with clip_x0 the noise
+    is re-derived from the clipped clean estimate.
+
+    Args:
+        model: denoiser, model(x, t, y, drop_cond) -> [B, D]; put in eval mode by the caller.
+        schedule: DDPMSchedule on y's device.
+        y: [B, d_y] normalised conditions; the device follows y.
+        generator: torch.Generator for x_{K-1} and z (any device; draws are moved to y's device).
+        x_dim: D.  prediction: "eps" or "v", what the model outputs.  guidance: w.  rescale: CFG-rescale phi.
+        progress: False, True (tqdm) or a callable progress(i, total).
+    Returns:
+        [B, D] samples clipped to [-1, 1].
+    """
+    _check_prediction(prediction)
+    if sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
+    B, dev, K = y.shape[0], y.device, schedule.n_steps
+    x = _randn((B, x_dim), generator, dev)
+    if sampler == "ddpm":
+        for step in _progress(reversed(range(K)), progress, K):
+            t = torch.full((B,), step, dtype=torch.long, device=dev)
+            eps = schedule.predict_eps(x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction)
+            noise = _randn((B, x_dim), generator, dev) if step > 0 else None
+            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0)
+        return x.clamp(-1.0, 1.0)
+
+    times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]
+    for step, step_next in _progress(list(zip(times[:-1], times[1:])), progress, ddim_steps):
+        t = torch.full((B,), step, dtype=torch.long, device=dev)
+        out = guided_output(model, x, t, y, guidance=guidance, rescale=rescale)
+        x0 = schedule.predict_x0(x, t, out, prediction)
+        if clip_x0:
+            x0 = x0.clamp(-1.0, 1.0)
+            eps = schedule.eps_from_x0(x, t, x0)
+        else:
+            eps = schedule.predict_eps(x, t, out, prediction)
+        if step_next < 0:
+            x = x0
+        else:  # x_{t'} = sqrt(abar_{t'}) x0 + sqrt(1 - abar_{t'}) eps
+            x = schedule.sqrt_alpha_bars[step_next] * x0 + schedule.sqrt_one_minus_alpha_bars[step_next] * eps
+    return x.clamp(-1.0, 1.0)

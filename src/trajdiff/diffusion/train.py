@@ -1,0 +1,182 @@
+"""Training loop for the denoiser: Adam, grad clipping, EMA, validation, atomic resumable checkpoints."""
+import copy
+import math
+import os
+import time
+
+import torch
+
+from .denoiser import EMA
+from .losses import hybrid_loss
+
+LOG_KEYS = ("loss", "l_diff", "l_vio", "ratio_mean", "floor_frac")
+VAL_SEED = 1234  # fixed generator seed of the validation loss
+
+
+def save_checkpoint(path, state):
+    """torch.save to a temporary file next to `path`, then os.replace: a reader never sees a partial file."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, *, map_location="cpu"):
+    """Load a checkpoint written by save_checkpoint (our own file: full unpickling)."""
+    return torch.load(path, map_location=map_location, weights_only=False)
+
+
+def epoch_permutation(n, seed, epoch):
+    """Batch order of one epoch, a function of (seed, epoch) only, so a resumed run replays it exactly."""
+    return torch.randperm(n, generator=torch.Generator().manual_seed(seed * 1_000_003 + epoch + 1))
+
+
+@torch.no_grad()
+def evaluate(model, schedule, x, y, *, batch_size, violation_fn=None, mu_curve=None, loss_kwargs=None):
+    """Validation losses with a fixed generator (same t, eps, mask and z every call): dict of floats."""
+    gen, tot, n = torch.Generator().manual_seed(VAL_SEED), dict.fromkeys(LOG_KEYS, 0.0), len(x)
+    was_training = model.training
+    model.eval()
+    for i in range(0, n, batch_size):
+        out = hybrid_loss(model, schedule, x[i:i + batch_size], y[i:i + batch_size], generator=gen,
+                          violation_fn=violation_fn, mu_curve=mu_curve, **(loss_kwargs or {}))
+        w = min(batch_size, n - i) / n
+        for k in LOG_KEYS:
+            tot[k] += w * out[k].item()
+    model.train(was_training)
+    return tot
+
+
+def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None, violation_fn=None, mu_curve=None,
+                   loss_kwargs=None, epochs, batch_size, lr=8e-5, grad_clip=1.0, ema_decay=0.995, seed,
+                   checkpoint_path=None, checkpoint_every=None, log_every=50, on_log=None, extra_state=None,
+                   device="cpu", progress=True, max_steps=None):
+    """Train `model` with hybrid_loss (vanilla when violation_fn is None); resumable and deterministic.
+
+    Each epoch visits floor(n / batch_size) batches (one batch of n if n < batch_size) in the order
+    epoch_permutation(n, seed, epoch); all loss randomness comes from one torch.Generator seeded with `seed`,
+    whose state is checkpointed, so a run resumed from a checkpoint ends with bit-identical weights.
+    Adam (lr), gradient-norm clipping (grad_clip, None = off), EMA update every step. Every `log_every` steps
+    on_log(step, averages) is called with the window means of LOG_KEYS (+ grad_norm). After every epoch the
+    validation losses (fixed generator) of the raw and the EMA weights are recorded and a checkpoint written.
+
+    Args:
+        model: denoiser; trained in place (its final weights are the raw, not the EMA, weights).
+        schedule: DDPMSchedule.  x_train, y_train: [n, D], [n, d_y] normalised.  x_val, y_val: optional.
+        violation_fn, mu_curve, loss_kwargs: passed to hybrid_loss (loss_kwargs: prediction, p_uncond, lam, ...).
+        checkpoint_path: resume from it if it exists; written atomically each epoch, every `checkpoint_every`
+            steps, and when stopped by `max_steps`. Holds model, EMA, optimizer, generator, counters, history and
+            `extra_state` (the caller's normalisation/config dict).
+        max_steps: stop (checkpoint, return with completed=False) once this many total steps are done.
+        progress: tqdm bar with the loss.
+    Returns:
+        dict: steps, epochs, completed, final (last window means), val ({"raw": .., "ema": ..} of the last
+        epoch), wall_time_s, history (list of logged dicts), val_history (one dict per epoch), ema (the EMA object).
+    Raises:
+        FloatingPointError: non-finite loss or gradient norm (the step number in the message); no checkpoint of
+            the broken state is written.
+    """
+    loss_kwargs = dict(loss_kwargs or {})
+    model.to(device)
+    schedule.to(device)
+    x_train, y_train = x_train.to(device), y_train.to(device)
+    has_val = x_val is not None and len(x_val) > 0
+    if has_val:
+        x_val, y_val = x_val.to(device), y_val.to(device)
+    if mu_curve is not None:
+        mu_curve = torch.as_tensor(mu_curve, dtype=x_train.dtype).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    ema = EMA(model, decay=ema_decay)
+    gen = torch.Generator().manual_seed(seed)
+    n = len(x_train)
+    per_epoch, bs = max(1, n // batch_size), min(batch_size, n)
+    st = dict(step=0, epoch=0, batch=0, history=[], val_history=[], acc=dict.fromkeys(LOG_KEYS + ("grad_norm",), 0.0),
+              acc_n=0, wall=0.0, seed=seed, batch_size=batch_size, n_train=n)
+
+    if checkpoint_path is not None and os.path.exists(checkpoint_path):
+        ck = load_checkpoint(checkpoint_path, map_location=device)
+        for k in ("seed", "batch_size", "n_train"):
+            if ck["state"][k] != st[k]:
+                raise ValueError(f"checkpoint {checkpoint_path} has {k}={ck['state'][k]}, this run {st[k]}")
+        model.load_state_dict(ck["model"])
+        ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["generator"])
+        st = ck["state"]
+
+    def checkpoint():
+        if checkpoint_path is not None:
+            save_checkpoint(checkpoint_path, dict(model=model.state_dict(), ema=ema.state_dict(),
+                                                  optimizer=opt.state_dict(), generator=gen.get_state(),
+                                                  state=st, extra_state=extra_state))
+
+    ema_model = None
+    t_start, wall0 = time.time(), st["wall"]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=epochs * per_epoch, initial=st["step"], desc="train", leave=False)
+    completed = True
+    model.train()
+    try:
+        while st["epoch"] < epochs:
+            perm = epoch_permutation(n, seed, st["epoch"]).to(device)
+            while st["batch"] < per_epoch:
+                if max_steps is not None and st["step"] >= max_steps:
+                    completed = False
+                    break
+                idx = perm[st["batch"] * bs:(st["batch"] + 1) * bs]
+                out = hybrid_loss(model, schedule, x_train[idx], y_train[idx], generator=gen,
+                                  violation_fn=violation_fn, mu_curve=mu_curve, **loss_kwargs)
+                opt.zero_grad(set_to_none=True)
+                out["loss"].backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip if grad_clip else math.inf)
+                vals = torch.stack([out[k].detach() for k in LOG_KEYS] + [gnorm.detach()]).tolist()  # one sync
+                if not all(math.isfinite(v) for v in vals):
+                    raise FloatingPointError(f"non-finite loss or gradient at step {st['step'] + 1}: "
+                                             f"{dict(zip(LOG_KEYS + ('grad_norm',), vals))}")
+                opt.step()
+                ema.update(model)
+                st["step"] += 1
+                st["batch"] += 1
+                for k, v in zip(st["acc"], vals):
+                    st["acc"][k] += v
+                st["acc_n"] += 1
+                if bar is not None:
+                    bar.update(1)
+                if log_every and st["step"] % log_every == 0:
+                    avg = {k: v / st["acc_n"] for k, v in st["acc"].items()}
+                    st["history"].append({"step": st["step"], "epoch": st["epoch"], **avg})
+                    st["acc"], st["acc_n"] = dict.fromkeys(st["acc"], 0.0), 0
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{avg['loss']:.4f}", l_diff=f"{avg['l_diff']:.4f}")
+                    if on_log is not None:
+                        on_log(st["step"], avg)
+                if checkpoint_every and st["step"] % checkpoint_every == 0:
+                    st["wall"] = wall0 + time.time() - t_start
+                    checkpoint()
+            if not completed:
+                break
+            st["epoch"] += 1
+            st["batch"] = 0
+            if has_val:
+                ema_model = ema_model or copy.deepcopy(model)
+                ema.copy_to(ema_model)
+                kw = dict(batch_size=batch_size, violation_fn=violation_fn, mu_curve=mu_curve, loss_kwargs=loss_kwargs)
+                st["val_history"].append({"epoch": st["epoch"], "step": st["step"],
+                                          "raw": evaluate(model, schedule, x_val, y_val, **kw),
+                                          "ema": evaluate(ema_model, schedule, x_val, y_val, **kw)})
+            st["wall"] = wall0 + time.time() - t_start
+            checkpoint()
+        if not completed:
+            st["wall"] = wall0 + time.time() - t_start
+            checkpoint()
+    finally:
+        if bar is not None:
+            bar.close()
+
+    final = ({k: v / st["acc_n"] for k, v in st["acc"].items()} if st["acc_n"]
+             else {k: v for k, v in st["history"][-1].items() if k not in ("step", "epoch")} if st["history"] else {})
+    return dict(steps=st["step"], epochs=st["epoch"], completed=completed, final=final,
+                val=({k: st["val_history"][-1][k] for k in ("raw", "ema")} if st["val_history"] else None),
+                wall_time_s=wall0 + time.time() - t_start, history=list(st["history"]),
+                val_history=list(st["val_history"]), ema=ema)

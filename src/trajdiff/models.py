@@ -1,0 +1,56 @@
+"""Model construction, training data tensors and the saved-model format shared by train, sample and solve."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from .config import ModelParams
+from .diffusion.denoiser import build_denoiser
+from .diffusion.schedule import DDPMSchedule
+from .generate import load_split
+from .problems import Normaliser, Problem
+
+
+def build_model(problem: Problem, model: ModelParams) -> torch.nn.Module:
+    """The denoiser the params describe (U-Net or residual MLP), for this problem's x and y."""
+    common = dict(x_dim=problem.x_dim, n_steps=problem.n_steps, channels=problem.n_channels,
+                  cond_dim=problem.cond_dim, cond_hidden=tuple(model.cond_hidden), null_token=model.null_token)
+    if model.denoiser == "unet":
+        return build_denoiser(kind="unet", base_width=model.base_width, mults=tuple(model.mults), **common)
+    return build_denoiser(kind="mlp", width=model.mlp_width, n_blocks=model.mlp_blocks, **common)
+
+
+def load_normaliser(data_dir: Path) -> Normaliser:
+    return Normaliser.from_dict(json.loads((Path(data_dir) / "normalisation.json").read_text()))
+
+
+def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x in [-1, 1] [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions."""
+    x, p, _ = load_split(problem, data_dir, split)
+    xu = np.clip(norm.x_to_unit(x), -1.0, 1.0)
+    yu = norm.y_to_unit(problem.condition_features(p))
+    return torch.as_tensor(xu, dtype=torch.float32), torch.as_tensor(yu, dtype=torch.float32)
+
+
+def load_mu_curve(gt_dir: Path) -> torch.Tensor:
+    """mu_GT[t] of the gt_violation stage, [K] float32."""
+    return torch.as_tensor(pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy(), dtype=torch.float32)
+
+
+def config_hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
+    """(model in eval mode, schedule, normaliser, saved config) from a train-stage model file."""
+    state = torch.load(path, map_location=device, weights_only=False)
+    model = build_model(problem, ModelParams(**state["config"]["model"]))
+    model.load_state_dict(state["ema"] if use_ema else state["model"])
+    model.to(device).eval()
+    schedule = DDPMSchedule(n_steps=state["config"]["model"]["diffusion_steps"]).to(device)
+    return model, schedule, Normaliser.from_dict(state["normaliser"]), state["config"]

@@ -1,0 +1,70 @@
+"""Drawing candidate solutions for unseen problems: the trained CFG DDPM and the uniform baseline."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import torch
+
+from .config import SamplingParams
+from .diffusion.sampling import sample
+from .problems import Normaliser, Problem
+
+
+def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.ndarray, *, n_samples: int,
+                  prediction: str, cfg: SamplingParams, generator: torch.Generator,
+                  device="cpu", progress: bool = True) -> tuple[np.ndarray, float]:
+    """n_samples per problem from the model, batched across problems.
+
+    Args:
+        p: [n_problems, P] physical parameters of the unseen problems.
+    Returns:
+        x [n_problems * n_samples, D] physical (problem-major order) and the sampling
+        wall time per sample (batch time / batch size, summed over batches).
+    """
+    y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
+    y = y.repeat_interleave(n_samples, 0).to(device)
+    out, wall = [], 0.0
+    for i in range(0, len(y), cfg.batch_size):
+        yb = y[i: i + cfg.batch_size]
+        t0 = time.perf_counter()
+        xb = sample(model, schedule, yb, generator=generator, x_dim=problem.x_dim, prediction=prediction,
+                    guidance=cfg.guidance, rescale=cfg.rescale, sampler=cfg.sampler, ddim_steps=cfg.ddim_steps,
+                    progress=progress)
+        if xb.is_cuda:
+            torch.cuda.synchronize()
+        wall += time.perf_counter() - t0
+        out.append(xb.cpu())
+    z = torch.cat(out).double()
+    return norm.x_from_unit(z).numpy(), wall / max(len(y), 1)
+
+
+def uniform_samples(problem: Problem, norm: Normaliser, n_problems: int, n_samples: int, generator: torch.Generator) -> np.ndarray:
+    """The paper's uniform baseline: x uniform in the normalised box, mapped to physical units."""
+    z = torch.rand(n_problems * n_samples, problem.x_dim, generator=generator, dtype=torch.float64) * 2 - 1
+    return norm.x_from_unit(z).numpy()
+
+
+def samples_table(problem: Problem, x: np.ndarray, p: np.ndarray, ids: np.ndarray, *, n_samples: int,
+                  method: str, model_seed: int) -> pa.Table:
+    """samples.parquet: problem_id, method, model_seed, sample_idx, x, violation and its terms."""
+    pr = np.repeat(p, n_samples, 0)
+    with torch.no_grad():
+        terms = problem.violation_terms(torch.as_tensor(x), torch.as_tensor(pr))
+    cols = {"problem_id": np.repeat(ids, n_samples).astype(np.int64), "method": [method] * len(x),
+            "model_seed": np.full(len(x), model_seed, np.int64), "sample_idx": np.tile(np.arange(n_samples), len(ids)).astype(np.int64),
+            "x": [row.tolist() for row in x], "violation": sum(terms.values()).numpy()}
+    cols.update({f"v_{k}": v.numpy() for k, v in terms.items()})
+    return pa.table(cols)
+
+
+def test_problems(problem: Problem, problems_df: pd.DataFrame, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first n test problems by id: (ids [n], p [n, P])."""
+    from .generate import params_from_table
+
+    test = problems_df[problems_df.split == "test"].sort_values("problem_id").head(n)
+    if len(test) < n:
+        raise ValueError(f"asked for {n} test problems, the data has {len(test)}")
+    return test.problem_id.to_numpy(), params_from_table(problem, test)

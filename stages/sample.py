@@ -1,0 +1,52 @@
+"""DVC stage `sample`: candidate solutions for the unseen test problems, from a model or uniform."""
+import argparse
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from trajdiff.io import write_json, write_parquet
+from trajdiff.models import load_normaliser, load_trained
+from trajdiff.runtime import device, load_params, problem_from, set_threads
+from trajdiff.sampler import model_samples, samples_table, test_problems, uniform_samples
+from trajdiff.tracking import stage_run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--problem", required=True)
+    ap.add_argument("--method", required=True, choices=["vanilla", "constrained", "uniform"])
+    ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for uniform)")
+    args = ap.parse_args()
+    params = load_params()
+    set_threads(params.train.threads)
+    problem, cfg, sp = problem_from(params, args.problem), params.sampling, params.sample[args.problem]
+    data = Path("data") / args.problem
+    ids, p = test_problems(problem, pd.read_parquet(data / "problems.parquet"), sp.n_problems)
+    seed = 0 if args.method == "uniform" else args.seed
+    name = args.method if args.method == "uniform" else f"{args.method}-{seed}"
+    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + seed)
+    stage_params = {"sampling": cfg.model_dump(), "sample": sp.model_dump()}
+    with stage_run("sample", profile=params.profile, params=stage_params, problem=args.problem,
+                   variant=args.method, seed=seed if args.method != "uniform" else "") as run:
+        if args.method == "uniform":
+            x, per_sample = uniform_samples(problem, load_normaliser(data), sp.n_problems, sp.n_samples, gen), 0.0
+        else:
+            dev = device()
+            model, schedule, norm, config = load_trained(Path("models") / args.problem / f"{name}.pt", problem,
+                                                         use_ema=cfg.use_ema, device=dev)
+            x, per_sample = model_samples(problem, model, schedule, norm, p, n_samples=sp.n_samples,
+                                          prediction=config["model"]["prediction"], cfg=cfg, generator=gen, device=dev)
+        table = samples_table(problem, x, p, ids, n_samples=sp.n_samples, method=args.method, model_seed=seed)
+        write_parquet(table, Path("samples") / args.problem / f"{name}.parquet")
+        v = table.column("violation").to_numpy()
+        metrics = {"sample_time_per_sample_s": per_sample, "n": int(len(v)), "violation_mean": float(v.mean()),
+                   "feasible_permille": float((v < 1e-3).mean() * 1000), "weights": "ema" if cfg.use_ema else "raw",
+                   "device": str(device())}
+        write_json(metrics, Path("metrics/sample") / f"{args.problem}-{name}.json")
+        run.log_metrics(metrics)
+        run.set_tags({"weights": metrics["weights"]})
+
+
+if __name__ == "__main__":
+    main()
