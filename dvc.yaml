@@ -103,9 +103,78 @@ stages:
         - data/${item}
       params:
         - sampling.seed
+        - seeds
         - sample.${item}
       outs:
         - samples/${item}/uniform.parquet
       metrics:
         - metrics/sample/${item}-uniform.json:
             cache: false
+
+  warmstart:
+    foreach: ${problems}
+    do:
+      cmd: python stages/warmstart.py --problem ${item}
+      deps:
+        - stages/warmstart.py
+        - src/trajdiff/warmstart.py
+        - src/trajdiff/solve.py
+        - data/${item}
+        - samples/${item}
+      params:
+        - warmstart.${item}
+        - solver
+        - seeds
+      outs:
+        - tables/${item}/warmstart.parquet
+      metrics:
+        - metrics/warmstart/${item}.json:
+            cache: false
+
+  evaluate:
+    foreach: ${problems}
+    do:
+      cmd: python stages/evaluate.py --problem ${item}
+      deps:
+        - stages/evaluate.py
+        - src/trajdiff/evaluate.py
+        - samples/${item}
+      params:
+        - evaluate
+        - seeds
+      outs:
+        - tables/${item}/table1.csv
+        - tables/${item}/violation_cdf.png
+        - tables/${item}/violation_hist.png
+      metrics:
+        - tables/${item}/table1.json:
+            cache: false
+
+  report:
+    cmd: python stages/report.py
+    deps:
+      - stages/report.py
+      - src/trajdiff/report.py
+      - src/trajdiff/evaluate.py
+      - tables
+      - gt
+      - samples
+    params:
+      - problems
+      - seeds
+      - profile
+    outs:
+      - reports/report.md
+      - reports/figures
+    metrics:
+      - reports/summary.json:
+          cache: false
+
+plots:
+  - gt_curves:
+      template: linear
+      x: t
+      y:
+        gt/tabletop/curve.csv: mean
+        gt/twocar/curve.csv: mean
+  - reports/figures

@@ -3,6 +3,7 @@ import argparse
 from pathlib import Path
 
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from trajdiff.io import write_json, write_parquet
@@ -26,18 +27,22 @@ def main() -> None:
     seed = 0 if args.method == "uniform" else args.seed
     name = args.method if args.method == "uniform" else f"{args.method}-{seed}"
     gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + seed)
-    stage_params = {"sampling": cfg.model_dump(), "sample": sp.model_dump()}
+    stage_params = {"sampling": cfg.model_dump(), "sample": sp.model_dump(), "seeds": list(params.seeds)}
     with stage_run("sample", profile=params.profile, params=stage_params, problem=args.problem,
                    variant=args.method, seed=seed if args.method != "uniform" else "") as run:
-        if args.method == "uniform":
-            x, per_sample = uniform_samples(problem, load_normaliser(data), sp.n_problems, sp.n_samples, gen), 0.0
+        if args.method == "uniform":  # one block of guesses per model seed, so every arm has as many rows
+            norm = load_normaliser(data)
+            tables = [samples_table(problem, uniform_samples(problem, norm, sp.n_problems, sp.n_samples,
+                                                             torch.Generator().manual_seed(cfg.seed * 1_000_003 + s)),
+                                    p, ids, n_samples=sp.n_samples, method="uniform", model_seed=s) for s in params.seeds]
+            table, per_sample = pa.concat_tables(tables), 0.0
         else:
             dev = device()
             model, schedule, norm, config = load_trained(Path("models") / args.problem / f"{name}.pt", problem,
                                                          use_ema=cfg.use_ema, device=dev)
             x, per_sample = model_samples(problem, model, schedule, norm, p, n_samples=sp.n_samples,
                                           prediction=config["model"]["prediction"], cfg=cfg, generator=gen, device=dev)
-        table = samples_table(problem, x, p, ids, n_samples=sp.n_samples, method=args.method, model_seed=seed)
+            table = samples_table(problem, x, p, ids, n_samples=sp.n_samples, method=args.method, model_seed=seed)
         write_parquet(table, Path("samples") / args.problem / f"{name}.parquet")
         v = table.column("violation").to_numpy()
         metrics = {"sample_time_per_sample_s": per_sample, "n": int(len(v)), "violation_mean": float(v.mean()),

@@ -1,0 +1,63 @@
+"""Benchmark: constrained vs vanilla training step time per problem, measured in one run."""
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from trajdiff.config import ModelParams, render_profile
+from trajdiff.diffusion.losses import hybrid_loss
+from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.models import build_model
+from trajdiff.problems import get_problem
+
+
+def step_time(model, schedule, opt, x, y, *, violation_fn, mu, prediction, reps: int) -> float:
+    gen = torch.Generator().manual_seed(0)
+    times = []
+    for i in range(reps + 2):
+        t0 = time.perf_counter()
+        out = hybrid_loss(model, schedule, x, y, generator=gen, prediction=prediction, violation_fn=violation_fn,
+                          mu_curve=mu, lam=0.1)
+        opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        opt.step()
+        if i >= 2:  # warm-up
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    mp = ModelParams(**render_profile(args.profile)["model"])
+    print(f"model: {mp.denoiser} ({'width %d x %d' % (mp.mlp_width, mp.mlp_blocks) if mp.denoiser == 'mlp' else mp.base_width}), "
+          f"prediction {mp.prediction}, {args.threads} threads")
+    print(f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}")
+    for name in ("tabletop", "twocar"):
+        problem = get_problem(name)
+        norm = problem.normaliser()
+        model = build_model(problem, mp)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
+        mu = torch.full((mp.diffusion_steps,), 1.0)
+        _, p = problem.sample_instances(1024, 0)
+        for batch in (256, 1024):
+            x = torch.rand(batch, problem.x_dim) * 2 - 1
+            y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p[:batch])), dtype=torch.float32)
+            # interleave the two so machine load hits both alike
+            tv, tc = [], []
+            for _ in range(3):
+                tv.append(step_time(model, schedule, opt, x, y, violation_fn=None, mu=None, prediction=mp.prediction, reps=args.reps // 3))
+                tc.append(step_time(model, schedule, opt, x, y, violation_fn=problem.model_violation(norm), mu=mu,
+                                    prediction=mp.prediction, reps=args.reps // 3))
+            v, c = min(tv), min(tc)
+            print(f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}")
+
+
+if __name__ == "__main__":
+    main()

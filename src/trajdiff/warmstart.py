@@ -1,0 +1,61 @@
+"""Warm-starting the NLP solver from sampled candidates (the paper's Table 2)."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import torch
+
+from .generate import params_from_table
+from .problems import FEASIBLE_TOL, Problem
+from .solve import SolverSpec, solve_many
+
+
+def pick_starts(samples: pd.DataFrame, *, n_problems: int, n_samples: int) -> pd.DataFrame:
+    """The first n_problems problems (by id) and the first n_samples samples of each, per method and seed."""
+    ids = np.sort(samples.problem_id.unique())[:n_problems]
+    sel = samples[samples.problem_id.isin(ids) & (samples.sample_idx < n_samples)]
+    return sel.sort_values(["method", "model_seed", "problem_id", "sample_idx"]).reset_index(drop=True)
+
+
+def best_known(attempts: pd.DataFrame) -> pd.Series:
+    """Best feasible objective per problem from the generate stage's random starts."""
+    ok = attempts[attempts.success & (attempts.violation < FEASIBLE_TOL)]
+    return ok.groupby("problem_id").objective.min()
+
+
+def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problems: pd.DataFrame,
+               sample_time: dict[tuple[str, int], float], reference: pd.Series, *, workers: int,
+               progress: bool = True) -> pa.Table:
+    """Solve every start; time = sampling time per sample + solver wall time (measured in the worker).
+
+    Args:
+        starts: rows of samples.parquet (problem_id, method, model_seed, sample_idx, x).
+        problems: problems.parquet rows; sample_time: (method, seed) -> seconds per sample.
+        reference: best known objective per problem_id (from the random-start data).
+    Returns:
+        warmstart.parquet: one row per start, converged = solver success and V < 1e-3.
+    """
+    p_by_id = dict(zip(problems.problem_id, params_from_table(problem, problems)))
+    P = np.stack([p_by_id[i] for i in starts.problem_id])
+    X0 = np.stack(starts.x.to_numpy())
+    res = solve_many(spec, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress)
+    x = np.stack([r.x for r in res])
+    with torch.no_grad():
+        V = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(P)).numpy()
+    V[~np.isfinite(x).all(1)] = np.nan
+    success = np.array([r.success for r in res])
+    converged = success & (V < FEASIBLE_TOL)
+    obj = np.where(converged, x[:, 0], np.nan)
+    ref = starts.problem_id.map(reference).to_numpy(float)
+    best = np.fmin(ref, pd.Series(obj).groupby(starts.problem_id.to_numpy()).transform("min").to_numpy())
+    t_sample = np.array([sample_time.get((m, int(s)), 0.0) for m, s in zip(starts.method, starts.model_seed)])
+    wall = np.array([r.wall_s for r in res])
+    return pa.table({
+        "problem_id": starts.problem_id.to_numpy(np.int64), "method": starts.method.tolist(),
+        "model_seed": starts.model_seed.to_numpy(np.int64), "sample_idx": starts.sample_idx.to_numpy(np.int64),
+        "converged": converged, "status": [r.status for r in res], "iterations": np.array([r.iterations for r in res], np.int64),
+        "solve_cpu_s": np.array([r.cpu_s for r in res]), "solve_wall_s": wall, "sample_time_s": t_sample,
+        "total_time_s": t_sample + wall, "objective": obj, "violation": V, "best_known": best,
+        "rel_objective": obj / best - 1.0,
+    })

@@ -1,0 +1,48 @@
+"""DVC stage `warmstart`: feed sampled candidates to the NLP solver and time the solves (paper Table 2)."""
+import argparse
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from trajdiff.io import write_json, write_parquet
+from trajdiff.runtime import load_params, problem_from, solver_spec
+from trajdiff.tracking import stage_run
+from trajdiff.warmstart import best_known, pick_starts, warm_start
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--problem", required=True)
+    args = ap.parse_args()
+    params = load_params()
+    problem, wp = problem_from(params, args.problem), params.warmstart[args.problem]
+    data, samples_dir = Path("data") / args.problem, Path("samples") / args.problem
+    files = [samples_dir / f"{v}-{s}.parquet" for v in ("constrained", "vanilla") for s in params.seeds]
+    samples = pd.concat([pd.read_parquet(f) for f in files + [samples_dir / "uniform.parquet"]], ignore_index=True)
+    starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples)
+    sample_time = {}
+    for v in ("constrained", "vanilla"):
+        for s in params.seeds:
+            m = json.loads((Path("metrics/sample") / f"{args.problem}-{v}-{s}.json").read_text())
+            sample_time[(v, s)] = m["sample_time_per_sample_s"]
+    stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
+    with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
+        table = warm_start(problem, solver_spec(params, args.problem), starts, pd.read_parquet(data / "problems.parquet"),
+                           sample_time, best_known(pd.read_parquet(data / "attempts.parquet")),
+                           workers=params.solver.workers)
+        out = Path("tables") / args.problem / "warmstart.parquet"
+        write_parquet(table, out)
+        df = table.to_pandas()
+        metrics = {}
+        for method, grp in df.groupby("method"):
+            ok = grp[grp.converged]
+            metrics[method] = {"converged_rate": float(grp.converged.mean()), "n": int(len(grp)),
+                               "median_total_time_s": float(ok.total_time_s.median()) if len(ok) else None,
+                               "median_iterations": float(ok.iterations.median()) if len(ok) else None}
+        write_json(metrics, Path("metrics/warmstart") / f"{args.problem}.json")
+        run.log_metrics(metrics)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""Params: profiles render and validate; bad params stop with the key named."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from trajdiff.config import PROFILES, ParamsError, load_params, render_profile, validate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", PROFILES)
+def test_every_profile_renders_and_validates(name):
+    raw = render_profile(name)
+    params = validate(raw)
+    assert params.profile == name
+    assert set(params.problems) == {"tabletop", "twocar"}
+    assert len(params.seeds) == 3
+
+
+def test_committed_params_yaml_is_a_rendered_profile():
+    raw = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert raw == render_profile(raw["profile"])
+
+
+def test_paper_profile_has_the_papers_sizes():
+    p = validate(render_profile("paper"))
+    assert (p.model.denoiser, p.model.prediction, p.model.base_width, p.model.mults) == ("unet", "eps", 128, (4, 4, 8))
+    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.train.lam) == (200, 512, 8e-5, 0.1)
+    assert p.sample["tabletop"].n_problems == 200 and p.sample["twocar"].n_problems == 500
+    assert p.gt_violation.n_points == 128 and p.gt_violation.n_draws == 100
+
+
+@pytest.mark.parametrize("path, value, needle", [
+    (("train", "lrr"), 1.0, "train.lrr: unknown key; allowed here: ['batch_size'"),
+    (("train", "lr"), "fast", "train.lr: Input should be a valid number"),
+    (("train", "lr"), -1.0, "train.lr: Input should be greater than 0"),
+    (("model", "prediction"), "x0", "model.prediction: Input should be 'eps' or 'v'"),
+    (("generate", "twocar", "n_test"), 0, "generate.twocar.n_test"),
+    (("solver", "method"), "snopt", "solver.method: Input should be 'ipopt' or 'sqpmethod'"),
+])
+def test_bad_params_name_the_key_and_what_is_allowed(path, value, needle):
+    raw = render_profile("smoke")
+    node = raw
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+
+
+def test_cross_section_rules_are_checked():
+    raw = render_profile("smoke")
+    raw["sample"]["tabletop"]["n_problems"] = 10_000
+    with pytest.raises(ParamsError, match="sample.tabletop.n_problems=10000 exceeds generate.tabletop.n_test"):
+        validate(raw)
+
+
+def test_unknown_profile_and_missing_file(tmp_path):
+    with pytest.raises(ParamsError, match="unknown profile 'huge'"):
+        render_profile("huge")
+    with pytest.raises(ParamsError, match="params file not found"):
+        load_params(tmp_path / "nope.yaml")
