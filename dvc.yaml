@@ -138,6 +138,7 @@ stages:
       deps:
         - stages/evaluate.py
         - src/trajdiff/evaluate.py
+        - src/trajdiff/report.py
         - samples/${item}
       params:
         - evaluate
@@ -159,10 +160,13 @@ stages:
       - tables
       - gt
       - samples
+      - data
     params:
       - problems
       - seeds
       - profile
+      - evaluate
+      - solver.method
     outs:
       - reports/report.md
       - reports/figures

@@ -118,7 +118,8 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict) -> dict:
     out["a"] = (_directional(b, True), f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
                 + (_ci_text(b) if b else "no bootstrap"))
     b = boot.get("feasible_permille")
-    text = f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ vs vanilla {num(v.get('feasible_permille'), 1)}‰; "
+    text = (f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ "
+            f"vs vanilla {num(v.get('feasible_permille'), 1)}‰; ")
     text += _ci_text(b, "‰") if b else "no bootstrap"
     if b and b.get("lo") == b.get("hi") == 0:
         text += " (no feasible samples to compare)"
@@ -128,14 +129,18 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict) -> dict:
     few = [m for m in med if (t2.get(m) or {}).get("n_converged", 0) < MIN_CONVERGED]
     few_text = f" — too few converged warm starts (< {MIN_CONVERGED}) for {', '.join(few)}" if few else ""
     medians = "median total time: " + ", ".join(f"{m} {num(med[m])} s" for m in med)
-    if few:
+    if not t2:
+        out["c"] = out["d"] = ("inconclusive", "no warm-start results")
+    elif few:
         out["c"] = ("inconclusive", medians + few_text)
     else:
         bc, bv = tboot.get("constrained_vs_uniform"), tboot.get("vanilla_vs_uniform")
         verdicts = {_directional(bc, True), _directional(bv, True)}
         verdict = "supported" if verdicts == {"supported"} else "not supported" if "not supported" in verdicts else "inconclusive"
         out["c"] = (verdict, f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}")
-    if set(few) & {"constrained", "vanilla"}:
+    if not t2:
+        pass
+    elif set(few) & {"constrained", "vanilla"}:
         out["d"] = ("inconclusive", medians + few_text)
     else:
         lo_med = min(med["constrained"], med["vanilla"])
@@ -236,7 +241,8 @@ def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed:
             xs, feas = np.stack(g.x.to_numpy()), (g.violation < FEASIBLE_TOL).to_numpy()
             kw = {"colors": ["tab:blue" if f else "0.55" for f in feas]} if problem.name == "tabletop" else {}
             problem.plot(axes[i, j], p_by_id[pid], xs, **kw)
-            axes[i, j].set_title(f"{METHOD_LABELS.get(m, m)} · set-up {j + 1} · {int(feas.sum())}/{len(feas)} feasible", fontsize=9)
+            axes[i, j].set_title(f"{METHOD_LABELS.get(m, m)} · set-up {j + 1} (id {pid}) · "
+                                 f"{int(feas.sum())}/{len(feas)} feasible", fontsize=9)
     return save_figure(fig, path)
 
 

@@ -1,0 +1,90 @@
+"""DVC stage `report`: reports/summary.json and reports/report.md (Tables 1-2 beside the paper's, claims, figures)."""
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from trajdiff.evaluate import load_samples, ordered_methods, table2, time_bootstraps
+from trajdiff.generate import params_from_table
+from trajdiff.io import write_bytes_atomic, write_json
+from trajdiff.report import (claims, gt_curves_figure, render_markdown, samples_figure, solve_time_cdf_figure,
+                             violation_cdf_figure)
+from trajdiff.runtime import load_params, problem_from
+from trajdiff.tracking import stage_run
+
+VERDICT_CODE = {"supported": 1, "inconclusive": 0, "not supported": -1}
+
+
+def problem_report(params, name: str, figdir: Path) -> tuple[dict, dict, dict, dict]:
+    """One problem's summary entry, bootstraps, claims and figures (caption -> path relative to reports/)."""
+    t1 = json.loads((Path("tables") / name / "table1.json").read_text())
+    warm_path = Path("tables") / name / "warmstart.parquet"
+    warm = pd.read_parquet(warm_path).assign(method=lambda d: d.method.astype(str)) if warm_path.exists() else None
+    if warm is None:
+        print(f"report: {warm_path} not found, Table 2 left empty", file=sys.stderr)
+    t2 = table2(warm) if warm is not None else {}
+    tboot = time_bootstraps(warm, n_boot=params.evaluate.bootstrap, seed=params.evaluate.seed) if warm is not None else {}
+    pooled = {m: d["pooled"] for m, d in t1["table1"].items()}
+    entry = {m: {"table1": pooled.get(m), "table2": t2.get(m)} for m in ordered_methods(set(pooled) | set(t2))}
+    boot = {**t1["bootstrap"], "time_median": tboot}
+    verdicts = claims(pooled, t1["bootstrap"], t2, tboot)
+
+    problem, label = problem_from(params, name), name
+    seed = 0 if 0 in params.seeds else params.seeds[0]
+    probs = pd.read_parquet(Path("data") / name / "problems.parquet")
+    p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
+    figs = {}
+    shown = load_samples(Path("samples") / name, [seed], uniform=False, with_x=True)
+    figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
+        problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed)
+    figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
+        load_samples(Path("samples") / name, params.seeds), figdir / f"{name}_violation_cdf.png", title=label)
+    if warm is not None:
+        figs[f"{label}: CDF of the warm-start time (converged runs)"] = solve_time_cdf_figure(
+            warm, figdir / f"{name}_solve_time_cdf.png", title=label)
+    return entry, boot, verdicts, figs
+
+
+def headline(summary: dict, problems) -> dict:
+    """The numbers logged as MLflow metrics."""
+    out = {}
+    for p in problems:
+        for m, d in summary[p].items():
+            t1, t2 = d["table1"] or {}, d["table2"] or {}
+            out[f"{p}.{m}"] = {"v_mean": t1.get("mean"), "v_q25": t1.get("q25"), "feasible_permille": t1.get("feasible_permille"),
+                               "time_median": t2.get("time_median"), "converged_rate": t2.get("converged_rate")}
+        b = summary["bootstrap"][p]
+        out[f"{p}.bootstrap"] = {k: {s: b[k][s] for s in ("estimate", "lo", "hi")} for k in ("q25", "feasible_permille")}
+        out[f"{p}.claim"] = {k: VERDICT_CODE[c["verdict"]] for k, c in summary["claims"][p].items()}
+    return out
+
+
+def main() -> None:
+    params = load_params()
+    problems = list(params.problems)
+    out, figdir = Path("reports"), Path("reports") / "figures"
+    summary = {"profile": params.profile, "bootstrap": {}, "claims": {}}
+    figures = {}
+    stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
+    with stage_run("report", profile=params.profile, params=stage_params) as run:
+        for name in problems:
+            summary[name], summary["bootstrap"][name], summary["claims"][name], figs = problem_report(params, name, figdir)
+            figures.update(figs)
+        curves = {n: pd.read_parquet(Path("gt") / n / "curve.parquet") for n in problems
+                  if (Path("gt") / n / "curve.parquet").exists()}
+        if curves:
+            figures["Ground-truth violation of forward-noised training data (paper Fig. 4)"] = gt_curves_figure(
+                curves, figdir / "gt_curves.png")
+        write_json(summary, out / "summary.json")
+        rel = {cap: Path(path).relative_to(out).as_posix() for cap, path in figures.items()}
+        md = render_markdown(summary, summary["claims"], problems=problems, figures=rel, solver=params.solver.method)
+        write_bytes_atomic(md.encode(), out / "report.md")
+        run.log_metrics(headline(summary, problems))
+        run.set_tags({f"claim.{p}.{k}": c["verdict"] for p in problems for k, c in summary["claims"][p].items()})
+        for f in [out / "report.md", out / "summary.json", *figures.values()]:
+            run.log_artifact(f, "report" if Path(f).parent == out else "report/figures")
+
+
+if __name__ == "__main__":
+    main()
