@@ -21,13 +21,13 @@ model:
   diffusion_steps: 500
   base_width: 32
   mults: [1, 2, 4]
-  mlp_width: 256
-  mlp_blocks: 3
+  mlp_width: 384
+  mlp_blocks: 4
   cond_hidden: [256, 512]
   null_token: learned
 
 train:
-  epochs: 40
+  epochs: 220
   batch_size: 256
   lr: 1.0e-3
   grad_clip: 1.0
@@ -43,6 +43,8 @@ train:
   guide_rescale: 0.7
   threads: 2
   log_every: 25
+  val_every: 20
+  checkpoint_every: 20
 
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0}
 

@@ -57,7 +57,8 @@ def main() -> None:
             loss_kwargs=loss_kwargs, epochs=tp.epochs, batch_size=tp.batch_size, lr=tp.lr, grad_clip=tp.grad_clip,
             ema_decay=tp.ema_decay, seed=args.seed, checkpoint_path=str(ckpt), log_every=tp.log_every,
             on_log=lambda step, avg: logged.append({"step": step, **avg}),
-            extra_state={"config_hash": config_hash(config)}, device=str(device()))
+            extra_state={"config_hash": config_hash(config)}, device=str(device()),
+            val_every=tp.val_every, checkpoint_epochs=tp.checkpoint_every)
         ema_model = build_model(problem, mp)
         ema_model.load_state_dict(model.state_dict())
         summary["ema"].copy_to(ema_model)

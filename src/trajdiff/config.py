@@ -90,7 +90,9 @@ class TrainParams(_Strict):
     guide_scale: float = Field(ge=0)
     guide_rescale: float = Field(ge=0, le=1)
     threads: int = Field(ge=1, le=256)
-    log_every: int = Field(ge=1)
+    log_every: int = Field(ge=1, description="steps between logged loss averages")
+    val_every: int = Field(ge=1, description="epochs between validation losses")
+    checkpoint_every: int = Field(ge=1, description="epochs between resumable checkpoints")
 
 
 class SamplingParams(_Strict):

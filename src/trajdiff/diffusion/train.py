@@ -49,7 +49,7 @@ def evaluate(model, schedule, x, y, *, batch_size, violation_fn=None, mu_curve=N
 def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None, violation_fn=None, mu_curve=None,
                    loss_kwargs=None, epochs, batch_size, lr=8e-5, grad_clip=1.0, ema_decay=0.995, seed,
                    checkpoint_path=None, checkpoint_every=None, log_every=50, on_log=None, extra_state=None,
-                   device="cpu", progress=True, max_steps=None):
+                   device="cpu", progress=True, max_steps=None, val_every=1, checkpoint_epochs=1):
     """Train `model` with hybrid_loss (vanilla when violation_fn is None); resumable and deterministic.
 
     Each epoch visits floor(n / batch_size) batches (one batch of n if n < batch_size) in the order
@@ -67,6 +67,7 @@ def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None,
             steps, and when stopped by `max_steps`. Holds model, EMA, optimizer, generator, counters, history and
             `extra_state` (the caller's normalisation/config dict).
         max_steps: stop (checkpoint, return with completed=False) once this many total steps are done.
+        val_every, checkpoint_epochs: validate / checkpoint after every this many epochs (and after the last).
         progress: tqdm bar with the loss.
     Returns:
         dict: steps, epochs, completed, final (last window means), val ({"raw": .., "ema": ..} of the last
@@ -158,7 +159,8 @@ def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None,
                 break
             st["epoch"] += 1
             st["batch"] = 0
-            if has_val:
+            last = st["epoch"] == epochs
+            if has_val and (last or st["epoch"] % val_every == 0):
                 ema_model = ema_model or copy.deepcopy(model)
                 ema.copy_to(ema_model)
                 kw = dict(batch_size=batch_size, violation_fn=violation_fn, mu_curve=mu_curve, loss_kwargs=loss_kwargs)
@@ -166,7 +168,8 @@ def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None,
                                           "raw": evaluate(model, schedule, x_val, y_val, **kw),
                                           "ema": evaluate(ema_model, schedule, x_val, y_val, **kw)})
             st["wall"] = wall0 + time.time() - t_start
-            checkpoint()
+            if last or st["epoch"] % checkpoint_epochs == 0:
+                checkpoint()
         if not completed:
             st["wall"] = wall0 + time.time() - t_start
             checkpoint()
