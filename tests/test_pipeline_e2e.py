@@ -1,4 +1,4 @@
-"""End to end: `dvc repro` of the real pipeline on a tiny profile in a fresh project copy."""
+"""End to end on a tiny profile in a fresh project copy: `dvc repro`, MLflow runs, a sweep, a DVC remote."""
 from __future__ import annotations
 
 import json
@@ -16,6 +16,8 @@ from trajdiff.config import render_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+STAGES = ("generate@tabletop", "gt_violation@tabletop", "train@tabletop-vanilla-0", "train@tabletop-constrained-0",
+          "sample@tabletop-constrained-0", "sample_uniform@tabletop", "evaluate@tabletop", "warmstart@tabletop", "report")
 
 
 def _tiny_params() -> dict:
@@ -28,43 +30,55 @@ def _tiny_params() -> dict:
     return raw
 
 
-def _run(cmd, cwd, env):
-    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+def _run(cmd, cwd, env, timeout=900) -> str:
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert out.returncode == 0, f"{cmd} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out.stdout + out.stderr
 
 
-@pytest.mark.slow
-def test_dvc_repro_runs_every_stage_and_logs_to_mlflow(tmp_path):
-    proj = tmp_path / "proj"
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    """A git + DVC project with the real stages, run once with `dvc repro` and committed."""
+    root = tmp_path_factory.mktemp("e2e")
+    proj = root / "proj"
     proj.mkdir()
-    for item in ("dvc.yaml", "stages", "src", "profiles"):
+    for item in ("dvc.yaml", "stages", "src", "profiles", ".gitignore", ".dvcignore"):
         src = ROOT / item
-        (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / item)
+        if src.exists():
+            (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / item)
     (proj / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
-    env = dict(os.environ, PATH=f"{BIN}:{os.environ['PATH']}", TRAJDIFF_PIPELINE_ID="e2e-test", OMP_NUM_THREADS="1")
-    _run(["git", "init", "-q"], proj, env)
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    env = dict(os.environ, PATH=f"{BIN}:{os.environ['PATH']}", TRAJDIFF_PIPELINE_ID="e2e-test",
+               OMP_NUM_THREADS="1", MLFLOW_TRACKING_URI=uri, GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
+               GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    _run(["git", "init", "-q", "-b", "main"], proj, env)
     _run([str(BIN / "dvc"), "init", "-q"], proj, env)
     log = _run([str(BIN / "dvc"), "repro"], proj, env)
-    for stage in ("generate@tabletop", "gt_violation@tabletop", "train@tabletop-vanilla-0",
-                  "train@tabletop-constrained-0", "sample@tabletop-constrained-0", "sample_uniform@tabletop",
-                  "evaluate@tabletop", "warmstart@tabletop", "report"):
-        assert f"Running stage '{stage}'" in log
+    _run(["git", "add", "-A"], proj, env)
+    _run(["git", "commit", "-qm", "tiny pipeline"], proj, env)
+    return {"dir": proj, "env": env, "log": log, "uri": uri}
 
+
+@pytest.mark.slow
+def test_dvc_repro_runs_every_stage(project):
+    for stage in STAGES:
+        assert f"Running stage '{stage}'" in project["log"]
+    proj = project["dir"]
     summary = json.loads((proj / "reports/summary.json").read_text())
     for method in ("constrained", "vanilla", "uniform"):
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
     assert "Claims" in (proj / "reports/report.md").read_text()
+    again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])
+    assert "Running stage" not in again  # up to date: nothing recomputed
 
-    # A second repro finds everything up to date (the outputs are reproducible from the lock).
-    again = _run([str(BIN / "dvc"), "repro"], proj, env)
-    assert "Running stage" not in again
 
+@pytest.mark.slow
+def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     from mlflow.tracking import MlflowClient
 
-    from trajdiff.tracking import EXPERIMENT, tracking_uri
-    client = MlflowClient(tracking_uri=tracking_uri())
+    from trajdiff.tracking import EXPERIMENT
+    client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.pipeline_id = 'e2e-test'")
     parents = [r for r in runs if r.data.tags.get("kind") == "pipeline"]
@@ -76,4 +90,41 @@ def test_dvc_repro_runs_every_stage_and_logs_to_mlflow(tmp_path):
     assert all(r.info.status == "FINISHED" for r in stages)
     train = [r for r in stages if r.data.tags["stage"] == "train"]
     assert {r.data.tags["variant"] for r in train} == {"vanilla", "constrained"}
-    assert all("final.l_diff" in r.data.metrics for r in train)
+    assert all("final.l_diff" in r.data.metrics and r.data.params["train.lam"] == "0.1" for r in train)
+    arts = [a.path for a in client.list_artifacts(train[0].info.run_id, "model")]
+    assert arts and arts[0].endswith(".pt")
+
+
+@pytest.mark.slow
+def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
+    proj, env = project["dir"], dict(project["env"])
+    env.pop("TRAJDIFF_PIPELINE_ID")
+    log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "train.lam=1.0"], proj, env)
+    assert "Running stage 'train@tabletop-constrained-0'" in log
+    assert "Running stage 'generate@tabletop'" not in log and "Running stage 'train@tabletop-vanilla-0'" not in log
+    show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
+    assert "lam1" in show
+    from mlflow.tracking import MlflowClient
+
+    from trajdiff.tracking import EXPERIMENT
+    client = MlflowClient(tracking_uri=project["uri"])
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], filter_string="tags.dvc_exp = 'lam1'")
+    assert any(r.data.tags.get("stage") == "train" and r.data.params.get("train.lam") == "1.0" for r in runs)
+
+
+@pytest.mark.slow
+def test_outputs_round_trip_through_a_directory_remote(project, tmp_path):
+    proj, env = project["dir"], project["env"]
+    remote = tmp_path / "remote"
+    _run([str(BIN / "dvc"), "remote", "add", "-d", "shared", str(remote)], proj, env)
+    _run([str(BIN / "dvc"), "push"], proj, env)
+    _run(["git", "commit", "-qam", "remote"], proj, env)
+    clone = tmp_path / "clone"
+    _run(["git", "clone", "-q", str(proj), str(clone)], tmp_path, env)
+    assert not (clone / "models").exists()
+    _run([str(BIN / "dvc"), "pull"], clone, env)
+    assert (clone / "models/tabletop/constrained-0.pt").exists()
+    assert (clone / "data/tabletop/solutions.parquet").read_bytes() == (proj / "data/tabletop/solutions.parquet").read_bytes()
+    status = _run([str(BIN / "dvc"), "repro", "--dry"], clone, env)
+    assert "Running stage" not in status

@@ -21,21 +21,23 @@ def tracking_uri(root: Path = PROJECT_ROOT) -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(root).resolve() / 'mlflow.db'}"
 
 
-def git_commit(root: Path = PROJECT_ROOT) -> str:
+def git_commit(root: Path | None = None) -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path.cwd(), capture_output=True, text=True, timeout=10)
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
-def pipeline_id(root: Path = PROJECT_ROOT) -> str:
-    """TRAJDIFF_PIPELINE_ID if set (the Makefile sets one per `make run`), else commit + params hash."""
+def pipeline_id() -> str:
+    """TRAJDIFF_PIPELINE_ID if set (the Makefile sets one per `make run`), else the DVC experiment
+    name (set by `dvc exp run`) or commit + hash of the working directory's params.yaml."""
     if os.environ.get("TRAJDIFF_PIPELINE_ID"):
         return os.environ["TRAJDIFF_PIPELINE_ID"]
-    params = Path(root) / "params.yaml"
+    params = Path("params.yaml")
     digest = hashlib.sha1(params.read_bytes() if params.exists() else b"").hexdigest()[:10]
-    return f"{git_commit(root)[:10]}-{digest}"
+    prefix = os.environ.get("DVC_EXP_NAME") or git_commit(Path.cwd())[:10]
+    return f"{prefix}-{digest}"
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, object]:
@@ -144,3 +146,10 @@ def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", vari
         client.set_terminated(run_id, "FAILED")
         raise
     client.set_terminated(run_id, "FINISHED")
+
+
+def download_model(uri: str, dst: Path) -> Path:
+    """A model file from an MLflow artifact URI (runs:/<run_id>/model/<file>.pt) into dst."""
+    import mlflow.artifacts
+
+    return Path(mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri()))

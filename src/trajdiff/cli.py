@@ -1,0 +1,70 @@
+"""Command line: `trajdiff solve` (online warm-started solving) and `trajdiff profile` (render params)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+from .config import PROFILES, ParamsError, write_profile
+
+
+def _solve(args) -> int:
+    from .online import make_params, plot_result, solve_online
+    from .problems import get_problem
+
+    problem = get_problem(args.problem)
+    try:
+        p = make_params(problem, goal=args.goal, obstacles=args.obstacle or [])
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    model = None
+    if args.model and args.model != "uniform":
+        model = Path(args.model)
+        if args.model.startswith("runs:/"):
+            from .tracking import download_model
+
+            model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+        if not model.exists():
+            print(f"error: model file not found: {model}", file=sys.stderr)
+            return 2
+    result = solve_online(problem, p, model_path=model, n_samples=args.samples, workers=args.workers,
+                          guidance=args.guidance, sampler=args.sampler, ddim_steps=args.ddim_steps, seed=args.seed)
+    print(result.table())
+    if args.png:
+        print(f"wrote {plot_result(problem, p, result, Path(args.png))}")
+    return 0 if result.optima else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="trajdiff", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("solve", help="sample candidates from a model and warm-start the solver from them")
+    s.add_argument("--problem", required=True, choices=["tabletop", "twocar"])
+    s.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), help="tabletop goal corner")
+    s.add_argument("--obstacle", nargs=3, type=float, action="append", metavar=("X", "Y", "R"),
+                   help="an obstacle disc; repeat for each (tabletop 4, twocar 2)")
+    s.add_argument("--model", default="uniform", help="train-stage model file, an MLflow runs:/ URI, or 'uniform'")
+    s.add_argument("--samples", type=int, default=16)
+    s.add_argument("--workers", type=int, default=1, help="1 = solve in this process (fastest first solution)")
+    s.add_argument("--guidance", type=float, default=4.0)
+    s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm")
+    s.add_argument("--ddim-steps", type=int, default=50)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
+    pr = sub.add_parser("profile", help="render a profile into params.yaml")
+    pr.add_argument("name", choices=PROFILES)
+    args = ap.parse_args(argv)
+    if args.cmd == "profile":
+        try:
+            print(f"wrote {write_profile(args.name)}")
+        except ParamsError as err:
+            print(err, file=sys.stderr)
+            return 2
+        return 0
+    return _solve(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
