@@ -56,6 +56,7 @@ stages:
       - stages/train.py
       - src/trajdiff/diffusion
       - src/trajdiff/models.py
+      - src/trajdiff/problems
       - data/${item.problem}
       - gt/${item.problem}/curve.parquet
     params:
@@ -83,6 +84,7 @@ stages:
       - stages/sample.py
       - src/trajdiff/sampler.py
       - src/trajdiff/diffusion/sampling.py
+      - src/trajdiff/problems
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
       - sampling
@@ -119,6 +121,7 @@ stages:
         - stages/warmstart.py
         - src/trajdiff/warmstart.py
         - src/trajdiff/solve.py
+        - src/trajdiff/problems
         - data/${item}
         - samples/${item}
       params:

@@ -2,16 +2,23 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
+from trajdiff.config import render_profile
 from trajdiff.generate import generate
 from trajdiff.problems import get_problem
 from trajdiff.solve import SolverSpec
 
 torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(autouse=True)
@@ -35,3 +42,42 @@ def small_data(tmp_path_factory) -> dict[str, Path]:
 
 def pytest_configure(config):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _tiny_params() -> dict:
+    raw = render_profile("smoke")
+    raw["problems"] = ["tabletop"]
+    raw["seeds"] = [0]
+    raw["generate"]["tabletop"].update(n_train=8, n_val=2, n_test=3, starts=2, test_starts=2)
+    raw["sample"]["tabletop"].update(n_problems=3, n_samples=2)
+    raw["warmstart"]["tabletop"].update(n_problems=2, n_samples=2)
+    return raw
+
+
+def run_cmd(cmd, cwd, env, timeout=900) -> str:
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, f"{cmd} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out.stdout + out.stderr
+
+
+@pytest.fixture(scope="session")
+def project(tmp_path_factory):
+    """A git + DVC project with the real stages, run once with `dvc repro` and committed."""
+    root = tmp_path_factory.mktemp("e2e")
+    proj = root / "proj"
+    proj.mkdir()
+    for item in ("dvc.yaml", "stages", "src", "profiles", ".gitignore", ".dvcignore"):
+        src = ROOT / item
+        if src.exists():
+            (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / item)
+    (proj / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    env = dict(os.environ, PATH=f"{BIN}:{os.environ['PATH']}", TRAJDIFF_PIPELINE_ID="e2e-test",
+               OMP_NUM_THREADS="1", MLFLOW_TRACKING_URI=uri, GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
+               GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    run_cmd(["git", "init", "-q", "-b", "main"], proj, env)
+    run_cmd([str(BIN / "dvc"), "init", "-q"], proj, env)
+    log = run_cmd([str(BIN / "dvc"), "repro"], proj, env)
+    run_cmd(["git", "add", "-A"], proj, env)
+    run_cmd(["git", "commit", "-qm", "tiny pipeline"], proj, env)
+    return {"dir": proj, "env": env, "log": log, "uri": uri}

@@ -76,6 +76,22 @@ def test_twocar_rk4_matches_exact_straight_line():
     torch.testing.assert_close(st[0, :, 0, 2], t)
 
 
+def test_twocar_closed_form_rollout_equals_stepwise_rk4_of_the_nlp():
+    """The torch roll-out and the CasADi RK4 step the NLP is built from give the same states."""
+    problem = get_problem("twocar")
+    step = problem._step_function()
+    x = problem.random_guesses(np.random.default_rng(3), 4)
+    st = problem.rollout(torch.as_tensor(x), torch.zeros(4, 6, dtype=torch.float64)).numpy()
+    for b in range(4):
+        dt = x[b, 0] / problem.n_steps
+        u = x[b, 1:].reshape(problem.n_steps, 2, 2)
+        for c in range(2):
+            s = st[b, 0, c]
+            for n in range(problem.n_steps):
+                s = np.asarray(step(s, u[n, c], dt)).ravel()
+                np.testing.assert_allclose(st[b, n + 1, c], s, rtol=1e-10, atol=1e-10)
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_instances_are_deterministic_and_obey_rejection_rules(name):
     problem = get_problem(name)

@@ -96,23 +96,32 @@ class TwoCar(Problem):
         return lo, hi
 
     # ===================================================================================
-    # Torch violation (batched RK4 roll-out over both cars at once)
+    # Torch violation (RK4 roll-out in closed form, vectorised over batch, cars and steps)
     # ===================================================================================
-    @staticmethod
-    def _f_torch(s, u):
-        return _unicycle(s.unbind(-1), u.unbind(-1), torch.cos, torch.sin, lambda v: torch.stack(v, -1))
-
     def rollout(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """RK4 with zero-order-hold controls, in closed form over all steps at once.
+
+        Within a step a and omega are constant, so RK4 integrates v' = a and theta' = omega
+        exactly (v, theta are cumulative sums) and its stages k2 = k3 for the position:
+        p_{n+1} = p_n + dt/6 (f(v_n, th_n) + 4 f(v_n + a dt/2, th_n + w dt/2) + f(v_{n+1}, th_{n+1}))
+        with f = v (cos th, sin th). That is the same arithmetic as the stepwise RK4 of the NLP
+        (`_step_function`; tests compare the two), with no Python loop over the horizon.
+        """
         B, N = x.shape[0], self.n_steps
         dt = (x[:, 0] / N).view(B, 1, 1)
         u = x[:, 1:].reshape(B, N, 2, 2)  # [B, n, car, (a, omega)]
-        s = torch.zeros(B, 2, 4, dtype=x.dtype, device=x.device)
-        s = s + torch.nn.functional.pad(torch.as_tensor(STARTS, dtype=x.dtype, device=x.device), (0, 2))
-        states = [s]
-        for n in range(N):  # a loop over time steps, vectorised over the batch and the cars
-            s = self._rk4(s, u[:, n], dt, self._f_torch)
-            states.append(s)
-        return torch.stack(states, 1)  # [B, N+1, 2, 4]
+        a, w = u[..., 0], u[..., 1]
+        zero = x.new_zeros(B, 1, 2)
+        v = torch.cat([zero, torch.cumsum(a * dt, 1)], 1)  # [B, N+1, car], cars start at rest
+        th = torch.cat([zero, torch.cumsum(w * dt, 1)], 1)  # headings start at 0
+        v0, th0, v1, th1 = v[:, :-1], th[:, :-1], v[:, 1:], th[:, 1:]
+        vm, thm = v0 + 0.5 * dt * a, th0 + 0.5 * dt * w
+        dx = dt / 6 * (v0 * torch.cos(th0) + 4 * vm * torch.cos(thm) + v1 * torch.cos(th1))
+        dy = dt / 6 * (v0 * torch.sin(th0) + 4 * vm * torch.sin(thm) + v1 * torch.sin(th1))
+        start = torch.as_tensor(STARTS, dtype=x.dtype, device=x.device)  # [car, 2]
+        px = torch.cat([start[:, 0].expand(B, 1, 2), start[:, 0] + torch.cumsum(dx, 1)], 1)
+        py = torch.cat([start[:, 1].expand(B, 1, 2), start[:, 1] + torch.cumsum(dy, 1)], 1)
+        return torch.stack([px, py, v, th], -1)  # [B, N+1, car, (px, py, v, theta)]
 
     @staticmethod
     def _rk4(s, u, dt, f):
