@@ -76,6 +76,9 @@ def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, wor
         # A worker crash breaks the whole pool: the unfinished chunks get one more pool;
         # chunks that fail in that second pool too are recorded as crashed.
         pending = _run_pool(spec, chunks, list(range(len(chunks))), results, workers, bar)
+        if len(pending) == len(chunks):
+            raise RuntimeError(f"no worker process of {workers} could solve anything (they died at start-up?); "
+                               "run with workers=1 to see the error")
         if pending:
             pending = _run_pool(spec, chunks, pending, results, workers, bar)
         for i in pending:
