@@ -62,6 +62,7 @@ stages:
     params:
       - model
       - train
+      - loss.${item.variant}
     outs:
       - models/${item.problem}/${item.variant}-${item.seed}.pt
       - plots/train/${item.problem}-${item.variant}-${item.seed}.png

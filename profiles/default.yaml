@@ -33,18 +33,22 @@ train:
   grad_clip: 1.0
   ema_decay: 0.995
   p_uncond: 0.1
-  lam: 0.1
-  mu_mode: curve
-  mu_draws: 8
-  mu_floor: 1.0e-3
-  vio_variance: beta
-  guided: false
-  guide_scale: 6.0
-  guide_rescale: 0.7
   threads: 2
   log_every: 25
   val_every: 20
   checkpoint_every: 20
+
+loss:                         # per variant: vanilla has no options; constrained = the paper's hybrid loss
+  vanilla: {}
+  constrained:
+    lam: 0.1                  # lambda of the hybrid loss
+    mu_mode: curve            # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]
+    mu_draws: 8               # draws per training row for per_sample
+    mu_floor: 1.0e-3          # mu_GT is floored here; the fraction of rows where it binds is logged
+    vio_variance: beta        # noise of the one-step reverse sample: beta (paper) or posterior (code)
+    guided: false             # true = the authors' guided x~ (two extra passes)
+    guide_scale: 6.0
+    guide_rescale: 0.7
 
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0}
 

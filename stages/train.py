@@ -30,7 +30,8 @@ def main() -> None:
     x_tr, y_tr = split_tensors(problem, norm, data, "train")
     x_va, y_va = split_tensors(problem, norm, data, "val")
     config = {"problem": args.problem, "variant": args.variant, "seed": args.seed, "model": mp.model_dump(),
-              "train": tp.model_dump(), "problem_options": params.problem[args.problem].model_dump(),
+              "train": tp.model_dump(), "loss": params.loss.constrained.model_dump() if args.variant == "constrained" else {},
+              "problem_options": params.problem[args.problem].model_dump(),
               "n_train": len(x_tr), "n_val": len(x_va)}
     # Resume only a checkpoint written for exactly this configuration.
     if ckpt.exists() and load_checkpoint(ckpt).get("extra_state", {}).get("config_hash") != config_hash(config):
@@ -42,11 +43,10 @@ def main() -> None:
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
     constrained = args.variant == "constrained"
     loss_kwargs = dict(prediction=mp.prediction, p_uncond=tp.p_uncond)
-    if constrained:
-        loss_kwargs.update(lam=tp.lam, mu_mode=tp.mu_mode, mu_draws=tp.mu_draws, mu_floor=tp.mu_floor,
-                           vio_variance=tp.vio_variance, guided=tp.guided, guide_scale=tp.guide_scale,
-                           guide_rescale=tp.guide_rescale)
-    stage_params = {"model": mp.model_dump(), "train": tp.model_dump(), "n_train": len(x_tr), "n_val": len(x_va)}
+    loss_params = params.loss.constrained.model_dump() if constrained else {}
+    loss_kwargs.update(loss_params)
+    stage_params = {"model": mp.model_dump(), "train": tp.model_dump(), "loss": loss_params,
+                    "n_train": len(x_tr), "n_val": len(x_va)}
     with stage_run("train", profile=params.profile, params=stage_params, problem=args.problem,
                    variant=args.variant, seed=args.seed) as run:
         logged = []

@@ -28,13 +28,15 @@ def test_committed_params_yaml_is_a_rendered_profile():
 def test_paper_profile_has_the_papers_sizes():
     p = validate(render_profile("paper"))
     assert (p.model.denoiser, p.model.prediction, p.model.base_width, p.model.mults) == ("unet", "eps", 128, (4, 4, 8))
-    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.train.lam) == (200, 512, 8e-5, 0.1)
+    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.loss.constrained.lam) == (200, 512, 8e-5, 0.1)
     assert p.sample["tabletop"].n_problems == 200 and p.sample["twocar"].n_problems == 500
     assert p.gt_violation.n_points == 128 and p.gt_violation.n_draws == 100
 
 
 @pytest.mark.parametrize("path, value, needle", [
     (("train", "lrr"), 1.0, "train.lrr: unknown key; allowed here: ['batch_size'"),
+    (("loss", "constrained", "mu_mode"), "mean", "loss.constrained.mu_mode: Input should be 'curve' or 'per_sample'"),
+    (("loss", "vanilla", "lam"), 0.1, "loss.vanilla"),
     (("train", "lr"), "fast", "train.lr: Input should be a valid number"),
     (("train", "lr"), -1.0, "train.lr: Input should be greater than 0"),
     (("model", "prediction"), "x0", "model.prediction: Input should be 'eps' or 'v'"),

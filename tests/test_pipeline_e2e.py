@@ -42,7 +42,8 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     assert all(r.info.status == "FINISHED" for r in stages)
     train = [r for r in stages if r.data.tags["stage"] == "train"]
     assert {r.data.tags["variant"] for r in train} == {"vanilla", "constrained"}
-    assert all("final.l_diff" in r.data.metrics and r.data.params["train.lam"] == "0.1" for r in train)
+    assert all("final.l_diff" in r.data.metrics and "train.lr" in r.data.params for r in train)
+    assert all(r.data.params["loss.lam"] == "0.1" for r in train if r.data.tags["variant"] == "constrained")
     arts = [a.path for a in client.list_artifacts(train[0].info.run_id, "model")]
     assert arts and arts[0].endswith(".pt")
 
@@ -51,7 +52,7 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
 def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     proj, env = project["dir"], dict(project["env"])
     env.pop("TRAJDIFF_PIPELINE_ID")
-    log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "train.lam=1.0"], proj, env)
+    log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "loss.constrained.lam=1.0"], proj, env)
     assert "Running stage 'train@tabletop-constrained-0'" in log
     assert "Running stage 'generate@tabletop'" not in log and "Running stage 'train@tabletop-vanilla-0'" not in log
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
@@ -62,7 +63,7 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.dvc_exp = 'lam1'")
-    assert any(r.data.tags.get("stage") == "train" and r.data.params.get("train.lam") == "1.0" for r in runs)
+    assert any(r.data.tags.get("stage") == "train" and r.data.params.get("loss.lam") == "1.0" for r in runs)
 
 
 @pytest.mark.slow

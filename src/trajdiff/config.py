@@ -81,6 +81,15 @@ class TrainParams(_Strict):
     grad_clip: float = Field(gt=0)
     ema_decay: float = Field(ge=0, lt=1)
     p_uncond: float = Field(ge=0, lt=1)
+    threads: int = Field(ge=1, le=256)
+    log_every: int = Field(ge=1, description="steps between logged loss averages")
+    val_every: int = Field(ge=1, description="epochs between validation losses")
+    checkpoint_every: int = Field(ge=1, description="epochs between resumable checkpoints")
+
+
+class ConstrainedLossParams(_Strict):
+    """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) (only the constrained variant reads it)."""
+
     lam: float = Field(ge=0)
     mu_mode: Literal["curve", "per_sample"]
     mu_draws: int = Field(ge=1)
@@ -89,10 +98,13 @@ class TrainParams(_Strict):
     guided: bool
     guide_scale: float = Field(ge=0)
     guide_rescale: float = Field(ge=0, le=1)
-    threads: int = Field(ge=1, le=256)
-    log_every: int = Field(ge=1, description="steps between logged loss averages")
-    val_every: int = Field(ge=1, description="epochs between validation losses")
-    checkpoint_every: int = Field(ge=1, description="epochs between resumable checkpoints")
+
+
+class LossParams(_Strict):
+    """Per-variant loss options, so a sweep over the constrained term leaves vanilla models cached."""
+
+    vanilla: dict[str, float] = Field(default_factory=dict, max_length=0)
+    constrained: ConstrainedLossParams
 
 
 class SamplingParams(_Strict):
@@ -120,6 +132,7 @@ class Params(_Strict):
     gt_violation: GTParams
     model: ModelParams
     train: TrainParams
+    loss: LossParams
     sampling: SamplingParams
     sample: dict[Literal["tabletop", "twocar"], SampleParams]
     evaluate: EvaluateParams
