@@ -8,13 +8,13 @@ from trajdiff.problems import get_problem
 from trajdiff.solve import SolverSpec, solve_many
 
 
-def run(name: str, n_solves: int, workers: int) -> dict:
+def run(name: str, n_solves: int, workers: int, cluster: str | None = None) -> dict:
     problem = get_problem(name)
     _, p = problem.sample_instances(max(1, n_solves // 4), 50_000)
     P = np.repeat(p, 4, 0)[:n_solves]
     X0 = problem.random_guesses(np.random.default_rng(0), len(P))
     t0 = time.perf_counter()
-    res = solve_many(SolverSpec(name), P, X0, workers=workers, progress=False)
+    res = solve_many(SolverSpec(name), P, X0, workers=workers, progress=False, cluster=cluster)
     wall = time.perf_counter() - t0
     cpu = np.array([r.cpu_s for r in res])
     return {"solves_per_s": len(res) / wall, "median_cpu_s": float(np.median(cpu)),
@@ -24,6 +24,7 @@ def run(name: str, n_solves: int, workers: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--solves", type=int, default=400)
+    ap.add_argument("--dask", action="store_true", help="also time a 2-worker local Dask cluster")
     args = ap.parse_args()
     print(f"{'problem':10s} {'workers':>7s} {'solves/s':>9s} {'median s':>9s} {'success':>8s}")
     for name in ("tabletop", "twocar"):
@@ -32,6 +33,13 @@ def main() -> None:
             print(f"{name:10s} {w:7d} {r['solves_per_s']:9.1f} {r['median_cpu_s']:9.4f} {r['success']:8.3f}")
         print(f"{name:10s} speed-up 2 vs 1 workers: {rows[2]['solves_per_s'] / rows[1]['solves_per_s']:.2f}x "
               f"(includes worker start-up)")
+        if args.dask:
+            from distributed import LocalCluster
+
+            with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+                r = run(name, args.solves, 2, cluster=c.scheduler_address)
+            print(f"{name:10s} dask(2) {r['solves_per_s']:9.1f} {r['median_cpu_s']:9.4f} {r['success']:8.3f}  "
+                  f"= {r['solves_per_s'] / rows[2]['solves_per_s']:.2f}x the local pool (cluster start excluded)")
 
 
 if __name__ == "__main__":

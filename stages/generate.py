@@ -4,7 +4,7 @@ from pathlib import Path
 
 from trajdiff.generate import generate, normalisation_from
 from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import load_params, problem_from, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
 from trajdiff.tracking import stage_run
 
 
@@ -19,7 +19,7 @@ def main() -> None:
                     "solver": params.solver.model_dump()}
     with stage_run("generate", profile=params.profile, params=stage_params, problem=args.problem) as run:
         metrics, timings = generate(problem, solver_spec(params, args.problem), out, workers=params.solver.workers,
-                                    **gen.model_dump(exclude={"max_iter"}))
+                                    cluster=cluster_address(), **gen.model_dump(exclude={"max_iter"}))
         write_json(normalisation_from(problem, out).to_dict(), out / "normalisation.json")
         write_json(metrics, Path("metrics/generate") / f"{args.problem}.json")
         write_parquet(timings, Path("metrics/generate") / f"{args.problem}_timings.parquet")

@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 
 from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import load_params, problem_from, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known, pick_starts, warm_start
 
@@ -30,7 +30,7 @@ def main() -> None:
     with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
         table = warm_start(problem, solver_spec(params, args.problem), starts, pd.read_parquet(data / "problems.parquet"),
                            sample_time, best_known(pd.read_parquet(data / "attempts.parquet")),
-                           workers=params.solver.workers)
+                           workers=params.solver.workers, cluster=cluster_address())
         out = Path("tables") / args.problem / "warmstart.parquet"
         write_parquet(table, out)
         df = table.to_pandas()

@@ -80,7 +80,7 @@ def params_from_table(problem: Problem, table: pd.DataFrame) -> np.ndarray:
 
 def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int, n_val: int, n_test: int,
              starts: int, test_starts: int, seed: int, dedupe_tol: float, workers: int,
-             progress: bool = True) -> tuple[dict, pa.Table]:
+             progress: bool = True, cluster: str | None = None) -> tuple[dict, pa.Table]:
     """Run the whole generate stage for one problem; writes its parquet files atomically.
 
     Writes out_dir/problems.parquet, solutions.parquet and attempts.parquet (every start:
@@ -93,7 +93,8 @@ def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int,
     ids, start_idx, guesses = random_starts(problem, instances, starts=starts, test_starts=test_starts, seed=seed)
     p_by_id = dict(zip(instances.problem_id, instances.p))
     params = np.stack([p_by_id[i] for i in ids])
-    results = solve_many(spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress)
+    results = solve_many(spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress,
+                         cluster=cluster)
 
     x = np.stack([r.x for r in results])
     success = np.array([r.success for r in results])

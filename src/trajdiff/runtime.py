@@ -24,6 +24,12 @@ def solver_spec(params: Params, name: str, *, max_iter: int | None = None) -> So
                       max_iter=max_iter or params.generate[name].max_iter)
 
 
+def cluster_address() -> str | None:
+    """TRAJDIFF_CLUSTER: a Dask scheduler address for the solves (not a tracked param: it
+    changes where work runs, never its results)."""
+    return os.environ.get("TRAJDIFF_CLUSTER") or None
+
+
 def set_threads(n: int) -> None:
     """Torch intra-op threads (and OpenMP for child libraries)."""
     os.environ.setdefault("OMP_NUM_THREADS", str(n))
@@ -35,4 +41,4 @@ def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
-__all__ = ["Params", "load_params", "problem_from", "solver_spec", "set_threads", "device"]
+__all__ = ["Params", "cluster_address", "load_params", "problem_from", "solver_spec", "set_threads", "device"]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -29,9 +30,11 @@ class SolverSpec:
 
 
 class _WorkerState:
-    """The solver this worker process built once, at start-up."""
+    """The solver this worker process built once (at start-up, or at its first Dask task)."""
 
     solver = None
+    spec = None
+    lock = threading.Lock()  # IPOPT + MUMPS is not thread-safe: one solve per process at a time
 
 
 def _init_worker(spec: SolverSpec) -> None:
@@ -43,19 +46,30 @@ def _solve_chunk(chunk: list[tuple[np.ndarray, np.ndarray]]) -> list[SolveResult
     return [_WorkerState.solver.solve(p, x0) for p, x0 in chunk]
 
 
+def _solve_chunk_for(spec: SolverSpec, chunk: list[tuple[np.ndarray, np.ndarray]]) -> list[SolveResult]:
+    """A Dask task: build (once per worker process) the solver for spec, then solve the chunk."""
+    with _WorkerState.lock:
+        if _WorkerState.spec != spec:
+            _WorkerState.solver, _WorkerState.spec = spec.build(), spec
+        return _solve_chunk(chunk)
+
+
 def _failed(x_dim: int, why: str) -> SolveResult:
     return SolveResult(x=np.full(x_dim, np.nan), objective=float("nan"), status=why, success=False,
                        iterations=-1, cpu_s=0.0, wall_s=0.0)
 
 
 def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, workers: int = 1,
-               chunk_size: int = 8, desc: str = "solve", progress: bool = True) -> list[SolveResult]:
+               chunk_size: int = 8, desc: str = "solve", progress: bool = True,
+               cluster: str | None = None) -> list[SolveResult]:
     """Solve task i = (params[i], guesses[i]) for all i, in parallel processes.
 
     Args:
         spec: how to build the solver in each worker.
         params: [T, P] physical instance parameters; guesses: [T, D] initial x.
         workers: number of processes (1 = solve in this process; results are identical).
+        cluster: address of a Dask distributed scheduler (e.g. tcp://host:8786); when given, the
+            chunks run on its workers instead of local processes, with the same results.
     Returns:
         T SolveResults in task order. A solve that raises or crashes its worker is
         recorded with success=False and a status saying why; it never stops the batch.
@@ -67,7 +81,9 @@ def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, wor
     chunks = [tasks[i: i + chunk_size] for i in range(0, len(tasks), chunk_size)]
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, mininterval=1.0)
     results: list[list[SolveResult] | None] = [None] * len(chunks)
-    if workers == 1:
+    if cluster:
+        results = _run_dask(spec, chunks, cluster, bar)
+    elif workers == 1:
         solver = spec.build()
         for i, chunk in enumerate(chunks):
             results[i] = [solver.solve(p, x0) for p, x0 in chunk]
@@ -86,6 +102,21 @@ def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, wor
             bar.update(len(chunks[i]))
     bar.close()
     return [r for chunk in results for r in chunk]
+
+
+def _run_dask(spec, chunks, address, bar) -> list[list[SolveResult]]:
+    """Run every chunk on a Dask cluster; results come back in chunk order."""
+    try:
+        from distributed import Client, as_completed
+    except ImportError as err:
+        raise RuntimeError("a cluster address was given but dask.distributed is not installed "
+                           "(pip install 'trajdiff[cluster]')") from err
+    with Client(address, timeout=60) as client:
+        futures = client.map(_solve_chunk_for, [spec] * len(chunks), chunks, pure=False)
+        sizes = {f.key: len(c) for f, c in zip(futures, chunks)}
+        for fut in as_completed(futures):
+            bar.update(sizes[fut.key])
+        return client.gather(futures)
 
 
 def _run_pool(spec, chunks, pending, results, workers, bar) -> list[int]:

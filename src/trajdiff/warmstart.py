@@ -26,7 +26,7 @@ def best_known(attempts: pd.DataFrame) -> pd.Series:
 
 def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problems: pd.DataFrame,
                sample_time: dict[tuple[str, int], float], reference: pd.Series, *, workers: int,
-               progress: bool = True) -> pa.Table:
+               progress: bool = True, cluster: str | None = None) -> pa.Table:
     """Solve every start; time = sampling time per sample + solver wall time (measured in the worker).
 
     Args:
@@ -39,7 +39,7 @@ def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problem
     p_by_id = dict(zip(problems.problem_id, params_from_table(problem, problems)))
     P = np.stack([p_by_id[i] for i in starts.problem_id])
     X0 = np.stack(starts.x.to_numpy())
-    res = solve_many(spec, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress)
+    res = solve_many(spec, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress, cluster=cluster)
     x = np.stack([r.x for r in res])
     with torch.no_grad():
         V = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(P)).numpy()
