@@ -75,8 +75,8 @@ def test_rest_api_shows_the_pipeline_and_its_stages(ui):
     arts = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={train['info']['run_id']}&path=model")
     assert arts.get("files"), arts
     report, _ = next((r, t) for r, t in stage_runs if t["stage"] == "report")
-    files = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={report['info']['run_id']}").get("files", [])
-    assert any(f["path"].endswith("report.md") for f in files)
+    files = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={report['info']['run_id']}&path=report").get("files", [])
+    assert any(f["path"].endswith("report.md") for f in files), files
     print(f"MLflow UI answered /health after {ui['startup_s']:.1f} s")
 
 
@@ -84,10 +84,10 @@ def test_rest_api_shows_the_pipeline_and_its_stages(ui):
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")
 def test_experiment_page_renders_the_runs_in_chromium(ui, project, tmp_path):
     exp = _api(ui["base"], "/api/2.0/mlflow/experiments/get-by-name?experiment_name=trajdiff")["experiment"]
-    url = f"{ui['base']}/#/experiments/{exp['experiment_id']}"
+    url = f"{ui['base']}/#/experiments/{exp['experiment_id']}/runs"
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-             f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,900", "--virtual-time-budget=20000"]
+             f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,900", "--virtual-time-budget=30000"]
     dom = subprocess.run([CHROMIUM, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=180).stdout
     assert "pipeline e2e-test" in dom, dom[-2000:]
     shot_dir = ROOT / "test-artifacts"

@@ -75,9 +75,9 @@ def test_outputs_round_trip_through_a_directory_remote(project, tmp_path):
     _run(["git", "commit", "-qam", "remote"], proj, env)
     clone = tmp_path / "clone"
     _run(["git", "clone", "-q", str(proj), str(clone)], tmp_path, env)
-    assert not (clone / "models").exists()
+    assert not (clone / "models/tabletop/constrained-0.pt").exists()  # only its .gitignore is in git
     _run([str(BIN / "dvc"), "pull"], clone, env)
     assert (clone / "models/tabletop/constrained-0.pt").exists()
     assert (clone / "data/tabletop/solutions.parquet").read_bytes() == (proj / "data/tabletop/solutions.parquet").read_bytes()
-    status = _run([str(BIN / "dvc"), "repro", "--dry"], clone, env)
-    assert "Running stage" not in status
+    status = _run([str(BIN / "dvc"), "status"], clone, env)
+    assert "up to date" in status, status
