@@ -35,7 +35,7 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     runs = client.search_runs([exp.experiment_id], filter_string="tags.pipeline_id = 'e2e-test'")
     parents = [r for r in runs if r.data.tags.get("kind") == "pipeline"]
     stages = [r for r in runs if r.data.tags.get("kind") == "stage"]
-    assert len(parents) == 1
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     assert {r.data.tags["mlflow.parentRunId"] for r in stages} == {parents[0].info.run_id}
     assert {r.data.tags["stage"] for r in stages} == {"generate", "gt_violation", "train", "sample", "evaluate",
                                                      "warmstart", "report"}

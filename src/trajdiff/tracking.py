@@ -144,8 +144,11 @@ def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", vari
         yield StageRun(client, run_id)
     except BaseException:
         client.set_terminated(run_id, "FAILED")
+        client.set_terminated(parent, "FAILED")
         raise
     client.set_terminated(run_id, "FINISHED")
+    # The parent ends with its latest stage (and reopens in effect when the next one logs under it).
+    client.set_terminated(parent, "FINISHED")
 
 
 def download_model(uri: str, dst: Path) -> Path:
