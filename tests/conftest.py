@@ -16,7 +16,7 @@ from trajdiff.generate import generate
 from trajdiff.problems import get_problem
 from trajdiff.solve import SolverSpec
 
-torch.set_num_threads(1)
+torch.set_num_threads(1)  # tiny test models: intra-op threads only add contention on 2 cores
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 

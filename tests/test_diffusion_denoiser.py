@@ -5,14 +5,6 @@ import torch
 from trajdiff.diffusion.denoiser import EMA, ResMLP, UNet1D, build_denoiser, count_parameters
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 SMALL = dict(base_width=8, mults=(1, 2, 4), cond_hidden=(16, 32))
 

@@ -9,14 +9,6 @@ from trajdiff.diffusion.losses import cfg_combine, hybrid_loss
 from trajdiff.diffusion.schedule import DDPMSchedule
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 K, B, D, DY = 10, 8, 3, 2
 

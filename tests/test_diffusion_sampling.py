@@ -7,14 +7,6 @@ from trajdiff.diffusion.sampling import guided_output, sample
 from trajdiff.diffusion.schedule import DDPMSchedule
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 Y = torch.tensor([[0.1, 0.5, 0.9], [0.8, 0.2, 0.4]])
 

@@ -7,14 +7,6 @@ import torch
 from trajdiff.diffusion.schedule import DDPMSchedule
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 K, S = 500, 0.008
 

@@ -9,14 +9,6 @@ from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import evaluate, load_checkpoint, train_denoiser
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models: intra-op threads only add contention on the shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 D, DY, K = 9, 3, 50
 
