@@ -26,14 +26,15 @@ model:
   mlp_blocks: 4
   cond_hidden: [256, 512]
   null_token: learned
-train: {epochs: 220, batch_size: 256, lr: 0.001, grad_clip: 1.0, ema_decay: 0.995, p_uncond: 0.1, threads: 2,
-  log_every: 25, val_every: 20, checkpoint_every: 20}
+train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: constant, warmup_steps: 0, lr_min_ratio: 0.0,
+  grad_clip: 1.0, precision: fp32, ema_decay: 0.995, p_uncond: 0.1, threads: 2, log_every: 25, val_every: 20,
+  checkpoint_every: 20}
 loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: curve, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000,
-  seed: 0}
+  seed: 0, precision: fp32}
 sample:
   tabletop: {n_problems: 200, n_samples: 10}
   twocar: {n_problems: 200, n_samples: 10}

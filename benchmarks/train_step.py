@@ -7,6 +7,7 @@ import torch
 
 from trajdiff.config import ModelParams, render_profile
 from trajdiff.diffusion.losses import hybrid_loss
+from trajdiff.diffusion.precision import AutocastModel
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.models import build_model
 from trajdiff.problems import get_problem
@@ -32,12 +33,16 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", default="bf16", choices=["bf16", "none"],
+                    help="also time the constrained step at this autocast precision (none: skip)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     mp = ModelParams(**render_profile(args.profile)["model"])
     print(f"model: {mp.denoiser} ({'width %d x %d' % (mp.mlp_width, mp.mlp_blocks) if mp.denoiser == 'mlp' else mp.base_width}), "
           f"prediction {mp.prediction}, {args.threads} threads")
-    print(f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}")
+    amp = args.precision != "none"
+    print(f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}"
+          + (f" {args.precision + ' c. ms':>11s} {'vs fp32':>7s}" if amp else ""))
     for name in ("tabletop", "twocar"):
         problem = get_problem(name)
         norm = problem.normaliser()
@@ -50,13 +55,18 @@ def main() -> None:
             x = torch.rand(batch, problem.x_dim) * 2 - 1
             y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p[:batch])), dtype=torch.float32)
             # interleave the two so machine load hits both alike
-            tv, tc = [], []
+            tv, tc, ta = [], [], []
             for _ in range(3):
                 tv.append(step_time(model, schedule, opt, x, y, violation_fn=None, mu=None, prediction=mp.prediction, reps=args.reps // 3))
                 tc.append(step_time(model, schedule, opt, x, y, violation_fn=problem.model_violation(norm), mu=mu,
                                     prediction=mp.prediction, reps=args.reps // 3))
+                if amp:
+                    ta.append(step_time(AutocastModel(model, args.precision, "cpu"), schedule, opt, x, y,
+                                        violation_fn=problem.model_violation(norm), mu=mu,
+                                        prediction=mp.prediction, reps=args.reps // 3))
             v, c = min(tv), min(tc)
-            print(f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}")
+            print(f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}"
+                  + (f" {min(ta) * 1e3:11.1f} {min(ta) / c:7.2f}" if amp else ""))
 
 
 if __name__ == "__main__":

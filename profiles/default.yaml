@@ -30,7 +30,11 @@ train:
   epochs: 220
   batch_size: 256
   lr: 1.0e-3
+  lr_schedule: constant        # constant | cosine (decay to lr_min_ratio * lr after warmup_steps)
+  warmup_steps: 0
+  lr_min_ratio: 0.0
   grad_clip: 1.0
+  precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast
   ema_decay: 0.995
   p_uncond: 0.1
   threads: 2
@@ -50,7 +54,7 @@ loss:                         # per variant: vanilla has no options; constrained
     guide_scale: 6.0
     guide_rescale: 0.7
 
-sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0}
+sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0, precision: fp32}
 
 sample:                       # Table 1: unseen test problems x samples per model seed
   tabletop: {n_problems: 200, n_samples: 10}

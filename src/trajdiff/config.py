@@ -78,7 +78,11 @@ class TrainParams(_Strict):
     epochs: int = Field(ge=1)
     batch_size: int = Field(ge=2)
     lr: float = Field(gt=0, lt=1)
+    lr_schedule: Literal["constant", "cosine"] = Field(description="after warm-up: constant lr or cosine decay")
+    warmup_steps: int = Field(ge=0, description="linear lr warm-up steps")
+    lr_min_ratio: float = Field(ge=0, le=1, description="cosine: final lr as a fraction of lr")
     grad_clip: float = Field(gt=0)
+    precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
     ema_decay: float = Field(ge=0, lt=1)
     p_uncond: float = Field(ge=0, lt=1)
     threads: int = Field(ge=1, le=256)
@@ -115,6 +119,7 @@ class SamplingParams(_Strict):
     use_ema: bool
     batch_size: int = Field(ge=1)
     seed: int = Field(ge=0)
+    precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
 
 
 class EvaluateParams(_Strict):

@@ -39,7 +39,7 @@ def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str
 
 def load_mu_curve(gt_dir: Path) -> torch.Tensor:
     """mu_GT[t] of the gt_violation stage, [K] float32."""
-    return torch.as_tensor(pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy(), dtype=torch.float32)
+    return torch.as_tensor(pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy().copy(), dtype=torch.float32)
 
 
 def config_hash(obj) -> str:

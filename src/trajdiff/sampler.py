@@ -32,6 +32,7 @@ def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.nda
         t0 = time.perf_counter()
         xb = sample(model, schedule, yb, generator=generator, x_dim=problem.x_dim, prediction=prediction,
                     guidance=cfg.guidance, rescale=cfg.rescale, sampler=cfg.sampler, ddim_steps=cfg.ddim_steps,
+                    precision=cfg.precision,
                     progress=progress)
         if xb.is_cuda:
             torch.cuda.synchronize()

@@ -2,6 +2,7 @@
 import torch
 
 from .losses import _randn, cfg_combine
+from .precision import AutocastModel
 from .schedule import _check_prediction
 
 
@@ -36,7 +37,7 @@ def _progress(iterable, progress, total):
 
 @torch.no_grad()
 def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4.0, rescale=0.0, sampler="ddpm",
-           ddim_steps=50, clip_x0=True, variance="beta", progress=False):
+           ddim_steps=50, clip_x0=True, variance="beta", progress=False, precision="fp32"):
     """Draw one sample per condition row.
 
     ddpm: from x_{K-1} ~ N(0, I), for t = K-1 .. 0 apply the paper's reverse step with the guided noise
@@ -53,6 +54,7 @@ def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4
         generator: torch.Generator for x_{K-1} and z (any device; draws are moved to y's device).
         x_dim: D.  prediction: "eps" or "v", what the model outputs.  guidance: w.  rescale: CFG-rescale phi.
         progress: False, True (tqdm) or a callable progress(i, total).
+        precision: "fp32", "bf16" or "fp16" (CUDA): the network under autocast, the update in fp32.
     Returns:
         [B, D] samples clipped to [-1, 1].
     """
@@ -60,6 +62,7 @@ def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4
     if sampler not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
     B, dev, K = y.shape[0], y.device, schedule.n_steps
+    model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
     if sampler == "ddpm":
         for step in _progress(reversed(range(K)), progress, K):

@@ -1,0 +1,92 @@
+"""Quick, out-of-DVC probe of the constrained-vs-vanilla effect for one problem and one training recipe.
+
+Trains one model per (variant, seed) on the data of the DVC workspace (`data/<problem>`, `gt/<problem>`),
+samples the first n test problems with the params' sampler, and prints Table 1 statistics per model.
+It is for choosing a recipe before a full `dvc exp run`; its numbers are not the pipeline's results.
+
+    .venv/bin/python benchmarks/effect_probe.py --problem tabletop --epochs 220 --lr-schedule cosine \
+        --variants vanilla constrained --seeds 0 --n-problems 100 --threads 1
+"""
+import argparse
+import json
+import time
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.diffusion.train import train_denoiser
+from trajdiff.evaluate import violation_stats
+from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
+from trajdiff.runtime import load_params, problem_from, set_threads
+from trajdiff.sampler import model_samples, samples_table, test_problems
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--problem", default="tabletop")
+    ap.add_argument("--variants", nargs="+", default=["vanilla", "constrained"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--epochs", type=int)
+    ap.add_argument("--lr", type=float)
+    ap.add_argument("--lr-schedule", choices=["constant", "cosine"])
+    ap.add_argument("--warmup-steps", type=int)
+    ap.add_argument("--lam", type=float)
+    ap.add_argument("--mu-mode", choices=["curve", "per_sample"])
+    ap.add_argument("--width", type=int)
+    ap.add_argument("--batch-size", type=int)
+    ap.add_argument("--n-problems", type=int, default=100)
+    ap.add_argument("--n-samples", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", help="append one JSON line per model to this file")
+    args = ap.parse_args()
+    params = load_params()
+    set_threads(args.threads)
+    tp, mp, lp = params.train, params.model, params.loss.constrained
+    tp = tp.model_copy(update={k: v for k, v in dict(epochs=args.epochs, lr=args.lr, lr_schedule=args.lr_schedule,
+                                                         warmup_steps=args.warmup_steps, batch_size=args.batch_size).items()
+                               if v is not None})
+    if args.width:
+        mp = mp.model_copy(update={"mlp_width": args.width})
+    lp = lp.model_copy(update={k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode).items() if v is not None})
+    problem = problem_from(params, args.problem)
+    data = Path("data") / args.problem
+    norm = load_normaliser(data)
+    x_tr, y_tr = split_tensors(problem, norm, data, "train")
+    ids, p = test_problems(problem, pd.read_parquet(data / "problems.parquet"), args.n_problems)
+    schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
+    for seed in args.seeds:
+        for variant in args.variants:
+            constrained = variant == "constrained"
+            torch.manual_seed(seed)
+            model = build_model(problem, mp)
+            kw = dict(prediction=mp.prediction, p_uncond=tp.p_uncond, **(lp.model_dump() if constrained else {}))
+            t0 = time.perf_counter()
+            res = train_denoiser(model, schedule, x_train=x_tr, y_train=y_tr,
+                                 violation_fn=problem.model_violation(norm) if constrained else None,
+                                 mu_curve=load_mu_curve(Path("gt") / args.problem) if constrained else None,
+                                 loss_kwargs=kw, epochs=tp.epochs, batch_size=tp.batch_size, lr=tp.lr,
+                                 lr_schedule=tp.lr_schedule, warmup_steps=tp.warmup_steps,
+                                 lr_min_ratio=tp.lr_min_ratio, grad_clip=tp.grad_clip, precision=tp.precision, ema_decay=tp.ema_decay,
+                                 seed=seed, progress=False, log_every=0)
+            train_s = time.perf_counter() - t0
+            res["ema"].copy_to(model)
+            model.eval()
+            x, _ = model_samples(problem, model, schedule, norm, p, n_samples=args.n_samples,
+                                 prediction=mp.prediction, cfg=params.sampling,
+                                 generator=torch.Generator().manual_seed(seed), progress=False)
+            t = samples_table(problem, x, p, ids, n_samples=args.n_samples, method=variant, model_seed=seed).to_pandas()
+            row = {"problem": args.problem, "variant": variant, "seed": seed, "steps": res["steps"],
+                   "train_s": round(train_s, 1), "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
+                   "width": mp.mlp_width, "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
+                   **violation_stats(t.violation.to_numpy()),
+                   "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")}}
+            print(json.dumps(row), flush=True)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
