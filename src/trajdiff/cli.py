@@ -30,7 +30,8 @@ def _solve(args) -> int:
             print(f"error: model file not found: {model}", file=sys.stderr)
             return 2
     result = solve_online(problem, p, model_path=model, n_samples=args.samples, workers=args.workers,
-                          guidance=args.guidance, sampler=args.sampler, ddim_steps=args.ddim_steps, seed=args.seed)
+                          guidance=args.guidance, sampler=args.sampler, ddim_steps=args.ddim_steps, seed=args.seed,
+                          precision=args.precision)
     print(result.table())
     if args.png:
         print(f"wrote {plot_result(problem, p, result, Path(args.png))}")
@@ -52,6 +53,7 @@ def main(argv=None) -> int:
     s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm")
     s.add_argument("--ddim-steps", type=int, default=50)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")
     pr.add_argument("name", choices=PROFILES)

@@ -65,7 +65,8 @@ def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
 
 def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_samples: int = 16,
                  workers: int = 1, guidance: float = 4.0, sampler: str = "ddpm", ddim_steps: int = 50,
-                 use_ema: bool = True, seed: int = 0, dedupe_tol: float = 1e-3, threads: int = 1) -> OnlineResult:
+                 use_ema: bool = True, seed: int = 0, dedupe_tol: float = 1e-3, threads: int = 1,
+                 precision: str = "fp32") -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
     With workers == 1 the solves run in this process, in order (no start-up cost); with more,
@@ -80,7 +81,7 @@ def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_
     else:
         model, schedule, norm, config = load_trained(Path(model_path), problem, use_ema=use_ema)
         cfg = SamplingParams(guidance=guidance, rescale=0.0, sampler=sampler, ddim_steps=ddim_steps, use_ema=use_ema,
-                             batch_size=max(n_samples, 1), seed=seed)
+                             batch_size=max(n_samples, 1), seed=seed, precision=precision)
         x0, _ = model_samples(problem, model, schedule, norm, p[None], n_samples=n_samples,
                               prediction=config["model"]["prediction"], cfg=cfg, generator=gen, progress=False)
         sample_s = time.perf_counter() - t0
