@@ -26,7 +26,7 @@ model:
   mlp_blocks: 4
   cond_hidden: [256, 512]
   null_token: learned
-train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: constant, warmup_steps: 0, lr_min_ratio: 0.0,
+train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: cosine, warmup_steps: 0, lr_min_ratio: 0.0,
   grad_clip: 1.0, precision: fp32, ema_decay: 0.995, p_uncond: 0.1, threads: 2, log_every: 25, val_every: 20,
   checkpoint_every: 20}
 loss:

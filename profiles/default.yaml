@@ -30,7 +30,7 @@ train:
   epochs: 220
   batch_size: 256
   lr: 1.0e-3
-  lr_schedule: constant        # constant | cosine (decay to lr_min_ratio * lr after warmup_steps)
+  lr_schedule: cosine          # constant | cosine (decay to lr_min_ratio * lr after warmup_steps)
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0

@@ -5,7 +5,7 @@ generate:
 solver: {workers: 16}
 gt_violation: {n_points: 128, n_draws: 100}
 model: {denoiser: unet, prediction: eps, base_width: 128, mults: [4, 4, 8]}
-train: {epochs: 200, batch_size: 512, lr: 8.0e-5}
+train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant}   # the authors: constant lr
 sample:
   tabletop: {n_problems: 200, n_samples: 10}
   twocar: {n_problems: 500, n_samples: 10}
