@@ -26,7 +26,8 @@ def problem_report(params, name: str, figdir: Path) -> tuple[dict, dict, dict, d
     t2 = table2(warm) if warm is not None else {}
     tboot = time_bootstraps(warm, n_boot=params.evaluate.bootstrap, seed=params.evaluate.seed) if warm is not None else {}
     pooled = {m: d["pooled"] for m, d in t1["table1"].items()}
-    entry = {m: {"table1": pooled.get(m), "table2": t2.get(m)} for m in ordered_methods(set(pooled) | set(t2))}
+    entry = {m: {"table1": pooled.get(m), "table2": t2.get(m), "per_seed": t1["table1"].get(m, {}).get("per_seed"),
+                 "terms": t1["table1"].get(m, {}).get("terms")} for m in ordered_methods(set(pooled) | set(t2))}
     boot = {**t1["bootstrap"], "time_median": tboot}
     verdicts = claims(pooled, t1["bootstrap"], t2, tboot)
 

@@ -15,7 +15,7 @@ from trajdiff.config import render_profile
 from trajdiff.generate import instances_table, params_from_table, split_instances
 from trajdiff.io import write_parquet
 from trajdiff.problems import get_problem
-from trajdiff.report import PAPER_TABLE1, PAPER_TABLE2, claims, markdown_table1, markdown_table2
+from trajdiff.report import PAPER_TABLE1, PAPER_TABLE2, claims, markdown_seeds_terms, markdown_table1, markdown_table2
 from trajdiff.sampler import samples_table
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
@@ -63,6 +63,19 @@ def test_markdown_tables_hold_the_paper_numbers():
     assert "| Two-car | Uniform | ours | 40.00 ± 1.00 | 30.00 | 35.00 | 5/10 (50 %) |" in md2
     assert "46.17 ± 20.63" in md2 and "43.54" in md2
     assert set(PAPER_TABLE1) == set(PAPER_TABLE2) == {"tabletop", "twocar"}
+
+
+def test_per_seed_and_term_tables():
+    summary = {"tabletop": {
+        "vanilla": {"per_seed": {"0": {"mean": 2.0, "std": 1.0, "q25": 0.5, "median": 1.5, "feasible_permille": 10.0},
+                                 "1": {"mean": 3.0, "std": 2.0, "q25": 0.25, "median": 2.5, "feasible_permille": 0.0}},
+                    "terms": {"goal": 0.125, "obstacle": 2.375}},
+        "uniform": {"per_seed": None, "terms": None}}}
+    md = markdown_seeds_terms(summary, ["tabletop", "twocar"])
+    assert "| Diffusion | 0 | 2.00 ± 1.00 | 0.50 | 1.50 | 10.0‰ |" in md
+    assert "| Diffusion | 1 | 3.00 ± 2.00 | 0.25 | 2.50 | 0.0‰ |" in md
+    assert "| Method | mean V_goal | mean V_obstacle |" in md and "| Diffusion | 0.125 | 2.375 |" in md
+    assert "Uniform" not in md and "Two-car" not in md  # nothing to show: no rows
 
 
 def _fake_project(root: Path, params: dict) -> None:
@@ -147,7 +160,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
     for name in problems:
         assert set(summary[name]) == {"constrained", "vanilla", "uniform"}
         for m, d in summary[name].items():
-            assert set(d) == {"table1", "table2"} and set(d["table1"]) == T1_KEYS and set(d["table2"]) == T2_KEYS
+            assert set(d) == {"table1", "table2", "per_seed", "terms"} and set(d["table1"]) == T1_KEYS and set(d["table2"]) == T2_KEYS
             n_runs = len(params["seeds"]) * params["warmstart"][name]["n_problems"] * params["warmstart"][name]["n_samples"]
             assert d["table2"]["n"] == n_runs and d["table2"]["n_converged"] == n_runs - 1
         b = summary["bootstrap"][name]

@@ -69,6 +69,34 @@ def markdown_table1(t1: dict, problems) -> str:
     return "\n".join(rows)
 
 
+def markdown_seeds_terms(summary: dict, problems) -> str:
+    """Table 1 per model seed, and the mean of each violation term per method (what V is made of).
+
+    Args:
+        summary: {problem: {method: {"per_seed": {seed: stats}, "terms": {term: mean}}}}; problems: the order.
+    Returns:
+        markdown: one table of per-seed rows, one of term means, per problem.
+    """
+    out = []
+    for p in problems:
+        entries = {m: d for m, d in summary.get(p, {}).items() if d.get("per_seed")}
+        if not entries:
+            continue
+        rows = [f"**{PROBLEM_LABELS.get(p, p)}**", "", "| Method | Seed | Mean(±STD) | 25%-Quantile | Median | Feasible Ratio |",
+                "|---|---|---|---|---|---|"]
+        for m in ordered_methods(entries):
+            for seed, d in entries[m]["per_seed"].items():
+                rows.append(f"| {METHOD_LABELS.get(m, m)} | {seed} | {_pm(d, 'mean', 'std')} | {num(d.get('q25'))} | "
+                            f"{num(d.get('median'))} | {num(d.get('feasible_permille'), 1)}‰ |")
+        terms = sorted({t for d in entries.values() for t in (d.get("terms") or {})})
+        if terms:
+            rows += ["", "| Method | " + " | ".join(f"mean V_{t}" for t in terms) + " |", "|---|" + "---|" * len(terms)]
+            rows += [f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(num((entries[m].get("terms") or {}).get(t), 3)
+                                                                    for t in terms) + " |" for m in ordered_methods(entries)]
+        out.append("\n".join(rows))
+    return "\n\n".join(out)
+
+
 def markdown_table2(t2: dict, problems) -> str:
     """Table 2 (seconds, converged runs) in the paper's layout plus our success rate.
 
@@ -278,6 +306,9 @@ def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict,
            "## Table 1 — constraint violation of raw samples", "",
            "Pooled over all model seeds and unseen test problems; feasible means V < 1e-3.", "",
            markdown_table1(t1, problems), "",
+           "### Per model seed, and what the violation is made of", "",
+           "Seed-to-seed spread is as large as the effect at laptop scale (spec §5b), so each seed is shown.", "",
+           markdown_seeds_terms(summary, problems), "",
            "## Table 2 — warm-start time to a local optimum", "",
            f"Time = sampling time per sample + solver wall time, statistics over converged runs (ours: "
            f"{solver or 'our solver'}; paper: SNOPT, so absolute seconds are not comparable).", "",
