@@ -1,0 +1,24 @@
+"""Git sees exactly what it should: cached DVC outputs are ignored, cache: false metrics and plots are not."""
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHED = ["data/tabletop/solutions.parquet", "models/twocar/vanilla-0.pt", "samples/tabletop/uniform.parquet",
+          "gt/tabletop/curve.parquet", "gt/twocar/corruption.png", "plots/train/tabletop-vanilla-0.png",
+          "tables/tabletop/table1.csv", "tables/twocar/violation_cdf.png", "tables/twocar/warmstart.parquet",
+          "reports/report.md", "reports/figures/gt_curves.png", "checkpoints/tabletop/vanilla-0.pt"]
+GIT_TRACKED = ["tables/tabletop/table1.json", "metrics/train/tabletop-vanilla-0.json", "plots/train/twocar-vanilla-1.csv",
+               "gt/tabletop/curve.csv", "reports/summary.json", "metrics/generate/twocar_timings.parquet", "dvc.lock"]
+
+
+def ignored(path: str) -> bool:
+    r = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=ROOT)
+    return r.returncode == 0
+
+
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="not a git checkout")
+def test_cached_outputs_are_git_ignored_and_metrics_are_not():
+    assert [p for p in CACHED if not ignored(p)] == []
+    assert [p for p in GIT_TRACKED if ignored(p)] == []
