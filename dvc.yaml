@@ -85,6 +85,11 @@ stages:
       - stages/sample.py
       - src/trajdiff/sampler.py
       - src/trajdiff/diffusion/sampling.py
+      - src/trajdiff/diffusion/losses.py      # cfg_combine, the noise draws
+      - src/trajdiff/diffusion/schedule.py
+      - src/trajdiff/diffusion/precision.py
+      - src/trajdiff/diffusion/denoiser.py
+      - src/trajdiff/models.py
       - src/trajdiff/problems
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
