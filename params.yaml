@@ -31,7 +31,7 @@ train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: cosine, warmup_ste
   checkpoint_every: 20}
 loss:
   vanilla: {}
-  constrained: {lam: 0.1, mu_mode: curve, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
+  constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000,
   seed: 0, precision: fp32}

@@ -46,7 +46,7 @@ loss:                         # per variant: vanilla has no options; constrained
   vanilla: {}
   constrained:
     lam: 0.1                  # lambda of the hybrid loss
-    mu_mode: curve            # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]
+    mu_mode: per_sample       # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]
     mu_draws: 8               # draws per training row for per_sample
     mu_floor: 1.0e-3          # mu_GT is floored here; the fraction of rows where it binds is logged
     vio_variance: beta        # noise of the one-step reverse sample: beta (paper) or posterior (code)

@@ -12,3 +12,5 @@ sample:
 warmstart:
   tabletop: {n_problems: 20, n_samples: 10}
   twocar: {n_problems: 20, n_samples: 10}
+loss:
+  constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5 default); default.yaml uses per_sample
