@@ -29,8 +29,10 @@ def main() -> None:
     norm = load_normaliser(data)
     x_tr, y_tr = split_tensors(problem, norm, data, "train")
     x_va, y_va = split_tensors(problem, norm, data, "val")
+    constrained = args.variant == "constrained"
+    loss_params = params.loss.constrained.model_dump() if constrained else {}
     config = {"problem": args.problem, "variant": args.variant, "seed": args.seed, "model": mp.model_dump(),
-              "train": tp.model_dump(), "loss": params.loss.constrained.model_dump() if args.variant == "constrained" else {},
+              "train": tp.model_dump(), "loss": loss_params,
               "problem_options": params.problem[args.problem].model_dump(),
               "n_train": len(x_tr), "n_val": len(x_va)}
     # Resume only a checkpoint written for exactly this configuration.
@@ -41,10 +43,7 @@ def main() -> None:
     torch.manual_seed(args.seed)  # weight initialisation
     model = build_model(problem, mp)
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    constrained = args.variant == "constrained"
-    loss_kwargs = dict(prediction=mp.prediction, p_uncond=tp.p_uncond)
-    loss_params = params.loss.constrained.model_dump() if constrained else {}
-    loss_kwargs.update(loss_params)
+    loss_kwargs = dict(prediction=mp.prediction, p_uncond=tp.p_uncond, **loss_params)
     stage_params = {"model": mp.model_dump(), "train": tp.model_dump(), "loss": loss_params,
                     "n_train": len(x_tr), "n_val": len(x_va)}
     with stage_run("train", profile=params.profile, params=stage_params, problem=args.problem,

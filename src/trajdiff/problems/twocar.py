@@ -15,11 +15,6 @@ MAX_SPEED = 2.0
 CAR_CAR_DIST = 2 * AGENT_RADIUS
 
 
-def _unicycle(s, u, cos, sin, stack):
-    """f(s, u) for s = (px, py, v, theta), u = (a, omega)."""
-    return stack([s[2] * cos(s[3]), s[2] * sin(s[3]), u[0], u[1]])
-
-
 class TwoCar(Problem):
     """Spec §3. Parameters p = (o1_x, o1_y, o1_r, o2_x, o2_y, o2_r).
 
@@ -123,15 +118,6 @@ class TwoCar(Problem):
         py = torch.cat([start[:, 1].expand(B, 1, 2), start[:, 1] + torch.cumsum(dy, 1)], 1)
         return torch.stack([px, py, v, th], -1)  # [B, N+1, car, (px, py, v, theta)]
 
-    @staticmethod
-    def _rk4(s, u, dt, f):
-        """One classical RK4 step with zero-order-hold control u."""
-        k1 = f(s, u)
-        k2 = f(s + 0.5 * dt * k1, u)
-        k3 = f(s + 0.5 * dt * k2, u)
-        k4 = f(s + dt * k3, u)
-        return s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
     def violation_terms(self, x: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
         st = self.rollout(x, p)  # [B, N+1, 2, 4]
         pos, v = st[..., :2], st[..., 2]
@@ -156,8 +142,16 @@ class TwoCar(Problem):
     def _step_function(self) -> ca.Function:
         """RK4 step of one car, (s [4], u [2], dt) -> s+, shared by V and the NLP."""
         s, u, dt = ca.SX.sym("s", 4), ca.SX.sym("u", 2), ca.SX.sym("dt")
-        f = lambda s_, u_: _unicycle([s_[i] for i in range(4)], [u_[0], u_[1]], ca.cos, ca.sin, lambda v: ca.vertcat(*v))
-        return ca.Function("rk4", [s, u, dt], [self._rk4(s, u, dt, f)])
+
+        def f(s_):  # unicycle, s = (px, py, v, theta), u = (a, omega) held over the step
+            return ca.vertcat(s_[2] * ca.cos(s_[3]), s_[2] * ca.sin(s_[3]), u[0], u[1])
+
+        # classical RK4 with zero-order-hold u
+        k1 = f(s)
+        k2 = f(s + 0.5 * dt * k1)
+        k3 = f(s + 0.5 * dt * k2)
+        k4 = f(s + dt * k3)
+        return ca.Function("rk4", [s, u, dt], [s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)])
 
     def _symbols(self):
         N = self.n_steps
