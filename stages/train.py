@@ -7,7 +7,7 @@ import pyarrow as pa
 import torch
 
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import load_checkpoint, train_denoiser
+from trajdiff.diffusion.train import discard_stale_checkpoint, load_checkpoint, train_denoiser
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json
 from trajdiff.models import build_model, config_hash, load_mu_curve, load_normaliser, split_tensors
 from trajdiff.runtime import device, load_params, problem_from, set_threads
@@ -36,8 +36,7 @@ def main() -> None:
               "problem_options": params.problem[args.problem].model_dump(),
               "n_train": len(x_tr), "n_val": len(x_va)}
     # Resume only a checkpoint written for exactly this configuration.
-    if ckpt.exists() and load_checkpoint(ckpt).get("extra_state", {}).get("config_hash") != config_hash(config):
-        ckpt.unlink()
+    discard_stale_checkpoint(ckpt, config_hash(config))
     ckpt.parent.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(args.seed)  # weight initialisation

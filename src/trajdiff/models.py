@@ -12,6 +12,7 @@ import torch
 from .config import ModelParams
 from .diffusion.denoiser import build_denoiser
 from .diffusion.schedule import DDPMSchedule
+from .diffusion.train import load_checkpoint
 from .generate import load_split
 from .problems import Normaliser, Problem
 
@@ -48,7 +49,7 @@ def config_hash(obj) -> str:
 
 def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
     """(model in eval mode, schedule, normaliser, saved config) from a train-stage model file."""
-    state = torch.load(path, map_location=device, weights_only=False)
+    state = load_checkpoint(path, map_location=device)
     model = build_model(problem, ModelParams(**state["config"]["model"]))
     model.load_state_dict(state["ema"] if use_ema else state["model"])
     model.to(device).eval()

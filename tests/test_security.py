@@ -1,0 +1,60 @@
+"""Model and checkpoint files are loaded weights-only: a crafted pickle is refused and runs nothing."""
+import pytest
+import torch
+
+from trajdiff.diffusion.train import UnsafeModelFileError, load_checkpoint, save_checkpoint
+from trajdiff.models import load_trained
+from trajdiff.problems import get_problem
+
+
+class _Payload:
+    """Unpickling this calls open(marker, 'w'): proof that code ran."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _crafted(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "model.pt"
+    torch.save({"config": {}, "model": {}, "ema": _Payload(marker)}, path)
+    return path, marker
+
+
+def test_crafted_checkpoint_is_refused_and_runs_nothing(tmp_path):
+    path, marker = _crafted(tmp_path)
+    with pytest.raises(UnsafeModelFileError, match="model.pt"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_crafted_model_file_is_refused_by_the_sample_and_solve_route(tmp_path):
+    path, marker = _crafted(tmp_path)
+    with pytest.raises(UnsafeModelFileError, match="weights-only"):
+        load_trained(path, get_problem("tabletop"), use_ema=True)
+    assert not marker.exists()
+
+
+def test_our_own_checkpoint_still_loads(tmp_path):
+    state = {"model": {"w": torch.ones(2)}, "generator": torch.Generator().manual_seed(0).get_state(),
+             "state": {"step": 3, "history": [{"loss": 0.5}]}, "extra_state": {"config_hash": "ab"}, "scaler": None}
+    save_checkpoint(tmp_path / "ck.pt", state)
+    back = load_checkpoint(tmp_path / "ck.pt")
+    assert back["state"] == state["state"] and torch.equal(back["model"]["w"], state["model"]["w"])
+
+
+def test_corrupt_or_stale_checkpoint_is_discarded_not_blocking(tmp_path):
+    from trajdiff.diffusion.train import discard_stale_checkpoint
+
+    ck = tmp_path / "ck.pt"
+    ck.write_bytes(b"not a torch file")
+    (tmp_path / "ck.pt.tmp123").write_bytes(b"half written")
+    with pytest.warns(UserWarning, match="discarding unreadable checkpoint"):
+        assert discard_stale_checkpoint(ck, "h1") is False
+    assert not ck.exists() and not (tmp_path / "ck.pt.tmp123").exists()
+    save_checkpoint(ck, {"extra_state": {"config_hash": "h1"}})
+    assert discard_stale_checkpoint(ck, "h1") is True and ck.exists()
+    assert discard_stale_checkpoint(ck, "h2") is False and not ck.exists()
