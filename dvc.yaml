@@ -75,15 +75,19 @@ stages:
       - metrics/train/${item.problem}-${item.variant}-${item.seed}.json:
           cache: false
 
-  sample:
+  sample:                     # split val decides recipes; split test is reported (spec §6)
     matrix:
       problem: ${problems}
       variant: [vanilla, constrained]
       seed: ${seeds}
-    cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
+      split: [val, test]
+    cmd: >-
+      python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
+      --split ${item.split}
     deps:
       - stages/sample.py
       - src/trajdiff/sampler.py
+      - src/trajdiff/splits.py
       - src/trajdiff/diffusion/sampling.py
       - src/trajdiff/diffusion/losses.py      # cfg_combine, the noise draws
       - src/trajdiff/diffusion/schedule.py
@@ -91,35 +95,42 @@ stages:
       - src/trajdiff/diffusion/denoiser.py
       - src/trajdiff/models.py
       - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
       - sampling
       - sample.${item.problem}
+      - generate.${item.problem}.seed
     outs:
-      - samples/${item.problem}/${item.variant}-${item.seed}.parquet
+      - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
     metrics:
-      - metrics/sample/${item.problem}-${item.variant}-${item.seed}.json:
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
           cache: false
 
   sample_uniform:
-    foreach: ${problems}
-    do:
-      cmd: python stages/sample.py --problem ${item} --method uniform
-      deps:
-        - stages/sample.py
-        - src/trajdiff/sampler.py
-        - data/${item}
-      params:
-        - sampling.seed
-        - seeds
-        - sample.${item}
-      outs:
-        - samples/${item}/uniform.parquet
-      metrics:
-        - metrics/sample/${item}-uniform.json:
-            cache: false
+    matrix:
+      problem: ${problems}
+      split: [val, test]
+    cmd: python stages/sample.py --problem ${item.problem} --method uniform --split ${item.split}
+    deps:
+      - stages/sample.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json
+    params:
+      - sampling.seed
+      - seeds
+      - sample.${item.problem}
+      - generate.${item.problem}.seed
+    outs:
+      - samples/${item.split}/${item.problem}/uniform.parquet
+    metrics:
+      - metrics/sample/${item.split}/${item.problem}/uniform.json:
+          cache: false
 
-  warmstart:
+  warmstart:                  # Table 2: test problems, all methods' solves interleaved
     foreach: ${problems}
     do:
       cmd: python stages/warmstart.py --problem ${item}
@@ -128,47 +139,52 @@ stages:
         - src/trajdiff/warmstart.py
         - src/trajdiff/solve.py
         - src/trajdiff/problems
-        - data/${item}
-        - samples/${item}
+        - data/${item}/problems.parquet
+        - data/${item}/attempts.parquet
+        - samples/test/${item}
+        - metrics/sample/test/${item}       # the sampling time per sample of each model
       params:
         - warmstart.${item}
         - solver
         - seeds
       outs:
-        - tables/${item}/warmstart.parquet
+        - tables/test/${item}/warmstart.parquet
       metrics:
         - metrics/warmstart/${item}.json:
             cache: false
 
-  evaluate:
-    foreach: ${problems}
-    do:
-      cmd: python stages/evaluate.py --problem ${item}
-      deps:
-        - stages/evaluate.py
-        - src/trajdiff/evaluate.py
-        - src/trajdiff/report.py
-        - samples/${item}
-      params:
-        - evaluate
-        - seeds
-      outs:
-        - tables/${item}/table1.csv
-        - tables/${item}/violation_cdf.png
-        - tables/${item}/violation_hist.png
-      metrics:
-        - tables/${item}/table1.json:
-            cache: false
+  evaluate:                   # Table 1 of one split, two-level paired bootstraps
+    matrix:
+      problem: ${problems}
+      split: [val, test]
+    cmd: python stages/evaluate.py --problem ${item.problem} --split ${item.split}
+    deps:
+      - stages/evaluate.py
+      - src/trajdiff/evaluate.py
+      - src/trajdiff/figures.py
+      - src/trajdiff/splits.py
+      - samples/${item.split}/${item.problem}
+    params:
+      - evaluate
+      - seeds
+    outs:
+      - tables/${item.split}/${item.problem}/table1.csv
+      - tables/${item.split}/${item.problem}/violation_cdf.png
+      - tables/${item.split}/${item.problem}/violation_hist.png
+    metrics:
+      - tables/${item.split}/${item.problem}/table1.json:
+          cache: false
 
   report:
     cmd: python stages/report.py
     deps:
       - stages/report.py
       - src/trajdiff/report.py
+      - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py
       - tables
       - gt
-      - samples
+      - samples/test
       - data
     params:
       - problems

@@ -36,9 +36,12 @@ loss:
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000,
   seed: 0, precision: fp32}
 sample:
-  tabletop: {n_problems: 200, n_samples: 10}
-  twocar: {n_problems: 200, n_samples: 10}
-evaluate: {bootstrap: 2000, seed: 0}
+  tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
+  twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
+evaluate:
+  bootstrap: 2000
+  seed: 0
+  candidates_k: [1, 5, 10]
 warmstart:
-  tabletop: {n_problems: 20, n_samples: 10}
-  twocar: {n_problems: 20, n_samples: 10}
+  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0}
+  twocar: {n_problems: 100, n_samples: 10, order_seed: 0}

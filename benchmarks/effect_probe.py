@@ -1,8 +1,9 @@
 """Quick, out-of-DVC probe of the constrained-vs-vanilla effect for one problem and one training recipe.
 
 Trains one model per (variant, seed) on the data of the DVC workspace (`data/<problem>`, `gt/<problem>`),
-samples the first n test problems with the params' sampler, and prints Table 1 statistics per model.
+samples the first n *val* problems with the params' sampler, and prints Table 1 statistics per model.
 It is for choosing a recipe before a full `dvc exp run`; its numbers are not the pipeline's results.
+A probe decides, so it never reads the test problems (spec §6): `--split test` is refused.
 
     .venv/bin/python benchmarks/effect_probe.py --problem tabletop --epochs 220 --lr-schedule cosine \
         --variants vanilla constrained --seeds 0 --n-problems 100 --threads 1
@@ -20,7 +21,8 @@ from trajdiff.diffusion.train import train_denoiser
 from trajdiff.evaluate import violation_stats
 from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.sampler import model_samples, samples_table, test_problems
+from trajdiff.sampler import model_samples, samples_table
+from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
 
 
 def main() -> None:
@@ -36,11 +38,16 @@ def main() -> None:
     ap.add_argument("--mu-mode", choices=["curve", "per_sample"])
     ap.add_argument("--width", type=int)
     ap.add_argument("--batch-size", type=int)
-    ap.add_argument("--n-problems", type=int, default=100)
+    ap.add_argument("--split", default="val", help="problems to score: val (test is refused: probes decide)")
+    ap.add_argument("--n-problems", type=int, default=200)
     ap.add_argument("--n-samples", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="append one JSON line per model to this file")
     args = ap.parse_args()
+    try:
+        check_split_use(args.split, user="effect_probe")
+    except (SplitRoleError, ValueError) as err:
+        raise SystemExit(f"effect_probe: {err}") from None
     params = load_params()
     set_threads(args.threads)
     tp, mp, lp = params.train, params.model, params.loss.constrained
@@ -54,7 +61,8 @@ def main() -> None:
     data = Path("data") / args.problem
     norm = load_normaliser(data)
     x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    ids, p = test_problems(problem, pd.read_parquet(data / "problems.parquet"), args.n_problems)
+    ids, p = evaluation_problems(problem, pd.read_parquet(data / "problems.parquet"), args.split, args.n_problems,
+                                 data_seed=params.generate[args.problem].seed, user="effect_probe")
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
     for seed in args.seeds:
         for variant in args.variants:
@@ -77,7 +85,7 @@ def main() -> None:
                                  prediction=mp.prediction, cfg=params.sampling,
                                  generator=torch.Generator().manual_seed(seed), progress=False)
             t = samples_table(problem, x, p, ids, n_samples=args.n_samples, method=variant, model_seed=seed).to_pandas()
-            row = {"problem": args.problem, "variant": variant, "seed": seed, "steps": res["steps"],
+            row = {"problem": args.problem, "split": args.split, "variant": variant, "seed": seed, "steps": res["steps"],
                    "train_s": round(train_s, 1), "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
                    "width": mp.mlp_width, "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
                    **violation_stats(t.violation.to_numpy()),

@@ -79,7 +79,8 @@ def main() -> None:
         n_solutions = PAPER_SOLUTIONS[name]
         steps = tp["epochs"] * int(n_solutions // b)
         train_s = steps * f_train / gpu
-        n_samples = prof["sample"][name]["n_problems"] * prof["sample"][name]["n_samples"]
+        sp = prof["sample"][name]
+        n_samples = sp["n_test_problems"] * sp["n_samples"] + sp["n_val_problems"] * sp["n_val_samples"]  # test + val
         sample_s = n_samples * mp.diffusion_steps * f_sample / gpu
         solves = (g["n_train"] + g["n_val"]) * g["starts"] + g["n_test"] * g["test_starts"]
         warm = prof["warmstart"][name]["n_problems"] * prof["warmstart"][name]["n_samples"] * len(seeds) * 3

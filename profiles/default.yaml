@@ -56,12 +56,12 @@ loss:                         # per variant: vanilla has no options; constrained
 
 sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0, precision: fp32}
 
-sample:                       # Table 1: unseen test problems x samples per model seed
-  tabletop: {n_problems: 200, n_samples: 10}
-  twocar: {n_problems: 200, n_samples: 10}
+sample:                       # Table 1 on test; the same statistics on val problems decide recipes
+  tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
+  twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
 
-evaluate: {bootstrap: 2000, seed: 0}
+evaluate: {bootstrap: 2000, seed: 0, candidates_k: [1, 5, 10]}
 
-warmstart:                    # Table 2: problems x samples per seed fed to the solver
-  tabletop: {n_problems: 20, n_samples: 10}
-  twocar: {n_problems: 20, n_samples: 10}
+warmstart:                    # Table 2: test problems x samples per seed, all methods' solves interleaved
+  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0}
+  twocar: {n_problems: 100, n_samples: 10, order_seed: 0}

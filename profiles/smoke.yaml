@@ -6,8 +6,8 @@ gt_violation: {n_points: 16, n_draws: 4}
 model: {mlp_width: 64, mlp_blocks: 2, base_width: 8, cond_hidden: [32, 64]}
 train: {epochs: 2, batch_size: 32, log_every: 5, val_every: 1, checkpoint_every: 1}
 sample:
-  tabletop: {n_problems: 6, n_samples: 4}
-  twocar: {n_problems: 6, n_samples: 4}
+  tabletop: {n_test_problems: 6, n_samples: 4, n_val_problems: 6, n_val_samples: 2}
+  twocar: {n_test_problems: 6, n_samples: 4, n_val_problems: 6, n_val_samples: 2}
 evaluate: {bootstrap: 200}
 warmstart:
   tabletop: {n_problems: 3, n_samples: 2}

@@ -5,46 +5,54 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.evaluate import load_samples, ordered_methods, table2, time_bootstraps
+from trajdiff.evaluate import candidate_batches, load_samples, ordered_methods, table2, time_bootstraps
+from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
-from trajdiff.report import (claims, gt_curves_figure, render_markdown, samples_figure, solve_time_cdf_figure,
-                             violation_cdf_figure)
+from trajdiff.report import claims, render_markdown
 from trajdiff.runtime import load_params, problem_from
 from trajdiff.tracking import stage_run
 
 VERDICT_CODE = {"supported": 1, "inconclusive": 0, "not supported": -1}
 
 
-def problem_report(params, name: str, figdir: Path) -> tuple[dict, dict, dict, dict]:
-    """One problem's summary entry, bootstraps, claims and figures (caption -> path relative to reports/)."""
-    t1 = json.loads((Path("tables") / name / "table1.json").read_text())
-    warm_path = Path("tables") / name / "warmstart.parquet"
+def problem_report(params, name: str, figdir: Path) -> dict:
+    """One problem's summary entry, bootstraps, claims, candidates, val numbers and figures (caption -> path)."""
+    tables, samples_dir = Path("tables") / "test" / name, Path("samples") / "test" / name
+    t1 = json.loads((tables / "table1.json").read_text())
+    val = json.loads((Path("tables") / "val" / name / "table1.json").read_text())
+    warm_path = tables / "warmstart.parquet"
     warm = pd.read_parquet(warm_path).assign(method=lambda d: d.method.astype(str)) if warm_path.exists() else None
     if warm is None:
         print(f"report: {warm_path} not found, Table 2 left empty", file=sys.stderr)
+    ev = params.evaluate
     t2 = table2(warm) if warm is not None else {}
-    tboot = time_bootstraps(warm, n_boot=params.evaluate.bootstrap, seed=params.evaluate.seed) if warm is not None else {}
+    tboot = time_bootstraps(warm, n_boot=ev.bootstrap, seed=ev.seed) if warm is not None else {}
+    tgiven = time_bootstraps(warm, n_boot=ev.bootstrap, seed=ev.seed, resample_seeds=False) if warm is not None else {}
     pooled = {m: d["pooled"] for m, d in t1["table1"].items()}
     entry = {m: {"table1": pooled.get(m), "table2": t2.get(m), "per_seed": t1["table1"].get(m, {}).get("per_seed"),
                  "terms": t1["table1"].get(m, {}).get("terms")} for m in ordered_methods(set(pooled) | set(t2))}
-    boot = {**t1["bootstrap"], "time_median": tboot}
-    verdicts = claims(pooled, t1["bootstrap"], t2, tboot)
+    verdicts = claims(pooled, t1["bootstrap"], t2, tboot, given=t1["bootstrap_given_models"], pairs=t1["seed_pairs"],
+                      tgiven=tgiven)
 
     problem, label = problem_from(params, name), name
     seed = 0 if 0 in params.seeds else params.seeds[0]
     probs = pd.read_parquet(Path("data") / name / "problems.parquet")
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     figs = {}
-    shown = load_samples(Path("samples") / name, [seed], uniform=False, with_x=True)
+    shown = load_samples(samples_dir, [seed], uniform=False, with_x=True)
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
         problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed)
     figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
-        load_samples(Path("samples") / name, params.seeds), figdir / f"{name}_violation_cdf.png", title=label)
+        load_samples(samples_dir, params.seeds), figdir / f"{name}_violation_cdf.png", title=label)
     if warm is not None:
         figs[f"{label}: CDF of the warm-start time (converged runs)"] = solve_time_cdf_figure(
             warm, figdir / f"{name}_solve_time_cdf.png", title=label)
-    return entry, boot, verdicts, figs
+    return {"entry": entry, "verdicts": verdicts, "figures": figs, "val": val,
+            "bootstrap": {**t1["bootstrap"], "time_median": tboot},
+            "bootstrap_given_models": {**t1["bootstrap_given_models"], "time_median": tgiven},
+            "seed_pairs": t1["seed_pairs"],
+            "candidates": candidate_batches(warm, ev.candidates_k) if warm is not None else {}}
 
 
 def headline(summary: dict, problems) -> dict:
@@ -55,8 +63,12 @@ def headline(summary: dict, problems) -> dict:
             t1, t2 = d["table1"] or {}, d["table2"] or {}
             out[f"{p}.{m}"] = {"v_mean": t1.get("mean"), "v_q25": t1.get("q25"), "feasible_permille": t1.get("feasible_permille"),
                                "time_median": t2.get("time_median"), "converged_rate": t2.get("converged_rate")}
-        b = summary["bootstrap"][p]
-        out[f"{p}.bootstrap"] = {k: {s: b[k][s] for s in ("estimate", "lo", "hi")} for k in ("q25", "feasible_permille")}
+        for key in ("bootstrap", "bootstrap_given_models"):
+            b = summary[key][p]
+            out[f"{p}.{key}"] = {k: {s: b[k][s] for s in ("estimate", "lo", "hi")} for k in ("q25", "feasible_permille")}
+        out[f"{p}.seed_pair_wins"] = {k: v["wins"] for k, v in summary["seed_pairs"][p].items()}
+        out[f"{p}.val"] = {m: {k: d["pooled"][k] for k in ("mean", "q25", "feasible_permille")}
+                           for m, d in summary["val"][p]["table1"].items()}
         out[f"{p}.claim"] = {k: VERDICT_CODE[c["verdict"]] for k, c in summary["claims"][p].items()}
     return out
 
@@ -65,13 +77,17 @@ def main() -> None:
     params = load_params()
     problems = list(params.problems)
     out, figdir = Path("reports"), Path("reports") / "figures"
-    summary = {"profile": params.profile, "bootstrap": {}, "claims": {}}
+    keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val")
+    summary = {"profile": params.profile, "claims": {}, **{k: {} for k in keys}}
     figures = {}
     stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
     with stage_run("report", profile=params.profile, params=stage_params) as run:
         for name in problems:
-            summary[name], summary["bootstrap"][name], summary["claims"][name], figs = problem_report(params, name, figdir)
-            figures.update(figs)
+            r = problem_report(params, name, figdir)
+            summary[name], summary["claims"][name] = r["entry"], r["verdicts"]
+            for k in keys:
+                summary[k][name] = r[k]
+            figures.update(r["figures"])
         curves = {n: pd.read_parquet(Path("gt") / n / "curve.parquet") for n in problems
                   if (Path("gt") / n / "curve.parquet").exists()}
         if curves:

@@ -10,6 +10,8 @@ from trajdiff.runtime import cluster_address, load_params, problem_from, solver_
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known, pick_starts, warm_start
 
+SPLIT = "test"  # Table 2 is a reported result: test problems only
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
@@ -17,21 +19,21 @@ def main() -> None:
     args = ap.parse_args()
     params = load_params()
     problem, wp = problem_from(params, args.problem), params.warmstart[args.problem]
-    data, samples_dir = Path("data") / args.problem, Path("samples") / args.problem
-    files = [samples_dir / f"{v}-{s}.parquet" for v in ("constrained", "vanilla") for s in params.seeds]
-    samples = pd.concat([pd.read_parquet(f) for f in files + [samples_dir / "uniform.parquet"]], ignore_index=True)
-    starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples)
+    data, samples_dir = Path("data") / args.problem, Path("samples") / SPLIT / args.problem
+    timing_dir = Path("metrics/sample") / SPLIT / args.problem
+    arms = [f"{v}-{s}" for v in ("constrained", "vanilla") for s in params.seeds]
+    samples = pd.concat([pd.read_parquet(samples_dir / f"{a}.parquet") for a in arms + ["uniform"]], ignore_index=True)
+    starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples, order_seed=wp.order_seed)
     sample_time = {}
     for v in ("constrained", "vanilla"):
         for s in params.seeds:
-            m = json.loads((Path("metrics/sample") / f"{args.problem}-{v}-{s}.json").read_text())
-            sample_time[(v, s)] = m["sample_time_per_sample_s"]
+            sample_time[(v, s)] = json.loads((timing_dir / f"{v}-{s}.json").read_text())["sample_time_per_sample_s"]
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
     with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
         table = warm_start(problem, solver_spec(params, args.problem), starts, pd.read_parquet(data / "problems.parquet"),
                            sample_time, best_known(pd.read_parquet(data / "attempts.parquet")),
                            workers=params.solver.workers, cluster=cluster_address())
-        out = Path("tables") / args.problem / "warmstart.parquet"
+        out = Path("tables") / SPLIT / args.problem / "warmstart.parquet"
         write_parquet(table, out)
         df = table.to_pandas()
         metrics = {}

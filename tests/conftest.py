@@ -49,7 +49,7 @@ def _tiny_params() -> dict:
     raw["problems"] = ["tabletop"]
     raw["seeds"] = [0]
     raw["generate"]["tabletop"].update(n_train=8, n_val=2, n_test=3, starts=2, test_starts=2)
-    raw["sample"]["tabletop"].update(n_problems=3, n_samples=2)
+    raw["sample"]["tabletop"].update(n_test_problems=3, n_samples=2, n_val_problems=4, n_val_samples=1)
     raw["warmstart"]["tabletop"].update(n_problems=2, n_samples=2)
     return raw
 

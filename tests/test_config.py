@@ -29,7 +29,7 @@ def test_paper_profile_has_the_papers_sizes():
     p = validate(render_profile("paper"))
     assert (p.model.denoiser, p.model.prediction, p.model.base_width, p.model.mults) == ("unet", "eps", 128, (4, 4, 8))
     assert (p.train.epochs, p.train.batch_size, p.train.lr, p.loss.constrained.lam) == (200, 512, 8e-5, 0.1)
-    assert p.sample["tabletop"].n_problems == 200 and p.sample["twocar"].n_problems == 500
+    assert p.sample["tabletop"].n_test_problems == 200 and p.sample["twocar"].n_test_problems == 500
     assert p.gt_violation.n_points == 128 and p.gt_violation.n_draws == 100
 
 
@@ -56,9 +56,25 @@ def test_bad_params_name_the_key_and_what_is_allowed(path, value, needle):
 
 def test_cross_section_rules_are_checked():
     raw = render_profile("smoke")
-    raw["sample"]["tabletop"]["n_problems"] = 10_000
-    with pytest.raises(ParamsError, match="sample.tabletop.n_problems=10000 exceeds generate.tabletop.n_test"):
+    raw["sample"]["tabletop"]["n_test_problems"] = 10_000
+    with pytest.raises(ParamsError, match="sample.tabletop.n_test_problems=10000 exceeds generate.tabletop.n_test"):
         validate(raw)
+    raw = render_profile("smoke")
+    raw["sample"]["tabletop"]["n_val_problems"] = 10_000   # val instances are drawn, not solved: no bound
+    validate(raw)
+
+
+@pytest.mark.parametrize("key, value, needle", [
+    ("seeds", [0, 0, 1], "seeds must be unique, got [0, 0, 1]"),
+    ("seeds", [-1, 2], "seeds must be >= 0"),
+    ("problems", ["tabletop", "tabletop"], "problems must be unique"),
+])
+def test_seeds_and_problems_are_unique(key, value, needle):
+    raw = render_profile("smoke")
+    raw[key] = value
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
 
 
 def test_unknown_profile_and_missing_file(tmp_path):

@@ -5,8 +5,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from trajdiff.evaluate import (_weighted_q, ci_excludes_zero, paired_bootstrap, table1, table1_frame, table2,
-                               time_bootstraps, violation_stats)
+from trajdiff.evaluate import (_stat_fn, _weighted_q, candidate_batches, ci_excludes_zero, paired_bootstrap,
+                               seed_pair_wins, table1, table1_frame, table2, time_bootstraps, violation_stats)
 
 V0 = [0.0, 0.0005, 0.002, 1.0, 3.0]
 V1 = [0.0, 0.0, 2.0, 4.0, 4.0]
@@ -105,7 +105,7 @@ def test_weighted_quantile_equals_quantile_of_resampled_pool():
     v = rng.normal(size=len(owner))
     order = np.argsort(v)
     counts = rng.multinomial(4, [0.25] * 4, size=20)
-    got = _weighted_q(v[order], owner[order], counts, 0.25)
+    got = _weighted_q(v[order], counts[:, owner[order]], 0.25)
     want = [np.quantile(np.concatenate([v[owner == j] for j in np.repeat(np.arange(4), c)]), 0.25) for c in counts]
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
@@ -149,3 +149,118 @@ def test_time_bootstraps_only_present_pairs():
     tb = time_bootstraps(warm, n_boot=50, seed=0)
     assert list(tb) == ["constrained_vs_vanilla"]
     assert tb["constrained_vs_vanilla"]["estimate"] == pytest.approx(2.0 - 4.0)
+
+
+def _seeded(rng, n_seeds=3, n_problems=8, n=3):
+    """Two methods x n_seeds model seeds x problems x n samples, each seed with its own offset."""
+    rows = []
+    for method, level in (("constrained", 0.3), ("vanilla", 1.0)):
+        for s in range(n_seeds):
+            off = rng.normal(0, 0.5)
+            pid = np.repeat(np.arange(n_problems), n)
+            v = np.exp(rng.normal(np.log(level) + off, 1.0, len(pid))) * (rng.random(len(pid)) > 0.3) * 1e-2
+            rows.append(_samples(method, s, v, pid))
+    return pd.concat(rows, ignore_index=True)
+
+
+@pytest.mark.parametrize("stat", ["q25", "median", "feasible_permille"])
+def test_two_level_pool_weights_equal_the_explicitly_built_pool(stat):
+    rng = np.random.default_rng(7)
+    df = _seeded(rng)
+    g = df[df.method == "vanilla"]
+    problems = np.sort(g.problem_id.unique())
+    fn, seeds = _stat_fn(g, problems, stat, "violation")
+    assert seeds.tolist() == [0, 1, 2]
+    cs, cp = rng.multinomial(3, [1 / 3] * 3, size=6), rng.multinomial(8, [1 / 8] * 8, size=6)
+    got = fn(cs, cp)
+    for b in range(6):
+        pool = np.concatenate([g.violation[(g.model_seed == s) & (g.problem_id == p)].to_numpy()
+                               for si, s in enumerate(seeds) for _ in range(cs[b, si])
+                               for pi, p in enumerate(problems) for _ in range(cp[b, pi])])
+        want = 1000 * (pool < 1e-3).mean() if stat == "feasible_permille" else np.quantile(
+            pool, {"q25": 0.25, "median": 0.5}[stat])
+        assert got[b] == pytest.approx(want, abs=1e-12)
+
+
+def test_two_level_bootstrap_is_wider_and_problem_only_keeps_its_label():
+    df = _seeded(np.random.default_rng(3), n_seeds=3, n_problems=40)
+    two = paired_bootstrap(df, stat="q25", n_boot=400, seed=0)
+    given = paired_bootstrap(df, stat="q25", n_boot=400, seed=0, resample_seeds=False)
+    assert two["estimate"] == given["estimate"]                      # the same data, the same point estimate
+    assert two["resampled"] == "seeds+problems" and given["resampled"] == "problems"
+    assert two["n_seeds_a"] == two["n_seeds_b"] == 3
+    assert two["hi"] - two["lo"] > given["hi"] - given["lo"]
+
+
+def test_seed_pair_wins_by_hand():
+    # q25 (h = 3 * 0.25 = 0.75): constrained seeds 0.75 and 10.75; vanilla 5.75 and 0 + 0.75 * 0.25 = 0.1875
+    df = pd.concat([_samples("constrained", 0, [0, 1, 2, 3], [0, 0, 1, 1]),
+                    _samples("constrained", 1, [10, 11, 12, 13], [0, 0, 1, 1]),
+                    _samples("vanilla", 4, [5, 6, 7, 8], [0, 0, 1, 1]),
+                    _samples("vanilla", 5, [0, 0.25, 0.5, 1], [0, 0, 1, 1])])
+    w = seed_pair_wins(df, stat="q25")
+    assert w["pairs"] == 4 and w["wins"] == 1 and w["ties"] == 0    # only (0 vs 4): 0.75 < 5.75
+    assert w["per_pair"] == [[0, 4, -5.0], [0, 5, 0.5625], [1, 4, 5.0], [1, 5, 10.5625]]
+
+
+def _simulate(rng, n_seeds, n_problems=60, n=4, tau=0.6, mu=(-1.0, -1.3)):
+    """Probit model: feasible iff mu_arm + d_problem + u_seed + e > 0 with d, e ~ N(0, 1), u ~ N(0, tau^2).
+
+    The population feasible ratio of an arm is Phi(mu / sqrt(2 + tau^2)) (d, u and e integrated out).
+    """
+    from scipy.stats import norm
+
+    d = rng.normal(size=n_problems)
+    rows = []
+    for method, m in zip(("constrained", "vanilla"), mu):
+        for s in range(n_seeds):
+            u = rng.normal(0, tau)
+            pid = np.repeat(np.arange(n_problems), n)
+            feas = m + d[pid] + u + rng.normal(size=len(pid)) > 0
+            rows.append(_samples(method, s, np.where(feas, 0.0, 1.0), pid))
+    truth = 1000 * (norm.cdf(mu[0] / np.sqrt(2 + tau**2)) - norm.cdf(mu[1] / np.sqrt(2 + tau**2)))
+    return pd.concat(rows, ignore_index=True), truth
+
+
+def test_two_level_interval_covers_the_true_difference_and_the_problem_only_one_does_not():
+    """Simulation with a known between-seed variance (fixed seed): coverage of the 95 % intervals."""
+    rng = np.random.default_rng(2026)
+    cover = {"seeds+problems": [], "problems": []}
+    width = {"seeds+problems": [], "problems": []}
+    for rep in range(150):
+        df, truth = _simulate(rng, n_seeds=10)
+        for resample in (True, False):
+            b = paired_bootstrap(df, stat="feasible_permille", n_boot=300, seed=rep, resample_seeds=resample)
+            cover[b["resampled"]].append(b["lo"] <= truth <= b["hi"])
+            width[b["resampled"]].append(b["hi"] - b["lo"])
+    two, given = np.mean(cover["seeds+problems"]), np.mean(cover["problems"])
+    assert 0.86 <= two <= 0.99, two               # about 95 % (the percentile bootstrap of 10 seeds is a bit short)
+    assert given < two - 0.15, (given, two)       # problem-only intervals ignore seed spread: they under-cover
+    assert np.mean(width["seeds+problems"]) > 1.3 * np.mean(width["problems"])
+
+
+def test_two_level_interval_tightens_with_more_seeds():
+    rng = np.random.default_rng(11)
+    widths = {}
+    for n_seeds in (3, 12):
+        w = []
+        for rep in range(40):
+            df, _ = _simulate(rng, n_seeds=n_seeds)
+            b = paired_bootstrap(df, stat="feasible_permille", n_boot=300, seed=rep)
+            w.append(b["hi"] - b["lo"])
+        widths[n_seeds] = np.mean(w)
+    assert widths[12] < 0.75 * widths[3], widths
+
+
+def test_candidate_batches_by_hand():
+    # one problem, one seed: three starts, sampled at 0.01 s each
+    warm = pd.DataFrame({"method": "constrained", "model_seed": 0, "problem_id": 7, "sample_idx": [0, 1, 2],
+                         "converged": [False, True, True], "solve_wall_s": [0.5, 0.3, 0.2],
+                         "objective": [np.nan, 2.2, 2.0], "best_known": 2.0, "sample_time_s": 0.01})
+    c = candidate_batches(warm, ks=(1, 2, 3, 5))["constrained"]
+    assert set(c) == {"1", "2", "3"}                                # k = 5 > the 3 starts: skipped
+    assert c["1"]["any_converged_rate"] == 0.0 and c["1"]["time_to_first_median"] is None
+    assert c["2"]["time_to_first_median"] == pytest.approx(2 * 0.01 + 0.3)
+    assert c["2"]["best_rel_objective_mean"] == pytest.approx(0.1) and c["2"]["at_best_rate"] == 0.0
+    assert c["3"]["time_to_first_median"] == pytest.approx(3 * 0.01 + 0.2)
+    assert c["3"]["best_rel_objective_mean"] == pytest.approx(0.0) and c["3"]["at_best_rate"] == 1.0

@@ -8,7 +8,9 @@ import pytest
 
 from conftest import BIN, run_cmd as _run
 STAGES = ("generate@tabletop", "gt_violation@tabletop", "train@tabletop-vanilla-0", "train@tabletop-constrained-0",
-          "sample@tabletop-constrained-0", "sample_uniform@tabletop", "evaluate@tabletop", "warmstart@tabletop", "report")
+          "sample@tabletop-constrained-0-val", "sample@tabletop-constrained-0-test", "sample_uniform@tabletop-val",
+          "sample_uniform@tabletop-test", "evaluate@tabletop-val", "evaluate@tabletop-test", "warmstart@tabletop",
+          "report")
 
 
 @pytest.mark.slow
@@ -20,7 +22,10 @@ def test_dvc_repro_runs_every_stage(project):
     for method in ("constrained", "vanilla", "uniform"):
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
-    assert "Claims" in (proj / "reports/report.md").read_text()
+        assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1   # val: its own count
+    assert summary["val"]["tabletop"]["split"] == "val"
+    md = (proj / "reports/report.md").read_text()
+    assert "Claims" in md and "How the recipe was decided" in md
     again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])
     assert "Running stage" not in again  # up to date: nothing recomputed
 
@@ -55,6 +60,7 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "loss.constrained.lam=1.0"], proj, env)
     assert "Running stage 'train@tabletop-constrained-0'" in log
     assert "Running stage 'generate@tabletop'" not in log and "Running stage 'train@tabletop-vanilla-0'" not in log
+    assert "Running stage 'sample@tabletop-vanilla-0-val'" not in log
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
     assert "lam1" in show
     from mlflow.tracking import MlflowClient

@@ -5,11 +5,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHED = ["data/tabletop/solutions.parquet", "models/twocar/vanilla-0.pt", "samples/tabletop/uniform.parquet",
+CACHED = ["data/tabletop/solutions.parquet", "models/twocar/vanilla-0.pt", "samples/val/tabletop/uniform.parquet",
           "gt/tabletop/curve.parquet", "gt/twocar/corruption.png", "plots/train/tabletop-vanilla-0.png",
-          "tables/tabletop/table1.csv", "tables/twocar/violation_cdf.png", "tables/twocar/warmstart.parquet",
+          "tables/test/tabletop/table1.csv", "tables/val/twocar/violation_cdf.png", "tables/test/twocar/warmstart.parquet",
           "reports/report.md", "reports/figures/gt_curves.png", "checkpoints/tabletop/vanilla-0.pt"]
-GIT_TRACKED = ["tables/tabletop/table1.json", "metrics/train/tabletop-vanilla-0.json", "plots/train/twocar-vanilla-1.csv",
+GIT_TRACKED = ["tables/test/tabletop/table1.json", "tables/val/twocar/table1.json",
+               "metrics/sample/val/twocar/constrained-2.json", "metrics/train/tabletop-vanilla-0.json", "plots/train/twocar-vanilla-1.csv",
                "gt/tabletop/curve.csv", "reports/summary.json", "metrics/generate/twocar_timings.parquet", "dvc.lock"]
 
 

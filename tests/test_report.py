@@ -1,4 +1,5 @@
 """The report: markdown tables, claim verdicts, and the evaluate + report stages end to end on synthetic inputs."""
+import itertools
 import json
 import math
 import runpy
@@ -21,6 +22,7 @@ from trajdiff.sampler import samples_table
 STAGES = Path(__file__).resolve().parents[1] / "stages"
 T1_KEYS = {"n", "mean", "std", "q25", "median", "feasible_permille"}
 T2_KEYS = {"n", "n_converged", "converged_rate", "time_mean", "time_std", "time_q25", "time_median", "solve_median",
+           "sample_median", "solve_mean",
            "iterations_mean", "iterations_median", "rel_objective_mean", "rel_objective_median", "best_known_rate"}
 
 
@@ -51,6 +53,21 @@ def test_claim_verdicts():
     c = claims(t1, boot, {**t2, "uniform": _t2(22.7, n_conv=3)}, tb)
     assert c["c"]["verdict"] == "inconclusive" and "too few" in c["c"]["text"] and c["d"]["verdict"] == "supported"
     assert claims(t1, boot, {}, {})["c"]["verdict"] == "inconclusive"
+
+
+def test_verdicts_follow_the_two_level_interval_not_the_problem_only_one():
+    t1 = {"constrained": {"q25": 0.04, "feasible_permille": 58.3}, "vanilla": {"q25": 0.11, "feasible_permille": 8.5}}
+    two = {"q25": {**_boot(-0.07, -0.2, 0.05), "resampled": "seeds+problems", "n_seeds_a": 3, "n_seeds_b": 3},
+           "feasible_permille": {**_boot(49.8, 10.0, 90.0, "feasible_permille"), "resampled": "seeds+problems"}}
+    given = {"q25": {**_boot(-0.07, -0.1, -0.03), "resampled": "problems"},
+             "feasible_permille": {**_boot(49.8, 30.0, 70.0, "feasible_permille"), "resampled": "problems"}}
+    pairs = {"q25": {"a": "constrained", "wins": 7, "pairs": 9}, "feasible_permille": {"a": "constrained", "wins": 9, "pairs": 9}}
+    c = claims(t1, two, {}, {}, given=given, pairs=pairs)
+    assert c["a"]["verdict"] == "inconclusive"          # the problem-only CI excludes 0, the two-level one does not
+    assert c["b"]["verdict"] == "supported"
+    assert "resampling 3 × 3 model seeds and 20 problems" in c["a"]["text"]
+    assert "given these trained models" in c["a"]["text"] and "[-0.100, -0.030]" in c["a"]["text"]
+    assert "seed pairs favouring constrained: 7/9" in c["a"]["text"]
 
 
 def test_markdown_tables_hold_the_paper_numbers():
@@ -84,12 +101,13 @@ def _fake_project(root: Path, params: dict) -> None:
     for k, name in enumerate(params["problems"]):
         problem = get_problem(name, **params["problem"][name])
         sp, wp = params["sample"][name], params["warmstart"][name]
-        inst = split_instances(problem, seed=0, n_train=2, n_val=1, n_test=sp["n_problems"])
+        inst = split_instances(problem, seed=0, n_train=2, n_val=1, n_test=sp["n_test_problems"])
         write_parquet(instances_table(problem, inst), root / "data" / name / "problems.parquet")
         test = pd.read_parquet(root / "data" / name / "problems.parquet").query("split == 'test'")
         ids, p = test.problem_id.to_numpy(), params_from_table(problem, test)
         n = sp["n_samples"]
-        for method, scale, p0 in (("constrained", 0.05, 0.4), ("vanilla", 1.0, 0.05), ("uniform", 30.0, 0.0)):
+        for (method, scale, p0), split in itertools.product(
+                (("constrained", 0.05, 0.4), ("vanilla", 1.0, 0.05), ("uniform", 30.0, 0.0)), ("val", "test")):
             for seed in ([0] if method == "uniform" else params["seeds"]):
                 x = problem.random_guesses(rng, len(ids) * n)
                 table = samples_table(problem, x, p, ids, n_samples=n, method=method, model_seed=seed)
@@ -100,7 +118,7 @@ def _fake_project(root: Path, params: dict) -> None:
                     table = table.set_column(table.column_names.index(c), c, pa.array(v[:, j]))
                 table = table.set_column(table.column_names.index("violation"), "violation", pa.array(v.sum(1)))
                 fname = "uniform" if method == "uniform" else f"{method}-{seed}"
-                write_parquet(table, root / "samples" / name / f"{fname}.parquet")
+                write_parquet(table, root / "samples" / split / name / f"{fname}.parquet")
         rows = []
         for method, t0 in (("constrained", 1.0), ("vanilla", 1.05), ("uniform", 20.0)):
             m = len(params["seeds"]) * wp["n_problems"] * wp["n_samples"]
@@ -108,14 +126,15 @@ def _fake_project(root: Path, params: dict) -> None:
             solve = t0 * rng.uniform(0.8, 1.2, m)
             obj = np.where(conv, 3.0 * (1 + rng.exponential(0.01, m)), np.nan)
             rows.append(pd.DataFrame({
-                "problem_id": np.resize(ids[: wp["n_problems"]], m), "method": method, "model_seed": 0,
-                "sample_idx": np.arange(m), "converged": conv, "status": np.where(conv, "Solve_Succeeded", "Failed"),
+                "problem_id": np.resize(ids[: wp["n_problems"]], m), "method": method,
+                "model_seed": np.repeat(params["seeds"], m // len(params["seeds"])),
+                "sample_idx": np.arange(m) // wp["n_problems"] % wp["n_samples"], "solve_order": np.arange(m), "converged": conv, "status": np.where(conv, "Solve_Succeeded", "Failed"),
                 "iterations": rng.integers(5, 50, m), "solve_cpu_s": solve, "solve_wall_s": solve,
                 "sample_time_s": 0.0 if method == "uniform" else 0.01, "objective": obj, "violation": 0.0,
                 "best_known": 3.0}))
         warm = pd.concat(rows, ignore_index=True)
         warm = warm.assign(total_time_s=warm.sample_time_s + warm.solve_wall_s, rel_objective=warm.objective / 3.0 - 1)
-        write_parquet(pa.Table.from_pandas(warm, preserve_index=False), root / "tables" / name / "warmstart.parquet")
+        write_parquet(pa.Table.from_pandas(warm, preserve_index=False), root / "tables" / "test" / name / "warmstart.parquet")
         t = np.arange(0, 500, 50)
         mean = 0.01 * (k + 1) * np.exp(t / 100)
         curve = pd.DataFrame({"t": t, "mean": mean, "sd": mean, "ci_lo": 0.9 * mean, "ci_hi": 1.1 * mean, "q025": 0.2 * mean,
@@ -143,28 +162,35 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     _fake_project(tmp_path, params)
     monkeypatch.chdir(tmp_path)
-    for name in params["problems"]:
-        _run_stage(monkeypatch, "evaluate.py", "--problem", name)
-        t1 = json.loads((tmp_path / "tables" / name / "table1.json").read_text())
+    for name, split in itertools.product(params["problems"], ("val", "test")):
+        _run_stage(monkeypatch, "evaluate.py", "--problem", name, "--split", split)
+        out = tmp_path / "tables" / split / name
+        t1 = json.loads((out / "table1.json").read_text())
         assert set(t1["table1"]) == {"constrained", "vanilla", "uniform"}  # write_json sorts keys
-        assert set(t1["bootstrap"]) == {"q25", "feasible_permille"}
-        csv = pd.read_csv(tmp_path / "tables" / name / "table1.csv")
+        assert set(t1["bootstrap"]) == set(t1["bootstrap_given_models"]) == {"q25", "feasible_permille"}
+        assert t1["bootstrap"]["q25"]["resampled"] == "seeds+problems" and t1["split"] == split
+        assert t1["bootstrap_given_models"]["q25"]["resampled"] == "problems"
+        assert t1["seed_pairs"]["q25"]["pairs"] == len(params["seeds"]) ** 2
+        csv = pd.read_csv(out / "table1.csv")
         assert csv.method.tolist() == ["constrained", "vanilla", "uniform"] and T1_KEYS <= set(csv.columns)
-        assert (tmp_path / "tables" / name / "violation_cdf.png").stat().st_size > 0
-        assert (tmp_path / "tables" / name / "violation_hist.png").stat().st_size > 0
+        assert (out / "violation_cdf.png").stat().st_size > 0
+        assert (out / "violation_hist.png").stat().st_size > 0
     _run_stage(monkeypatch, "report.py")
 
     summary = json.loads((tmp_path / "reports" / "summary.json").read_text())
     problems = list(params["problems"])
-    assert set(summary) == {"profile", "bootstrap", "claims", *problems} and summary["profile"] == "smoke"
+    assert set(summary) == {"profile", "bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val",
+                            "claims", *problems} and summary["profile"] == "smoke"
     for name in problems:
         assert set(summary[name]) == {"constrained", "vanilla", "uniform"}
         for m, d in summary[name].items():
             assert set(d) == {"table1", "table2", "per_seed", "terms"} and set(d["table1"]) == T1_KEYS and set(d["table2"]) == T2_KEYS
             n_runs = len(params["seeds"]) * params["warmstart"][name]["n_problems"] * params["warmstart"][name]["n_samples"]
             assert d["table2"]["n"] == n_runs and d["table2"]["n_converged"] == n_runs - 1
+        assert set(summary["candidates"][name]["constrained"]) == {"1"}         # k = 5, 10 exceed the smoke n_samples
+        assert summary["val"][name]["split"] == "val"
         b = summary["bootstrap"][name]
-        assert set(b) == {"q25", "feasible_permille", "time_median"}
+        assert set(b) == set(summary["bootstrap_given_models"][name]) == {"q25", "feasible_permille", "time_median"}
         assert set(b["time_median"]) == {"constrained_vs_uniform", "vanilla_vs_uniform", "constrained_vs_vanilla"}
         assert set(summary["claims"][name]) == set("abcd")
         assert summary["claims"][name]["c"]["verdict"] == "supported"        # uniform is 20x slower
@@ -174,7 +200,9 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
                 assert isinstance(v, (int, float)) and math.isfinite(v), key
     md = (tmp_path / "reports" / "report.md").read_text()
     for text in ("## Table 1", "## Table 2", "## Claims", "| Problem | Method | Source | Mean(±STD) | 25%-Quantile |",
-                 "Feasible Ratio", "4.80 ± 5.61", "19.32 ± 14.70", "(a) constrained has a lower", "(d) constrained"):
+                 "Feasible Ratio", "4.80 ± 5.61", "19.32 ± 14.70", "(a) constrained has a lower", "(d) constrained",
+                 "Table 2 taken apart", "A batch of k candidates", "How the recipe was decided",
+                 "given these trained models", "seed pairs favouring constrained"):
         assert text in md
     figs = [f"{n}_{kind}.png" for n in problems for kind in ("samples", "violation_cdf", "solve_time_cdf")] + ["gt_curves.png"]
     for f in figs:

@@ -41,13 +41,16 @@ class GenerateParams(_Strict):
 
 
 class SampleParams(_Strict):
-    n_problems: int = Field(ge=1, description="unseen test problems for Table 1")
-    n_samples: int = Field(ge=1, description="samples per problem and model seed")
+    n_test_problems: int = Field(ge=1, description="unseen test problems for Table 1 (the first of generate's n_test)")
+    n_samples: int = Field(ge=1, description="samples per test problem and model seed")
+    n_val_problems: int = Field(ge=1, description="val problems whose raw samples decide recipes (no solves needed)")
+    n_val_samples: int = Field(ge=1, description="samples per val problem and model seed")
 
 
 class WarmstartParams(_Strict):
-    n_problems: int = Field(ge=1)
-    n_samples: int = Field(ge=1)
+    n_problems: int = Field(ge=1, description="test problems fed to the solver (Table 2)")
+    n_samples: int = Field(ge=1, description="candidates per problem and model seed")
+    order_seed: int = Field(ge=0, description="seed of the permutation that interleaves all methods' solves")
 
 
 # ---- shared sections ----------------------------------------------------------------------
@@ -123,8 +126,15 @@ class SamplingParams(_Strict):
 
 
 class EvaluateParams(_Strict):
-    bootstrap: int = Field(ge=10)
+    bootstrap: int = Field(ge=10, description="replicates of each paired bootstrap")
     seed: int = Field(ge=0)
+    candidates_k: tuple[int, ...] = Field(min_length=1, description="batch sizes k of the k-candidates Table 2 view")
+
+    @model_validator(mode="after")
+    def _positive_k(self):
+        if any(k < 1 for k in self.candidates_k):
+            raise ValueError(f"candidates_k must be >= 1, got {list(self.candidates_k)}")
+        return self
 
 
 class Params(_Strict):
@@ -145,15 +155,22 @@ class Params(_Strict):
 
     @model_validator(mode="after")
     def _every_problem_configured(self):
+        for key in ("problems", "seeds"):
+            values = list(getattr(self, key))
+            if len(set(values)) != len(values):
+                raise ValueError(f"{key} must be unique, got {values}")
+        if any(s < 0 for s in self.seeds):
+            raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
         for section in ("problem", "generate", "sample", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:
                 raise ValueError(f"section '{section}' lacks entries for problems {missing}")
         for p in self.problems:
-            if self.sample[p].n_problems > self.generate[p].n_test:
-                raise ValueError(f"sample.{p}.n_problems={self.sample[p].n_problems} exceeds generate.{p}.n_test")
-            if self.warmstart[p].n_problems > self.sample[p].n_problems:
-                raise ValueError(f"warmstart.{p}.n_problems exceeds sample.{p}.n_problems")
+            if self.sample[p].n_test_problems > self.generate[p].n_test:
+                raise ValueError(f"sample.{p}.n_test_problems={self.sample[p].n_test_problems} exceeds "
+                                 f"generate.{p}.n_test")
+            if self.warmstart[p].n_problems > self.sample[p].n_test_problems:
+                raise ValueError(f"warmstart.{p}.n_problems exceeds sample.{p}.n_test_problems")
             if self.warmstart[p].n_samples > self.sample[p].n_samples:
                 raise ValueError(f"warmstart.{p}.n_samples exceeds sample.{p}.n_samples")
         return self

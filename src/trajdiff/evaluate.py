@@ -1,4 +1,4 @@
-"""Paper Tables 1-2: raw-sample violation statistics, paired problem bootstrap, warm-start statistics."""
+"""Paper Tables 1-2: raw-sample violation statistics, two-level paired bootstraps, warm-start statistics."""
 from __future__ import annotations
 
 import math
@@ -93,74 +93,129 @@ def table1(samples: pd.DataFrame) -> dict:
     return {m: out[m] for m in ordered_methods(out)}
 
 
-def _weighted_q(sorted_v: np.ndarray, owner: np.ndarray, counts: np.ndarray, q: float) -> np.ndarray:
+def _weighted_q(sorted_v: np.ndarray, weights: np.ndarray, q: float) -> np.ndarray:
     """np.quantile(linear) of each bootstrap pool without building it.
 
     Args:
-        sorted_v: the method's violations, sorted [M]; owner: problem index of each [M];
-        counts: times each problem is drawn, per replicate [B, P]; q: the quantile.
+        sorted_v: the method's values, sorted [M]; weights: integer times each value is repeated in each
+            replicate's pool [B, M] (0 = left out); q: the quantile.
     Returns:
-        [B] quantiles of the pools in which value j is repeated counts[b, owner[j]] times.
+        [B] quantiles of the pools (NaN for an empty pool).
     """
-    cum = np.cumsum(counts[:, owner], axis=1)
+    cum = np.cumsum(weights, axis=1)
     n = cum[:, -1]
     h = (n - 1) * q
     lo = np.floor(h).astype(np.int64)
-    i_lo = (cum <= lo[:, None]).sum(1)
-    i_hi = (cum <= np.minimum(lo + 1, n - 1)[:, None]).sum(1)
-    return sorted_v[i_lo] + (h - lo) * (sorted_v[i_hi] - sorted_v[i_lo])
+    i_lo = np.minimum((cum <= lo[:, None]).sum(1), len(sorted_v) - 1)
+    i_hi = np.minimum((cum <= np.minimum(lo + 1, n - 1)[:, None]).sum(1), len(sorted_v) - 1)
+    out = sorted_v[i_lo] + (h - lo) * (sorted_v[i_hi] - sorted_v[i_lo])
+    return np.where(n > 0, out, np.nan)
 
 
 def _stat_fn(g: pd.DataFrame, problems: np.ndarray, stat: str, value: str):
-    """counts [B, P] -> stat of the bootstrap pools of one method (sufficient statistics per problem)."""
-    owner_all = np.searchsorted(problems, g.problem_id.to_numpy())
+    """(seed counts [B, S], problem counts [B, P]) -> stat of one method's bootstrap pools [B].
+
+    A row of seed s and problem p enters replicate b's pool seed_counts[b, s] * problem_counts[b, p] times,
+    so one function serves the problem-only bootstrap (seed counts all 1) and the two-level one.
+    Returns:
+        (the function, the method's sorted model seeds [S]).
+    """
+    seeds = np.sort(g.model_seed.unique())
+    p_own, s_own = np.searchsorted(problems, g.problem_id.to_numpy()), np.searchsorted(seeds, g.model_seed.to_numpy())
     v = g[value].to_numpy(float)
     if stat == "feasible_permille":
-        feas = np.bincount(owner_all, weights=(v < FEASIBLE_TOL), minlength=len(problems))
-        size = np.bincount(owner_all, minlength=len(problems)).astype(float)
-        return lambda c: 1000.0 * (c @ feas) / (c @ size)
+        cell = s_own * len(problems) + p_own
+        shape = (len(seeds), len(problems))
+        feas = np.bincount(cell, weights=(v < FEASIBLE_TOL), minlength=shape[0] * shape[1]).reshape(shape)
+        size = np.bincount(cell, minlength=shape[0] * shape[1]).reshape(shape).astype(float)
+
+        def fn(cs, cp):
+            return 1000.0 * np.einsum("bs,sp,bp->b", cs, feas, cp) / np.einsum("bs,sp,bp->b", cs, size, cp)
+        return fn, seeds
     if stat in _QUANTILES:
         fin = np.isfinite(v)
         order = np.argsort(v[fin], kind="stable")
-        sorted_v, owner = v[fin][order], owner_all[fin][order]
-        return lambda c: _weighted_q(sorted_v, owner, c, _QUANTILES[stat])
+        sorted_v, po, so = v[fin][order], p_own[fin][order], s_own[fin][order]
+        return (lambda cs, cp: _weighted_q(sorted_v, cs[:, so] * cp[:, po], _QUANTILES[stat])), seeds
     raise ValueError(f"stat must be one of {sorted(_QUANTILES) + ['feasible_permille']}, got {stat!r}")
 
 
+def _counts(idx: np.ndarray, n: int) -> np.ndarray:
+    """Draw indices [B, k] -> how often each of n items is drawn, per replicate [B, n]."""
+    b = len(idx)
+    return np.bincount((idx + n * np.arange(b)[:, None]).ravel(), minlength=b * n).reshape(b, n)
+
+
 def paired_bootstrap(samples: pd.DataFrame, *, a: str = "constrained", b: str = "vanilla", stat: str = "q25",
-                     n_boot: int = 2000, seed: int = 0, value: str = "violation", chunk: int = 250) -> dict:
-    """Problem-level paired bootstrap of stat(a) - stat(b) over the pooled samples (all seeds).
+                     n_boot: int = 2000, seed: int = 0, value: str = "violation", resample_seeds: bool = True,
+                     chunk: int = 250) -> dict:
+    """Paired bootstrap of stat(a) - stat(b) over the pooled samples of all model seeds.
+
+    Two levels (resample_seeds=True, the claims' interval): each replicate draws each method's model seeds
+    with replacement (independently: seed i of a and of b are different trainings), then the problems with
+    replacement (the same problems for both methods), and pools the rows of the drawn seeds at the drawn
+    problems. With resample_seeds=False only the problems are drawn: the interval *given these trained
+    models*, which ignores seed-to-seed spread. The problem draws are the same in both modes.
 
     Args:
-        samples: rows of both methods (problem_id, method and the value column).
+        samples: rows of both methods (problem_id, model_seed, method and the value column).
         a, b: the methods compared; stat: 'q25' or 'median' (a better if lower) or 'feasible_permille'
             (share of value < 1e-3, better if higher); value: the column the statistic is taken of.
         n_boot: replicates; seed: numpy Generator seed; chunk: replicates evaluated at once (memory).
     Returns:
         estimate (on the data), lo / hi (95 % percentile interval), p_a_better (share of replicates in
-        which a is better), n_problems, n_boot, stat, a, b.
+        which a is better), resampled ('seeds+problems' or 'problems'), n_problems, n_seeds_a, n_seeds_b,
+        n_boot, stat, a, b.
     """
     ga, gb = samples[samples.method == a], samples[samples.method == b]
     problems = np.intersect1d(ga.problem_id.unique(), gb.problem_id.unique())
-    base = {"stat": stat, "a": a, "b": b, "n_boot": int(n_boot), "n_problems": int(len(problems))}
+    base = {"stat": stat, "a": a, "b": b, "n_boot": int(n_boot), "n_problems": int(len(problems)),
+            "resampled": "seeds+problems" if resample_seeds else "problems"}
     if not len(problems):
-        return {**base, "estimate": None, "lo": None, "hi": None, "p_a_better": None}
+        return {**base, "n_seeds_a": 0, "n_seeds_b": 0, "estimate": None, "lo": None, "hi": None, "p_a_better": None}
     ga, gb = ga[ga.problem_id.isin(problems)], gb[gb.problem_id.isin(problems)]
-    fa, fb = _stat_fn(ga, problems, stat, value), _stat_fn(gb, problems, stat, value)
+    (fa, sa), (fb, sb) = _stat_fn(ga, problems, stat, value), _stat_fn(gb, problems, stat, value)
+    base.update(n_seeds_a=int(len(sa)), n_seeds_b=int(len(sb)))
     ones = np.ones((1, len(problems)), dtype=np.int64)
-    estimate = float((fa(ones) - fb(ones))[0])
+    estimate = float((fa(np.ones((1, len(sa))), ones) - fb(np.ones((1, len(sb))), ones))[0])
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(problems), size=(n_boot, len(problems)))
+    idx_p = rng.integers(0, len(problems), size=(n_boot, len(problems)))
+    idx_a = rng.integers(0, len(sa), size=(n_boot, len(sa)))
+    idx_b = rng.integers(0, len(sb), size=(n_boot, len(sb)))
     diffs = []
     for i in range(0, n_boot, chunk):
-        part = idx[i: i + chunk]
-        counts = np.bincount((part + len(problems) * np.arange(len(part))[:, None]).ravel(),
-                             minlength=len(part) * len(problems)).reshape(len(part), len(problems))
-        diffs.append(fa(counts) - fb(counts))
+        cp = _counts(idx_p[i: i + chunk], len(problems))
+        ca = _counts(idx_a[i: i + chunk], len(sa)) if resample_seeds else np.ones((len(cp), len(sa)), np.int64)
+        cb = _counts(idx_b[i: i + chunk], len(sb)) if resample_seeds else np.ones((len(cp), len(sb)), np.int64)
+        diffs.append(fa(ca, cp) - fb(cb, cp))
     d = np.concatenate(diffs)
-    lo, hi = np.quantile(d, [0.025, 0.975])
+    d = d[np.isfinite(d)]
+    lo, hi = np.quantile(d, [0.025, 0.975]) if len(d) else (None, None)
     better = d > 0 if stat == "feasible_permille" else d < 0
-    return {**base, "estimate": _f(estimate), "lo": _f(lo), "hi": _f(hi), "p_a_better": _f(better.mean())}
+    return {**base, "estimate": _f(estimate), "lo": _f(lo), "hi": _f(hi),
+            "p_a_better": _f(better.mean()) if len(d) else None}
+
+
+def seed_pair_wins(samples: pd.DataFrame, *, a: str = "constrained", b: str = "vanilla", stat: str = "q25",
+                   value: str = "violation") -> dict:
+    """How many (seed of a, seed of b) model pairs favour a, each pair compared on the problems both have.
+
+    Returns:
+        wins (pairs where a is strictly better), ties, pairs, and per_pair: [[seed_a, seed_b, stat_a - stat_b]].
+    """
+    ga, gb = samples[samples.method == a], samples[samples.method == b]
+    problems = np.intersect1d(ga.problem_id.unique(), gb.problem_id.unique())
+    if not len(problems):
+        return {"stat": stat, "a": a, "b": b, "wins": 0, "ties": 0, "pairs": 0, "per_pair": []}
+    ga, gb = ga[ga.problem_id.isin(problems)], gb[gb.problem_id.isin(problems)]
+    (fa, sa), (fb, sb) = _stat_fn(ga, problems, stat, value), _stat_fn(gb, problems, stat, value)
+    ones = lambda s: np.ones((len(s), len(problems)), dtype=np.int64)  # noqa: E731
+    per_a, per_b = fa(np.eye(len(sa), dtype=np.int64), ones(sa)), fb(np.eye(len(sb), dtype=np.int64), ones(sb))
+    diff = per_a[:, None] - per_b[None, :]
+    better = diff > 0 if stat == "feasible_permille" else diff < 0
+    return {"stat": stat, "a": a, "b": b, "wins": int(better.sum()), "ties": int((diff == 0).sum()),
+            "pairs": int(diff.size),
+            "per_pair": [[int(x), int(y), _f(diff[i, j])] for i, x in enumerate(sa) for j, y in enumerate(sb)]}
 
 
 def ci_excludes_zero(boot: dict) -> bool:
@@ -176,7 +231,8 @@ def table2(warm: pd.DataFrame) -> dict:
         warm: one row per warm start (method, converged, total_time_s, solve_wall_s, iterations, rel_objective).
     Returns:
         {method: {n, n_converged, converged_rate (over all runs), and over converged runs only:
-        time_mean, time_std (ddof 1), time_q25, time_median (total_time_s), solve_median (solve_wall_s),
+        time_mean, time_std (ddof 1), time_q25, time_median (total_time_s), sample_median (sampling time per
+        sample), solve_median and solve_mean (solve_wall_s),
         iterations_mean, iterations_median, rel_objective_mean, rel_objective_median,
         best_known_rate (share with rel_objective < 1e-3)}}; None where undefined.
     """
@@ -187,7 +243,8 @@ def table2(warm: pd.DataFrame) -> dict:
     stats = pd.DataFrame({
         "n_converged": g.size(), "time_mean": g.total_time_s.mean(), "time_std": g.total_time_s.std(ddof=1),
         "time_q25": g.total_time_s.quantile(0.25), "time_median": g.total_time_s.median(),
-        "solve_median": g.solve_wall_s.median(), "iterations_mean": g.iterations.mean(),
+        "sample_median": g.sample_time_s.median(), "solve_median": g.solve_wall_s.median(),
+        "solve_mean": g.solve_wall_s.mean(), "iterations_mean": g.iterations.mean(),
         "iterations_median": g.iterations.median(), "rel_objective_mean": g.rel_objective.mean(),
         "rel_objective_median": g.rel_objective.median(), "best_known_rate": g.at_best.mean(),
     }).reindex(n.index)
@@ -201,11 +258,11 @@ def table2(warm: pd.DataFrame) -> dict:
     return out
 
 
-def time_bootstraps(warm: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0) -> dict:
-    """Paired problem bootstraps of the median total time of converged warm starts.
+def time_bootstraps(warm: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0, resample_seeds: bool = True) -> dict:
+    """Paired bootstraps (two-level unless resample_seeds=False) of the median total time of converged warm starts.
 
     Args:
-        warm: warm-start rows (problem_id, method, converged, total_time_s).
+        warm: warm-start rows (problem_id, model_seed, method, converged, total_time_s).
     Returns:
         {"<a>_vs_<b>": paired_bootstrap result} for constrained/vanilla vs uniform and constrained vs vanilla,
         for the pairs whose methods are both present.
@@ -213,8 +270,45 @@ def time_bootstraps(warm: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0) ->
     ok = warm[warm.converged.astype(bool)]
     have = set(ok.method)
     pairs = [("constrained", "uniform"), ("vanilla", "uniform"), ("constrained", "vanilla")]
-    return {f"{a}_vs_{b}": paired_bootstrap(ok, a=a, b=b, stat="median", value="total_time_s", n_boot=n_boot, seed=seed)
+    return {f"{a}_vs_{b}": paired_bootstrap(ok, a=a, b=b, stat="median", value="total_time_s", n_boot=n_boot,
+                                            seed=seed, resample_seeds=resample_seeds)
             for a, b in pairs if a in have and b in have}
+
+
+def candidate_batches(warm: pd.DataFrame, ks=(1, 5, 10)) -> dict:
+    """What a user gets from a batch of k candidates per problem, sampled together and solved in parallel.
+
+    Per (method, model seed, problem) the first k starts (sample_idx < k) form one batch. Time to the first
+    converged candidate = k x the sampling time per sample (the batch is sampled at once; its amortised cost)
+    + the shortest solve wall time among the converged candidates. Best objective = the lowest objective
+    among the converged candidates, relative to the best known.
+
+    Args:
+        warm: warmstart.parquet rows; ks: batch sizes (those above the samples per problem are skipped).
+    Returns:
+        {method: {"<k>": {n_batches, any_converged_rate, time_to_first_median, time_to_first_mean,
+        best_rel_objective_mean, best_rel_objective_median, at_best_rate}}}; times over batches with a
+        converged candidate, at_best_rate over all batches.
+    """
+    w = warm.assign(converged=warm.converged.astype(bool))
+    out: dict = {m: {} for m in ordered_methods(w.method.unique())}
+    for k in ks:
+        sel = w[w.sample_idx < k]
+        if not len(sel) or sel.groupby(["method", "model_seed", "problem_id"]).size().max() < k:
+            continue
+        sel = sel.assign(wall_ok=sel.solve_wall_s.where(sel.converged), obj_ok=sel.objective.where(sel.converged))
+        g = sel.groupby(["method", "model_seed", "problem_id"])
+        batch = pd.DataFrame({"any": g.converged.any(), "t_sample": g.sample_time_s.first() * k,
+                              "wall": g.wall_ok.min(), "obj": g.obj_ok.min(), "best": g.best_known.first()})
+        batch["t_first"] = batch.t_sample + batch.wall
+        batch["rel"] = batch.obj / batch.best - 1.0
+        for m, d in batch.groupby(level="method"):
+            ok = d[d["any"]]
+            out[m][str(k)] = {"n_batches": int(len(d)), "any_converged_rate": _f(d["any"].mean()),
+                              "time_to_first_median": _f(ok.t_first.median()), "time_to_first_mean": _f(ok.t_first.mean()),
+                              "best_rel_objective_mean": _f(ok.rel.mean()), "best_rel_objective_median": _f(ok.rel.median()),
+                              "at_best_rate": _f((d.rel < BEST_KNOWN_TOL).mean())}
+    return out
 
 
 def table1_frame(t1: dict) -> pd.DataFrame:

@@ -1,14 +1,10 @@
-"""The report: paper-vs-ours Tables 1-2, the paper's claims checked against our numbers, and the figures."""
+"""The report's text: paper-vs-ours Tables 1-2, the paper's claims judged with two-level intervals, val numbers."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
-import pandas as pd
 
-from .evaluate import ci_excludes_zero, ecdf, ordered_methods
-from .io import new_figure, save_figure
-from .problems import FEASIBLE_TOL
+from .evaluate import ci_excludes_zero, ordered_methods
+from .figures import METHOD_LABELS, PROBLEM_LABELS
 
 # The paper's Table 1 (raw-sample violation V; feasible ratio in per mille), spec §7.
 PAPER_TABLE1 = {
@@ -28,9 +24,6 @@ PAPER_TABLE2 = {
                "vanilla": {"time_mean": 18.82, "time_std": 14.33, "time_q25": 8.77, "time_median": 15.61},
                "uniform": {"time_mean": 46.17, "time_std": 20.63, "time_q25": 29.62, "time_median": 43.54}},
 }
-PROBLEM_LABELS = {"tabletop": "Tabletop", "twocar": "Two-car"}
-METHOD_LABELS = {"constrained": "Constr. Diff.", "vanilla": "Diffusion", "uniform": "Uniform"}
-METHOD_COLORS = {"constrained": "tab:blue", "vanilla": "tab:orange", "uniform": "tab:gray"}
 CLAIMS = {"a": "constrained has a lower 25 %-quantile of V than vanilla",
           "b": "constrained has a higher feasible ratio than vanilla",
           "c": "both diffusion models warm-start faster (median time) than uniform",
@@ -117,9 +110,89 @@ def markdown_table2(t2: dict, problems) -> str:
     return "\n".join(rows)
 
 
+def markdown_table2_parts(t2: dict, problems) -> str:
+    """Table 2 taken apart (ours only): sampling, solve, iterations, convergence, objective vs the best known.
+
+    Args:
+        t2: {problem: {method: table2 stats}}; problems: the row order.
+    Returns:
+        a markdown table; times are medians over converged runs.
+    """
+    rows = ["| Problem | Method | Sampling / sample [ms] | Solve wall [s] | Iterations | Converged | "
+            "Objective / best known − 1 (mean) | At best known |", "|---|---|---|---|---|---|---|---|"]
+    for p in problems:
+        for m, d in t2.get(p, {}).items():
+            ms = None if d.get("sample_median") is None else 1000 * d["sample_median"]
+            rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {num(ms)} | {num(d.get('solve_median'), 3)} | "
+                        f"{num(d.get('iterations_median'), 0)} | {num(100 * (d.get('converged_rate') or 0), 1)} % | "
+                        f"{num(d.get('rel_objective_mean'), 4)} | {num(100 * (d.get('best_known_rate') or 0), 1)} % |")
+    return "\n".join(rows)
+
+
+def markdown_candidates(cands: dict, problems) -> str:
+    """What a user gets from k candidates solved in parallel (evaluate.candidate_batches), per problem.
+
+    Args:
+        cands: {problem: {method: {"<k>": stats}}}; problems: the row order.
+    Returns:
+        a markdown table, one row per problem, method and k.
+    """
+    rows = ["| Problem | Method | k | Any converged | Time to first converged, median [s] | "
+            "Best objective / best known − 1 (mean) | Best known reached |", "|---|---|---|---|---|---|---|"]
+    for p in problems:
+        for m, by_k in cands.get(p, {}).items():
+            for k, d in by_k.items():
+                rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {k} | "
+                            f"{num(100 * (d.get('any_converged_rate') or 0), 1)} % | {num(d.get('time_to_first_median'), 3)} | "
+                            f"{num(d.get('best_rel_objective_mean'), 4)} | {num(100 * (d.get('at_best_rate') or 0), 1)} % |")
+    return "\n".join(rows)
+
+
+def markdown_val(val: dict, problems) -> str:
+    """How the recipe was decided: Table 1 on the val problems, with the two-level intervals.
+
+    Args:
+        val: {problem: tables/val/<problem>/table1.json contents}; problems: the order.
+    Returns:
+        markdown: one table of pooled val statistics and one line of intervals per problem.
+    """
+    rows = ["| Problem | Method | Mean(±STD) | 25%-Quantile | Feasible Ratio | n |", "|---|---|---|---|---|---|"]
+    lines = []
+    for p in problems:
+        t = val.get(p)
+        if not t:
+            continue
+        for m, d in t["table1"].items():
+            d = d["pooled"]
+            rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {_pm(d, 'mean', 'std')} | "
+                        f"{num(d.get('q25'))} | {num(d.get('feasible_permille'), 1)}‰ | {d.get('n')} |")
+        for stat, unit in (("q25", ""), ("feasible_permille", "‰")):
+            b = t["bootstrap"].get(stat)
+            if b:
+                lines.append(f"- {PROBLEM_LABELS.get(p, p)}, {stat}: {_ci_text(b, unit)}"
+                             + _extra_text(None, t.get("seed_pairs", {}).get(stat)) + ".")
+    return "\n".join(rows + [""] + lines)
+
+
 def _ci_text(b: dict, unit: str = "") -> str:
-    return (f"Δ = {num(b['estimate'], 3)}{unit}, 95 % CI [{num(b['lo'], 3)}, {num(b['hi'], 3)}]{unit} over "
-            f"{b['n_problems']} problems ({b['n_boot']} problem resamples), P({b['a']} better) = {num(b['p_a_better'])}")
+    """One interval in words: the difference, its 95 % CI and what was resampled."""
+    if b.get("resampled", "seeds+problems") == "problems":
+        over = f"given these trained models ({b['n_problems']} problems resampled)"
+    else:
+        over = (f"resampling {b.get('n_seeds_a', '?')} × {b.get('n_seeds_b', '?')} model seeds and "
+                f"{b['n_problems']} problems")
+    return (f"Δ = {num(b['estimate'], 3)}{unit}, 95 % CI [{num(b['lo'], 3)}, {num(b['hi'], 3)}]{unit} {over}, "
+            f"{b['n_boot']} replicates, P({b['a']} better) = {num(b['p_a_better'])}")
+
+
+def _extra_text(given: dict | None, pairs: dict | None, unit: str = "") -> str:
+    """The problem-only interval and the seed-pair wins, appended to a claim's text."""
+    out = ""
+    if given and given.get("estimate") is not None:
+        out += f"; {_ci_text(given, unit)}"
+    if pairs and pairs.get("pairs"):
+        out += f"; seed pairs favouring {pairs['a']}: {pairs['wins']}/{pairs['pairs']}"
+    return out
 
 
 def _directional(b: dict | None, better_negative: bool) -> str:
@@ -131,24 +204,31 @@ def _directional(b: dict | None, better_negative: bool) -> str:
     return "supported" if (b["hi"] < 0) == better_negative else "not supported"
 
 
-def claims(t1: dict, boot: dict, t2: dict, tboot: dict) -> dict:
+def claims(t1: dict, boot: dict, t2: dict, tboot: dict, *, given: dict | None = None, pairs: dict | None = None,
+           tgiven: dict | None = None) -> dict:
     """The paper's claims (a)-(d) for one problem, each with a verdict and the numbers behind it.
 
+    The verdicts use the two-level (seeds + problems) intervals; the problem-only ones and the seed-pair
+    win counts are quoted beside them.
+
     Args:
-        t1: {method: pooled stats}; boot: {"q25": ..., "feasible_permille": ...} paired bootstraps;
-        t2: {method: table2 stats} ({} without warm starts); tboot: time_bootstraps(...) results.
+        t1: {method: pooled stats}; boot: {"q25": ..., "feasible_permille": ...} two-level paired bootstraps;
+        t2: {method: table2 stats} ({} without warm starts); tboot: time_bootstraps(...) results (two-level);
+        given, tgiven: the same bootstraps given the trained models; pairs: {stat: seed_pair_wins(...)}.
     Returns:
         {"a".."d": {"claim", "verdict" ('supported' | 'not supported' | 'inconclusive'), "text"}}.
     """
+    given, pairs, tgiven = given or {}, pairs or {}, tgiven or {}
     c, v = t1.get("constrained", {}), t1.get("vanilla", {})
     out = {}
     b = boot.get("q25")
     out["a"] = (_directional(b, True), f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
-                + (_ci_text(b) if b else "no bootstrap"))
+                + (_ci_text(b) if b else "no bootstrap") + _extra_text(given.get("q25"), pairs.get("q25")))
     b = boot.get("feasible_permille")
     text = (f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ "
             f"vs vanilla {num(v.get('feasible_permille'), 1)}‰; ")
-    text += _ci_text(b, "‰") if b else "no bootstrap"
+    text += (_ci_text(b, "‰") if b else "no bootstrap") + _extra_text(given.get("feasible_permille"),
+                                                                     pairs.get("feasible_permille"), "‰")
     if b and b.get("lo") == b.get("hi") == 0:
         text += " (no feasible samples to compare)"
     out["b"] = (_directional(b, False), text)
@@ -165,12 +245,11 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict) -> dict:
         bc, bv = tboot.get("constrained_vs_uniform"), tboot.get("vanilla_vs_uniform")
         verdicts = {_directional(bc, True), _directional(bv, True)}
         verdict = "supported" if verdicts == {"supported"} else "not supported" if "not supported" in verdicts else "inconclusive"
-        out["c"] = (verdict, f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}")
-    if not t2:
-        pass
-    elif set(few) & {"constrained", "vanilla"}:
+        out["c"] = (verdict, f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}"
+                    + _extra_text(tgiven.get("constrained_vs_uniform"), None, " s"))
+    if t2 and set(few) & {"constrained", "vanilla"}:
         out["d"] = ("inconclusive", medians + few_text)
-    else:
+    elif t2:
         lo_med = min(med["constrained"], med["vanilla"])
         rel = abs(med["constrained"] - med["vanilla"]) / lo_med
         b = tboot.get("constrained_vs_vanilla")
@@ -178,7 +257,8 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict) -> dict:
         verdict = "not supported" if rel > SIMILAR_TOL else "supported" if ci_rel <= SIMILAR_TOL else "inconclusive"
         text = (f"medians constrained {num(med['constrained'])} s vs vanilla {num(med['vanilla'])} s differ by "
                 f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
-                f"{num(100 * ci_rel, 1)} %" + ("" if b is None else f"; {_ci_text(b, ' s')}"))
+                f"{num(100 * ci_rel, 1)} %" + ("" if b is None else f"; {_ci_text(b, ' s')}")
+                + _extra_text(tgiven.get("constrained_vs_vanilla"), None, " s"))
         out["d"] = (verdict, text)
     return {k: {"claim": CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}
 
@@ -194,99 +274,6 @@ def markdown_claims(all_claims: dict) -> str:
         lines += ["", f"**{PROBLEM_LABELS.get(p, p)}**", ""]
         lines += [f"- ({k}) *{c['claim']}* — **{c['verdict']}**. {c['text']}." for k, c in all_claims[p].items()]
     return "\n".join(lines)
-
-
-# ---- figures ---------------------------------------------------------------------------------
-def _ecdf_axis(ax, groups: dict, *, xlabel: str, floor: float) -> None:
-    for m, v in groups.items():
-        x, y = ecdf(v, floor=floor)
-        ax.step(x, y, where="post", color=METHOD_COLORS.get(m), label=f"{METHOD_LABELS.get(m, m)} (n={len(x)})")
-    ax.set_xscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("empirical CDF")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-
-
-def violation_cdf_figure(samples: pd.DataFrame, path, *, title: str = "", floor: float = 1e-6) -> Path:
-    """ECDF of V per method (log x, V clipped at floor), the feasibility threshold dashed."""
-    fig = new_figure(figsize=(6, 4))
-    ax = fig.subplots()
-    groups = {m: samples.violation[samples.method == m].to_numpy() for m in ordered_methods(samples.method.unique())}
-    _ecdf_axis(ax, groups, xlabel=f"constraint violation V (clipped at {floor:g})", floor=floor)
-    ax.axvline(FEASIBLE_TOL, ls="--", color="k", lw=0.8)
-    ax.set_title(title)
-    return save_figure(fig, path)
-
-
-def violation_hist_figure(samples: pd.DataFrame, path, *, title: str = "", floor: float = 1e-6, bins: int = 40) -> Path:
-    """Histogram of log10 V per method (V clipped at floor)."""
-    fig = new_figure(figsize=(6, 4))
-    ax = fig.subplots()
-    logv = np.log10(np.clip(samples.violation.to_numpy(float), floor, None))
-    edges = np.linspace(np.nanmin(logv), np.nanmax(logv) + 1e-9, bins + 1)
-    for m in ordered_methods(samples.method.unique()):
-        ax.hist(logv[(samples.method == m).to_numpy()], bins=edges, histtype="step", lw=1.5,
-                color=METHOD_COLORS.get(m), label=METHOD_LABELS.get(m, m))
-    ax.axvline(np.log10(FEASIBLE_TOL), ls="--", color="k", lw=0.8)
-    ax.set_xlabel(f"log10 V (clipped at {floor:g})")
-    ax.set_ylabel("samples")
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
-
-
-def solve_time_cdf_figure(warm: pd.DataFrame, path, *, title: str = "") -> Path:
-    """ECDF of the total warm-start time of converged runs per method (log x)."""
-    fig = new_figure(figsize=(6, 4))
-    ax = fig.subplots()
-    ok = warm[warm.converged.astype(bool)]
-    groups = {m: ok.total_time_s[ok.method == m].to_numpy() for m in ordered_methods(warm.method.unique())}
-    _ecdf_axis(ax, groups, xlabel="sampling + solve time of converged runs [s]", floor=1e-4)
-    ax.set_title(title)
-    return save_figure(fig, path)
-
-
-def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed: int = 0, n_setups: int = 3) -> Path:
-    """The paper's Figs. 7-8: rows constrained / vanilla, columns the first test set-ups, all samples of one seed.
-
-    Args:
-        problem: the Problem (its plot draws the instance and trajectories); samples: rows with x;
-        p_by_id: {problem_id: p}; seed: the model seed shown; n_setups: columns.
-    Returns:
-        the written PNG path. Tabletop samples are blue when feasible, grey otherwise; two-car samples
-        use the problem's car colours, the feasible count is in each title.
-    """
-    rows = [m for m in ("constrained", "vanilla") if m in set(samples.method)]
-    s = samples[samples.method.isin(rows) & (samples.model_seed == seed)]
-    common = set.intersection(*(set(s.problem_id[s.method == m]) for m in rows)) if rows else set()
-    ids = sorted(common & set(p_by_id))[:n_setups]
-    fig = new_figure(figsize=(4 * max(len(ids), 1), 4 * max(len(rows), 1)))
-    axes = np.atleast_2d(fig.subplots(max(len(rows), 1), max(len(ids), 1), squeeze=False))
-    for i, m in enumerate(rows):
-        for j, pid in enumerate(ids):
-            g = s[(s.method == m) & (s.problem_id == pid)]
-            xs, feas = np.stack(g.x.to_numpy()), (g.violation < FEASIBLE_TOL).to_numpy()
-            kw = {"colors": ["tab:blue" if f else "0.55" for f in feas]} if problem.name == "tabletop" else {}
-            problem.plot(axes[i, j], p_by_id[pid], xs, **kw)
-            axes[i, j].set_title(f"{METHOD_LABELS.get(m, m)} · set-up {j + 1} (id {pid}) · "
-                                 f"{int(feas.sum())}/{len(feas)} feasible", fontsize=9)
-    return save_figure(fig, path)
-
-
-def gt_curves_figure(curves: dict, path) -> Path:
-    """Both problems' ground-truth violation curves side by side (paper Fig. 4): mean V, 2.5-97.5 % band, log y."""
-    fig = new_figure(figsize=(6 * max(len(curves), 1), 4))
-    axes = np.atleast_1d(fig.subplots(1, max(len(curves), 1), squeeze=False)[0])
-    for ax, (name, c) in zip(axes, curves.items()):
-        ax.fill_between(c.t, c.q025.clip(lower=1e-6), c.q975.clip(lower=1e-6), alpha=0.3, label="2.5-97.5 % of V")
-        ax.plot(c.t, c["mean"].clip(lower=1e-6), lw=1.5, label="mean V")
-        ax.set_yscale("log")
-        ax.set_xlabel("diffusion step k")
-        ax.set_ylabel("ground-truth violation V")
-        ax.set_title(PROBLEM_LABELS.get(name, name))
-        ax.legend(fontsize=8)
-    return save_figure(fig, path)
 
 
 def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict, solver: str = "") -> str:
@@ -312,9 +299,26 @@ def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict,
            "## Table 2 — warm-start time to a local optimum", "",
            f"Time = sampling time per sample + solver wall time, statistics over converged runs (ours: "
            f"{solver or 'our solver'}; paper: SNOPT, so absolute seconds are not comparable).", "",
-           markdown_table2(t2, problems), "", "## Claims", "",
-           "A directional claim is *supported* only if the 95 % problem-bootstrap CI of the difference excludes 0; "
-           "*inconclusive* when the CI covers 0 or there is too little data.", "", markdown_claims(all_claims), "",
+           markdown_table2(t2, problems), "",
+           "### Table 2 taken apart", "",
+           "Medians over converged runs; the solves of all methods ran interleaved in one seeded random order "
+           "(`solve_order` in warmstart.parquet), so drift in the machine's load is shared by every method.", "",
+           markdown_table2_parts(t2, problems), "",
+           "### A batch of k candidates per problem, solved in parallel", "",
+           "Per problem and model seed: time to the first converged candidate (k × sampling time per sample + the "
+           "shortest converged solve) and the best objective among the k.", "",
+           markdown_candidates({p: summary.get("candidates", {}).get(p, {}) for p in problems}, problems), "",
+           "## Claims", "",
+           "A directional claim is *supported* only if the 95 % CI of the two-level paired bootstrap (model seeds "
+           "with replacement, then problems, the same problems for both methods) excludes 0; *inconclusive* when "
+           "it covers 0 or there is too little data. The problem-only interval (*given these trained models*) "
+           "and the number of seed pairs that favour constrained are quoted beside it.", "",
+           markdown_claims(all_claims), "",
+           "## How the recipe was decided: the validation numbers", "",
+           "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "
+           "numbers above are reported once, never used to choose. The README's *How the recipe was decided* "
+           "lists the sweeps behind each param; this run's val numbers:", "",
+           markdown_val(summary.get("val", {}), problems), "",
            "## Figures", ""]
     out += [f"### {cap}\n\n![{cap}]({rel})\n" for cap, rel in figures.items()]
     return "\n".join(out)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import torch
 
@@ -59,13 +58,3 @@ def samples_table(problem: Problem, x: np.ndarray, p: np.ndarray, ids: np.ndarra
             "x": [row.tolist() for row in x], "violation": sum(terms.values()).numpy()}
     cols.update({f"v_{k}": v.numpy() for k, v in terms.items()})
     return pa.table(cols)
-
-
-def test_problems(problem: Problem, problems_df: pd.DataFrame, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first n test problems by id: (ids [n], p [n, P])."""
-    from .generate import params_from_table
-
-    test = problems_df[problems_df.split == "test"].sort_values("problem_id").head(n)
-    if len(test) < n:
-        raise ValueError(f"asked for {n} test problems, the data has {len(test)}")
-    return test.problem_id.to_numpy(), params_from_table(problem, test)

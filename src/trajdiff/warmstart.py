@@ -11,11 +11,19 @@ from .problems import FEASIBLE_TOL, Problem
 from .solve import SolverSpec, solve_many
 
 
-def pick_starts(samples: pd.DataFrame, *, n_problems: int, n_samples: int) -> pd.DataFrame:
-    """The first n_problems problems (by id) and the first n_samples samples of each, per method and seed."""
+def pick_starts(samples: pd.DataFrame, *, n_problems: int, n_samples: int, order_seed: int) -> pd.DataFrame:
+    """The first n_problems problems (by id) and the first n_samples samples of each, per method and seed,
+    in a seeded random solve order over all methods (column solve_order), so that drift in the machine's
+    load during the solves cannot favour one method.
+
+    Returns:
+        the selected rows sorted by solve_order (0, 1, ...): the order in which they are submitted.
+    """
     ids = np.sort(samples.problem_id.unique())[:n_problems]
     sel = samples[samples.problem_id.isin(ids) & (samples.sample_idx < n_samples)]
-    return sel.sort_values(["method", "model_seed", "problem_id", "sample_idx"]).reset_index(drop=True)
+    sel = sel.sort_values(["method", "model_seed", "problem_id", "sample_idx"]).reset_index(drop=True)
+    order = np.random.default_rng(order_seed).permutation(len(sel))
+    return sel.assign(solve_order=order.astype(np.int64)).sort_values("solve_order").reset_index(drop=True)
 
 
 def best_known(attempts: pd.DataFrame) -> pd.Series:
@@ -30,7 +38,8 @@ def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problem
     """Solve every start; time = sampling time per sample + solver wall time (measured in the worker).
 
     Args:
-        starts: rows of samples.parquet (problem_id, method, model_seed, sample_idx, x).
+        starts: rows of samples.parquet (problem_id, method, model_seed, sample_idx, x, solve_order), solved in
+            the order given (pick_starts: the interleaved solve order).
         problems: problems.parquet rows; sample_time: (method, seed) -> seconds per sample.
         reference: best known objective per problem_id (from the random-start data).
     Returns:
@@ -54,6 +63,7 @@ def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problem
     return pa.table({
         "problem_id": starts.problem_id.to_numpy(np.int64), "method": starts.method.tolist(),
         "model_seed": starts.model_seed.to_numpy(np.int64), "sample_idx": starts.sample_idx.to_numpy(np.int64),
+        "solve_order": starts.solve_order.to_numpy(np.int64),
         "converged": converged, "status": [r.status for r in res], "iterations": np.array([r.iterations for r in res], np.int64),
         "solve_cpu_s": np.array([r.cpu_s for r in res]), "solve_wall_s": wall, "sample_time_s": t_sample,
         "total_time_s": t_sample + wall, "objective": obj, "violation": V, "best_known": best,
