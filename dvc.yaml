@@ -98,7 +98,14 @@ stages:
       - data/${item.problem}/problems.parquet
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
-      - sampling
+      - sampling.guidance.${item.problem}
+      - sampling.rescale
+      - sampling.sampler
+      - sampling.ddim_steps
+      - sampling.use_ema
+      - sampling.batch_size
+      - sampling.seed
+      - sampling.precision
       - sample.${item.problem}
       - generate.${item.problem}.seed
     outs:

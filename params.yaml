@@ -33,8 +33,15 @@ loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
-sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000,
-  seed: 0, precision: fp32}
+sampling:
+  guidance: {tabletop: 4.0, twocar: 4.0}
+  rescale: 0.0
+  sampler: ddpm
+  ddim_steps: 50
+  use_ema: true
+  batch_size: 2000
+  seed: 0
+  precision: fp32
 sample:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

@@ -54,7 +54,15 @@ loss:                         # per variant: vanilla has no options; constrained
     guide_scale: 6.0
     guide_rescale: 0.7
 
-sampling: {guidance: 4.0, rescale: 0.0, sampler: ddpm, ddim_steps: 50, use_ema: true, batch_size: 2000, seed: 0, precision: fp32}
+sampling:                     # guidance = the CFG weight w, per problem (a sweep of one leaves the other cached)
+  guidance: {tabletop: 4.0, twocar: 4.0}
+  rescale: 0.0
+  sampler: ddpm
+  ddim_steps: 50
+  use_ema: true
+  batch_size: 2000
+  seed: 0
+  precision: fp32
 
 sample:                       # Table 1 on test; the same statistics on val problems decide recipes
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

@@ -70,6 +70,7 @@ def test_cross_section_rules_are_checked():
     ("problems", ["tabletop", "tabletop"], "problems must be unique"),
 ])
 def test_seeds_and_problems_are_unique(key, value, needle):
+    """Duplicated seeds would count a model twice in Table 1 (DVC's matrix would collapse them)."""
     raw = render_profile("smoke")
     raw[key] = value
     with pytest.raises(ParamsError) as err:
@@ -82,3 +83,17 @@ def test_unknown_profile_and_missing_file(tmp_path):
         render_profile("huge")
     with pytest.raises(ParamsError, match="params file not found"):
         load_params(tmp_path / "nope.yaml")
+
+
+@pytest.mark.parametrize("guidance, needle", [
+    ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
+    ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
+    ({"tabletop": 4.0, "twocar": float("inf")}, "must be finite and >= 0"),
+    ({"tabletop": -1.0, "twocar": 1.0}, "must be finite and >= 0"),
+])
+def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
+    raw = render_profile("smoke")
+    raw["sampling"]["guidance"] = guidance
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)

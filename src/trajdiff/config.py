@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 from pathlib import Path
 from typing import Literal
 
@@ -115,7 +116,7 @@ class LossParams(_Strict):
 
 
 class SamplingParams(_Strict):
-    guidance: float = Field(ge=0)
+    guidance: dict[str, float] = Field(min_length=1, description="CFG weight w per problem (paper: 4)")
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
     ddim_steps: int = Field(ge=1)
@@ -161,6 +162,14 @@ class Params(_Strict):
                 raise ValueError(f"{key} must be unique, got {values}")
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
+        unknown = sorted(set(self.sampling.guidance) - set(PROBLEM_NAMES))
+        if unknown:
+            raise ValueError(f"sampling.guidance has unknown problems {unknown}; allowed: {list(PROBLEM_NAMES)}")
+        missing = [p for p in self.problems if p not in self.sampling.guidance]
+        if missing:
+            raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
+        if any(not (w >= 0 and math.isfinite(w)) for w in self.sampling.guidance.values()):
+            raise ValueError(f"sampling.guidance weights must be finite and >= 0, got {self.sampling.guidance}")
         for section in ("problem", "generate", "sample", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:

@@ -80,7 +80,7 @@ def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_
         sample_s = time.perf_counter() - t0
     else:
         model, schedule, norm, config = load_trained(Path(model_path), problem, use_ema=use_ema)
-        cfg = SamplingParams(guidance=guidance, rescale=0.0, sampler=sampler, ddim_steps=ddim_steps, use_ema=use_ema,
+        cfg = SamplingParams(guidance={problem.name: guidance}, rescale=0.0, sampler=sampler, ddim_steps=ddim_steps, use_ema=use_ema,
                              batch_size=max(n_samples, 1), seed=seed, precision=precision)
         x0, _ = model_samples(problem, model, schedule, norm, p[None], n_samples=n_samples,
                               prediction=config["model"]["prediction"], cfg=cfg, generator=gen, progress=False)

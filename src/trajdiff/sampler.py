@@ -19,6 +19,7 @@ def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.nda
 
     Args:
         p: [n_problems, P] physical parameters of the unseen problems.
+        cfg: the sampling params; cfg.guidance[problem.name] is the CFG weight w.
     Returns:
         x [n_problems * n_samples, D] physical (problem-major order) and the sampling
         wall time per sample (batch time / batch size, summed over batches).
@@ -30,7 +31,7 @@ def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.nda
         yb = y[i: i + cfg.batch_size]
         t0 = time.perf_counter()
         xb = sample(model, schedule, yb, generator=generator, x_dim=problem.x_dim, prediction=prediction,
-                    guidance=cfg.guidance, rescale=cfg.rescale, sampler=cfg.sampler, ddim_steps=cfg.ddim_steps,
+                    guidance=cfg.guidance[problem.name], rescale=cfg.rescale, sampler=cfg.sampler, ddim_steps=cfg.ddim_steps,
                     precision=cfg.precision,
                     progress=progress)
         if xb.is_cuda:
