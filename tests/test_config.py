@@ -88,12 +88,32 @@ def test_unknown_profile_and_missing_file(tmp_path):
 @pytest.mark.parametrize("guidance, needle", [
     ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
     ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
-    ({"tabletop": 4.0, "twocar": float("inf")}, "must be finite and >= 0"),
-    ({"tabletop": -1.0, "twocar": 1.0}, "must be finite and >= 0"),
+    ({"tabletop": 4.0, "twocar": float("inf")}, "sampling.guidance.twocar: Input should be a finite number"),
+    ({"tabletop": -1.0, "twocar": 1.0}, "sampling.guidance.tabletop: Input should be greater than or equal to 0"),
 ])
 def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     raw = render_profile("smoke")
     raw["sampling"]["guidance"] = guidance
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+
+
+@pytest.mark.parametrize("path, value, needle", [
+    (("model", "cond_hidden"), [0, 64], "model.cond_hidden.0: Input should be greater than or equal to 1"),
+    (("model", "mults"), [0, 2], "model.mults.0: Input should be greater than or equal to 1"),
+    (("sampling", "ddim_steps"), 600, "sampling.ddim_steps=600 exceeds model.diffusion_steps=500"),
+    (("train", "epochs"), True, "train.epochs: Value error, expected a number, got True"),
+    (("generate", "tabletop", "dedupe_tol"), float("inf"), "generate.tabletop.dedupe_tol: Input should be a finite number"),
+    (("loss", "constrained", "lam"), float("inf"), "loss.constrained.lam: Input should be a finite number"),
+    (("loss", "constrained", "lam"), float("nan"), "loss.constrained.lam: Input should be a finite number"),
+])
+def test_values_that_used_to_pass_silently_are_errors(path, value, needle):
+    raw = render_profile("smoke")
+    node = raw
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
     with pytest.raises(ParamsError) as err:
         validate(raw)
     assert needle in str(err.value)

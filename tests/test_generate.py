@@ -108,4 +108,5 @@ def test_bad_params_stop_the_stage_with_the_key_named(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0
     assert "generate.tabletop.n_train" in out.stderr and "greater than or equal to 1" in out.stderr
+    assert "Traceback" not in out.stderr                  # the message only
     assert not (proj / "data").exists()

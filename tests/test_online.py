@@ -1,6 +1,7 @@
 """Online solving: sample from a trained model, warm-start IPOPT, report distinct feasible optima."""
 from __future__ import annotations
 
+import re
 import subprocess
 
 import numpy as np
@@ -56,3 +57,30 @@ def test_cli_solves_from_uniform_starts_and_rejects_bad_input(tmp_path):
     missing = subprocess.run([exe, "solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args,
                               "--model", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=300)
     assert missing.returncode == 2 and "model file not found" in missing.stderr
+
+
+@pytest.mark.parametrize("goal, obstacles, needle", [
+    ((12.0, 9.0), OBSTACLES, "off the table"),
+    ((float("nan"), 9.0), OBSTACLES, "must be finite"),
+    ((9.0, 9.0), [(5.0, 5.0, 0.5), *OBSTACLES[1:]], "covers the start (5.0, 5.0)"),
+    ((9.0, 9.0), [(8.9, 9.0, 0.3), *OBSTACLES[1:]], "covers the goal (9.0, 9.0)"),
+])
+def test_make_params_names_what_is_wrong(goal, obstacles, needle):
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        make_params(get_problem("tabletop"), goal=goal, obstacles=obstacles)
+
+
+def test_make_params_two_car_obstacle_on_a_car_start():
+    with pytest.raises(ValueError, match=re.escape("covers the car 1 start (10.0, 10.0)")):
+        make_params(get_problem("twocar"), obstacles=[(10.0, 10.0, 0.5), (5.0, 5.0, 0.5)])
+
+
+@pytest.mark.parametrize("flag, value", [("--samples", "0"), ("--samples", "-3"), ("--workers", "0"),
+                                         ("--guidance", "nan"), ("--ddim-steps", "0")])
+def test_cli_rejects_bad_counts_with_a_message(flag, value):
+    from trajdiff.cli import main
+
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    with pytest.raises(SystemExit) as err:
+        main(["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, flag, value])
+    assert err.value.code == 2

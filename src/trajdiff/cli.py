@@ -2,11 +2,34 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 from pathlib import Path
 
 from .config import PROFILES, ParamsError, write_profile
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {n}")
+    return n
+
+
+def _weight(text: str) -> float:
+    """argparse type: a finite float >= 0."""
+    try:
+        w = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (w >= 0 and math.isfinite(w)):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
+    return w
 
 
 def _solve(args) -> int:
@@ -47,12 +70,12 @@ def main(argv=None) -> int:
     s.add_argument("--obstacle", nargs=3, type=float, action="append", metavar=("X", "Y", "R"),
                    help="an obstacle disc; repeat for each (tabletop 4, twocar 2)")
     s.add_argument("--model", default="uniform", help="train-stage model file, an MLflow runs:/ URI, or 'uniform'")
-    s.add_argument("--samples", type=int, default=16)
-    s.add_argument("--workers", type=int, default=1, help="1 = solve in this process (fastest first solution)")
-    s.add_argument("--guidance", type=float, default=4.0)
-    s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm")
-    s.add_argument("--ddim-steps", type=int, default=50)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--samples", type=_positive_int, default=16, help="candidates to sample and solve (>= 1)")
+    s.add_argument("--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)")
+    s.add_argument("--guidance", type=_weight, default=4.0, help="CFG weight w (>= 0; the paper: 4)")
+    s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm", help="reverse process")
+    s.add_argument("--ddim-steps", type=_positive_int, default=50, help="DDIM steps (>= 1)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
     s.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")

@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import argparse
 import copy
-import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 PROBLEM_NAMES = ("tabletop", "twocar")
 VARIANTS = ("vanilla", "constrained")
@@ -21,7 +20,19 @@ class ParamsError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """Unknown keys, NaN / inf, and true / false where a number belongs are errors, not silent conversions."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_as_number(cls, value, info):
+        if isinstance(value, bool) and cls.model_fields[info.field_name].annotation in (int, float):
+            raise ValueError(f"expected a number, got {value!r}")
+        return value
+
+
+PositiveInt = Annotated[int, Field(ge=1)]
 
 
 # ---- per-problem sections ----------------------------------------------------------------
@@ -71,10 +82,10 @@ class ModelParams(_Strict):
     prediction: Literal["eps", "v"]
     diffusion_steps: int = Field(ge=2, le=10_000)
     base_width: int = Field(ge=4)
-    mults: tuple[int, ...] = Field(min_length=1)
+    mults: tuple[PositiveInt, ...] = Field(min_length=1, description="U-Net channel multipliers, each >= 1")
     mlp_width: int = Field(ge=8)
     mlp_blocks: int = Field(ge=1)
-    cond_hidden: tuple[int, int]
+    cond_hidden: tuple[PositiveInt, PositiveInt] = Field(description="condition MLP widths, each >= 1")
     null_token: Literal["learned", "zeros"]
 
 
@@ -116,7 +127,7 @@ class LossParams(_Strict):
 
 
 class SamplingParams(_Strict):
-    guidance: dict[str, float] = Field(min_length=1, description="CFG weight w per problem (paper: 4)")
+    guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(min_length=1, description="CFG weight w per problem (paper: 4)")
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
     ddim_steps: int = Field(ge=1)
@@ -162,14 +173,15 @@ class Params(_Strict):
                 raise ValueError(f"{key} must be unique, got {values}")
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
+        if self.sampling.ddim_steps > self.model.diffusion_steps:
+            raise ValueError(f"sampling.ddim_steps={self.sampling.ddim_steps} exceeds model.diffusion_steps="
+                             f"{self.model.diffusion_steps}")
         unknown = sorted(set(self.sampling.guidance) - set(PROBLEM_NAMES))
         if unknown:
             raise ValueError(f"sampling.guidance has unknown problems {unknown}; allowed: {list(PROBLEM_NAMES)}")
         missing = [p for p in self.problems if p not in self.sampling.guidance]
         if missing:
             raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
-        if any(not (w >= 0 and math.isfinite(w)) for w in self.sampling.guidance.values()):
-            raise ValueError(f"sampling.guidance weights must be finite and >= 0, got {self.sampling.guidance}")
         for section in ("problem", "generate", "sample", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:

@@ -47,20 +47,45 @@ class OnlineResult:
         return "\n".join(lines)
 
 
+def _fixed_points(problem: Problem, goal) -> dict[str, np.ndarray]:
+    """The points an obstacle must keep clear of: the start(s) and goal(s), by name."""
+    xy = lambda pt: f"({float(pt[0]):.1f}, {float(pt[1]):.1f})"  # noqa: E731
+    if problem.name == "tabletop":
+        from .problems.tabletop import START
+        return {f"start {xy(START)}": START, f"goal {xy(goal)}": np.asarray(goal, float)}
+    from .problems.twocar import GOALS, STARTS
+    return {**{f"car {c} start {xy(s)}": s for c, s in enumerate(STARTS)},
+            **{f"car {c} goal {xy(g)}": g for c, g in enumerate(GOALS)}}
+
+
 def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
-    """The parameter vector p of an instance given in physical units (tabletop needs a goal)."""
+    """The parameter vector p of an instance given in physical units (tabletop needs a goal).
+
+    Raises:
+        ValueError: naming what is wrong: a count, a non-finite number, a radius <= 0, a tabletop goal off
+            the table, or an obstacle (inflated by the agent radius) that covers a start or a goal.
+    """
     obs = np.asarray(obstacles, float).reshape(-1, 3)
     if obs.shape[0] != problem.n_obstacles:
         raise ValueError(f"{problem.name} needs exactly {problem.n_obstacles} obstacles (x y r), got {obs.shape[0]}")
+    if not np.isfinite(obs).all() or (goal is not None and not np.isfinite(np.asarray(goal, float)).all()):
+        raise ValueError("goal and obstacles must be finite numbers (got NaN or inf)")
     if (obs[:, 2] <= 0).any():
         raise ValueError("obstacle radii must be positive")
     if problem.name == "tabletop":
+        from .problems.tabletop import TABLE
         if goal is None or len(goal) != 2:
             raise ValueError("tabletop needs --goal X Y")
-        return np.concatenate([np.asarray(goal, float), obs.ravel()])
-    if goal is not None:
+        if not all(TABLE[0] <= g <= TABLE[1] for g in goal):
+            raise ValueError(f"the goal ({goal[0]:g}, {goal[1]:g}) is off the table [{TABLE[0]:g}, {TABLE[1]:g}]²")
+    elif goal is not None:
         raise ValueError(f"{problem.name} has fixed goals; drop --goal")
-    return obs.ravel()
+    from .problems.base import AGENT_RADIUS
+    for i, (cx, cy, r) in enumerate(obs):
+        for name, pt in _fixed_points(problem, goal).items():
+            if np.hypot(cx - pt[0], cy - pt[1]) < r + AGENT_RADIUS:
+                raise ValueError(f"obstacle {i + 1} ({cx:g}, {cy:g}, r={r:g}) covers the {name}: no feasible path")
+    return np.concatenate([np.asarray(goal, float), obs.ravel()]) if problem.name == "tabletop" else obs.ravel()
 
 
 def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_samples: int = 16,

@@ -5,9 +5,18 @@ import os
 
 import torch
 
-from .config import Params, load_params
+from .config import Params, ParamsError
+from .config import load_params as _load_params
 from .problems import Problem, get_problem
 from .solve import SolverSpec
+
+
+def load_params(path: str = "params.yaml") -> Params:
+    """params.yaml validated, for a stage script: a bad value stops it with the message only (exit code 1)."""
+    try:
+        return _load_params(path)
+    except ParamsError as err:
+        raise SystemExit(f"{path}: {err}") from None
 
 
 def problem_from(params: Params, name: str) -> Problem:
