@@ -5,6 +5,7 @@ import contextlib
 import hashlib
 import math
 import os
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -16,15 +17,35 @@ EXPERIMENT = os.environ.get("TRAJDIFF_MLFLOW_EXPERIMENT", "trajdiff")
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch call
 
 
-def tracking_uri(root: Path = PROJECT_ROOT) -> str:
+def tracking_uri(root: Path | None = None) -> str:
     """MLFLOW_TRACKING_URI if set, else an absolute sqlite store at the project root."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(root).resolve() / 'mlflow.db'}"
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(root or PROJECT_ROOT).resolve() / 'mlflow.db'}"
+
+
+# An unreachable tracking server must fail a stage in seconds, not after MLflow's default ~4 minutes of
+# retries: few retries, short back-off and timeout (the user's own settings win).
+HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+                 "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "6"}
+
+
+class TrackingError(RuntimeError):
+    """The MLflow store cannot be used; the message names the URI and what to do."""
 
 
 def git_commit(root: Path | None = None) -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path.cwd(), capture_output=True, text=True, timeout=10)
         return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def git_dirty(root: Path | None = None) -> str:
+    """'true' when tracked files differ from the commit, 'false' when not, 'unknown' outside git."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root or Path.cwd(),
+                             capture_output=True, text=True, timeout=10)
+        return "unknown" if out.returncode else str(bool(out.stdout.strip())).lower()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -91,19 +112,78 @@ class StageRun:
 
 
 def _client():
+    for key, value in HTTP_DEFAULTS.items():
+        os.environ.setdefault(key, value)
     from mlflow.tracking import MlflowClient
 
     return MlflowClient(tracking_uri=tracking_uri())
 
 
+def _local_path(uri: str) -> Path | None:
+    """The directory of a file: URI or plain path; None for remote stores (s3:, http:, ...)."""
+    if uri.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        return Path(unquote(urlparse(uri).path))
+    return None if "://" in uri else Path(uri)
+
+
+def artifact_root() -> str:
+    """Where the project's own store keeps artifacts: <project>/mlruns."""
+    return (PROJECT_ROOT.resolve() / "mlruns").as_uri()
+
+
 def _experiment_id(client) -> str:
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    if exp is not None:
-        return exp.experiment_id
+    uri = tracking_uri()
     try:
-        return client.create_experiment(EXPERIMENT)
-    except Exception:  # created concurrently by another stage
-        return client.get_experiment_by_name(EXPERIMENT).experiment_id
+        exp = client.get_experiment_by_name(EXPERIMENT)
+    except Exception as err:
+        raise TrackingError(f"MLflow tracking store {uri} is unreachable ({type(err).__name__}); check "
+                            f"MLFLOW_TRACKING_URI (unset it to use the project's sqlite store)") from None
+    own_store = not os.environ.get("MLFLOW_TRACKING_URI")
+    if exp is None:
+        try:
+            return client.create_experiment(EXPERIMENT, artifact_location=artifact_root() if own_store else None)
+        except Exception:  # created concurrently by another stage
+            return client.get_experiment_by_name(EXPERIMENT).experiment_id
+    where = _local_path(exp.artifact_location)
+    if own_store and where is not None and not where.resolve().is_relative_to(PROJECT_ROOT.resolve()):
+        raise TrackingError(f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
+                            f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
+                            f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside")
+    return exp.experiment_id
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def fail_stale_runs(client, exp_id: str, tags: dict, new_run: str) -> list[str]:
+    """Mark FAILED the RUNNING runs of the same stage (stage, problem, variant, seed) whose process is gone.
+
+    A SIGKILLed stage cannot end its run; the next execution of that stage finds it. Only runs started on
+    this host by a process that no longer exists are touched, so a concurrent run elsewhere is left alone.
+    Returns:
+        the run ids marked FAILED.
+    """
+    keys = ("stage", "problem", "variant", "seed")
+    filt = " and ".join([f"tags.{k} = '{tags[k]}'" for k in keys] + ["attributes.status = 'RUNNING'"])
+    stale = []
+    for r in client.search_runs([exp_id], filter_string=filt, max_results=100):
+        t = r.data.tags
+        if r.info.run_id == new_run or t.get("host") != socket.gethostname() or not t.get("pid", "").isdigit():
+            continue
+        if not _pid_alive(int(t["pid"])):
+            client.set_tag(r.info.run_id, "stale_marked_by", new_run)
+            client.set_terminated(r.info.run_id, "FAILED")
+            stale.append(r.info.run_id)
+    return stale
 
 
 def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
@@ -111,7 +191,7 @@ def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
     if found:
         return found[0].info.run_id
     tags = {"pipeline_id": pid, "kind": "pipeline", "profile": profile, "git_commit": git_commit(),
-            "mlflow.runName": f"pipeline {pid}"}
+            "mlflow.source.git.commit": git_commit(), "mlflow.runName": f"pipeline {pid}"}
     if os.environ.get("DVC_EXP_NAME"):
         tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
     return client.create_run(exp_id, tags=tags).info.run_id
@@ -122,19 +202,28 @@ def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", vari
               seed: int | str = "", name: str | None = None) -> Iterator[StageRun]:
     """A child run for one stage execution under the pipeline's parent run.
 
-    Tags: stage, problem, variant, seed, git commit, profile, pipeline id (and the DVC
-    experiment name when DVC sets one). The run ends FAILED if the body raises.
+    Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
+    pipeline id, host and pid (and the DVC experiment name when DVC sets one). The run ends FAILED if the body
+    raises; earlier runs of the same stage left RUNNING by a killed process are marked FAILED.
+    Raises:
+        TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
     """
     client = _client()
-    exp_id = _experiment_id(client)
+    try:
+        exp_id = _experiment_id(client)
+    except TrackingError as err:
+        raise SystemExit(f"mlflow: {err}") from None
     pid = pipeline_id()
     parent = _parent_run(client, exp_id, pid, profile)
+    commit = git_commit()
     tags = {"mlflow.parentRunId": parent, "stage": stage, "problem": problem, "variant": variant,
-            "seed": str(seed), "git_commit": git_commit(), "profile": profile, "pipeline_id": pid, "kind": "stage",
+            "seed": str(seed), "git_commit": commit, "mlflow.source.git.commit": commit, "git_dirty": git_dirty(),
+            "profile": profile, "pipeline_id": pid, "kind": "stage", "host": socket.gethostname(), "pid": str(os.getpid()),
             "mlflow.runName": name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")}
     if os.environ.get("DVC_EXP_NAME"):
         tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
     run_id = client.create_run(exp_id, tags=tags).info.run_id
+    fail_stale_runs(client, exp_id, tags, run_id)
     from mlflow.entities import Param
 
     flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]

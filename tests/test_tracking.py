@@ -1,0 +1,57 @@
+"""MLflow as a dependency: an unreachable store fails fast, killed stages' runs end FAILED, artifacts stay home."""
+import shutil
+import subprocess
+import time
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from trajdiff import tracking
+from trajdiff.tracking import EXPERIMENT, HTTP_DEFAULTS, TrackingError, stage_run
+
+
+def test_unreachable_server_fails_within_30_s_naming_the_uri(monkeypatch):
+    for key in HTTP_DEFAULTS:
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")   # discard port: nothing listens
+    t0 = time.monotonic()
+    with pytest.raises(SystemExit) as err:
+        with stage_run("train", profile="smoke", params={}):
+            pass
+    assert time.monotonic() - t0 < 30
+    assert "http://127.0.0.1:9 is unreachable" in str(err.value) and "MLFLOW_TRACKING_URI" in str(err.value)
+
+
+def test_run_left_running_by_a_killed_stage_is_marked_failed():
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    with stage_run("sample", profile="smoke", params={}, problem="tabletop", variant="vanilla", seed=0) as first:
+        pass
+    client = MlflowClient(tracking_uri=tracking.tracking_uri())
+    client.update_run(first.run_id, status="RUNNING")                  # as a SIGKILL leaves it ...
+    client.set_tag(first.run_id, "pid", str(dead.pid))                  # ... from a process that is gone
+    other = client.create_run(client.get_experiment_by_name(EXPERIMENT).experiment_id,
+                              tags={"stage": "sample", "problem": "tabletop", "variant": "vanilla", "seed": "0",
+                                    "host": "elsewhere", "pid": str(dead.pid)}).info.run_id
+    with stage_run("sample", profile="smoke", params={}, problem="tabletop", variant="vanilla", seed=0) as second:
+        pass
+    assert client.get_run(first.run_id).info.status == "FAILED"
+    assert client.get_run(first.run_id).data.tags["stale_marked_by"] == second.run_id
+    assert client.get_run(other).info.status == "RUNNING"                # another host's run is left alone
+    tags = client.get_run(second.run_id).data.tags
+    assert tags["mlflow.source.git.commit"] == tags["git_commit"] and tags["git_dirty"] in ("true", "false", "unknown")
+
+
+def test_artifacts_of_the_projects_own_store_stay_in_the_project(tmp_path, monkeypatch):
+    project = tmp_path / "copy"
+    project.mkdir()
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    monkeypatch.setattr(tracking, "PROJECT_ROOT", project)
+    with stage_run("report", profile="smoke", params={}) as run:
+        pass
+    client = MlflowClient(tracking_uri=tracking.tracking_uri())
+    assert client.get_run(run.run_id).info.artifact_uri.startswith((project.resolve() / "mlruns").as_uri())
+    shutil.copytree(project, tmp_path / "new")                          # a copied project, its store included
+    monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path / "new")
+    with pytest.raises(TrackingError, match="outside this project"):
+        tracking._experiment_id(MlflowClient(tracking_uri=tracking.tracking_uri()))
