@@ -1,0 +1,6 @@
+"""`python -m trajdiff`: the same command line as `trajdiff` (solve, profile)."""
+import sys
+
+from .cli import main
+
+sys.exit(main())
