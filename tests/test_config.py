@@ -109,11 +109,4 @@ def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     (("loss", "constrained", "lam"), float("nan"), "loss.constrained.lam: Input should be a finite number"),
 ])
 def test_values_that_used_to_pass_silently_are_errors(path, value, needle):
-    raw = render_profile("smoke")
-    node = raw
-    for key in path[:-1]:
-        node = node[key]
-    node[path[-1]] = value
-    with pytest.raises(ParamsError) as err:
-        validate(raw)
-    assert needle in str(err.value)
+    test_bad_params_name_the_key_and_what_is_allowed(path, value, needle)
