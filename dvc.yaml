@@ -17,7 +17,6 @@ stages:
         - data/${item}
         - metrics/generate/${item}_timings.parquet:
             cache: false
-      metrics:
         - metrics/generate/${item}.json:
             cache: false
 
@@ -37,13 +36,12 @@ stages:
         - gt/${item}/curve.parquet
         - gt/${item}/curve.png
         - gt/${item}/corruption.png
+        - metrics/gt_violation/${item}.json:
+            cache: false
       plots:
         - gt/${item}/curve.csv:
             x: t
             y: mean
-            cache: false
-      metrics:
-        - metrics/gt_violation/${item}.json:
             cache: false
 
   train:
@@ -66,13 +64,31 @@ stages:
     outs:
       - models/${item.problem}/${item.variant}-${item.seed}.pt
       - plots/train/${item.problem}-${item.variant}-${item.seed}.png
+      - metrics/train/${item.problem}-${item.variant}-${item.seed}.json:
+          cache: false
     plots:
       - plots/train/${item.problem}-${item.variant}-${item.seed}.csv:
           x: step
           y: l_diff
           cache: false
-    metrics:
-      - metrics/train/${item.problem}-${item.variant}-${item.seed}.json:
+
+  register:                   # each model into the MLflow Model Registry (the .pt file stays the source of truth)
+    matrix:
+      problem: ${problems}
+      variant: [vanilla, constrained]
+      seed: ${seeds}
+    cmd: python stages/register.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
+    deps:
+      - stages/register.py
+      - src/trajdiff/tracking.py
+      - src/trajdiff/models.py
+      - src/trajdiff/sampler.py
+      - models/${item.problem}/${item.variant}-${item.seed}.pt
+    params:
+      - generate.${item.problem}.seed
+      - profile
+    outs:
+      - metrics/register/${item.problem}-${item.variant}-${item.seed}.json:   # name, version, alias, run
           cache: false
 
   sample:                     # split val decides recipes; split test is reported (spec §6)
@@ -110,7 +126,6 @@ stages:
       - generate.${item.problem}.seed
     outs:
       - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
-    metrics:
       - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
           cache: false
 
@@ -133,7 +148,6 @@ stages:
       - generate.${item.problem}.seed
     outs:
       - samples/${item.split}/${item.problem}/uniform.parquet
-    metrics:
       - metrics/sample/${item.split}/${item.problem}/uniform.json:
           cache: false
 
@@ -178,8 +192,12 @@ stages:
       - tables/${item.split}/${item.problem}/table1.csv
       - tables/${item.split}/${item.problem}/violation_cdf.png
       - tables/${item.split}/${item.problem}/violation_hist.png
-    metrics:
-      - tables/${item.split}/${item.problem}/table1.json:
+      - tables/${item.split}/${item.problem}/table1.json:    # the whole Table 1 of this split
+          cache: false
+      - tables/${item.split}/${item.problem}/violation_log10_quantiles.csv:
+          cache: false
+    metrics:                  # the few numbers `dvc exp show` compares
+      - metrics/headline/${item.split}/${item.problem}.json:
           cache: false
 
   report:
@@ -202,7 +220,6 @@ stages:
     outs:
       - reports/report.md
       - reports/figures
-    metrics:
       - reports/summary.json:
           cache: false
 
@@ -213,4 +230,12 @@ plots:
       y:
         gt/tabletop/curve.csv: mean
         gt/twocar/curve.csv: mean
+  - violation_quantiles:      # the violation ECDFs, turned: `dvc plots diff` overlays experiments
+      template: linear
+      x: level
+      y:
+        tables/val/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
+        tables/val/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
+        tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
+        tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
   - reports/figures

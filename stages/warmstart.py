@@ -36,12 +36,11 @@ def main() -> None:
         out = Path("tables") / SPLIT / args.problem / "warmstart.parquet"
         write_parquet(table, out)
         df = table.to_pandas()
-        metrics = {}
+        metrics = {}  # the declared metric: two numbers per method (the report has the rest)
         for method, grp in df.groupby("method"):
             ok = grp[grp.converged]
-            metrics[method] = {"converged_rate": float(grp.converged.mean()), "n": int(len(grp)),
-                               "median_total_time_s": float(ok.total_time_s.median()) if len(ok) else None,
-                               "median_iterations": float(ok.iterations.median()) if len(ok) else None}
+            metrics[method] = {"converged_rate": float(grp.converged.mean()),
+                               "median_total_time_s": float(ok.total_time_s.median()) if len(ok) else None}
         write_json(metrics, Path("metrics/warmstart") / f"{args.problem}.json")
         run.log_metrics(metrics)
 

@@ -8,7 +8,7 @@ import pytest
 
 from conftest import BIN, run_cmd as _run
 STAGES = ("generate@tabletop", "gt_violation@tabletop", "train@tabletop-vanilla-0", "train@tabletop-constrained-0",
-          "sample@tabletop-constrained-0-val", "sample@tabletop-constrained-0-test", "sample_uniform@tabletop-val",
+          "register@tabletop-constrained-0", "sample@tabletop-constrained-0-val", "sample@tabletop-constrained-0-test", "sample_uniform@tabletop-val",
           "sample_uniform@tabletop-test", "evaluate@tabletop-val", "evaluate@tabletop-test", "warmstart@tabletop",
           "report")
 
@@ -42,8 +42,8 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     stages = [r for r in runs if r.data.tags.get("kind") == "stage"]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     assert {r.data.tags["mlflow.parentRunId"] for r in stages} == {parents[0].info.run_id}
-    assert {r.data.tags["stage"] for r in stages} == {"generate", "gt_violation", "train", "sample", "evaluate",
-                                                     "warmstart", "report"}
+    assert {r.data.tags["stage"] for r in stages} == {"generate", "gt_violation", "train", "register", "sample",
+                                                     "evaluate", "warmstart", "report"}
     assert all(r.info.status == "FINISHED" for r in stages)
     train = [r for r in stages if r.data.tags["stage"] == "train"]
     assert {r.data.tags["variant"] for r in train} == {"vanilla", "constrained"}
@@ -51,6 +51,11 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     assert all(r.data.params["loss.lam"] == "0.1" for r in train if r.data.tags["variant"] == "constrained")
     arts = [a.path for a in client.list_artifacts(train[0].info.run_id, "model")]
     assert arts and arts[0].endswith(".pt")
+
+
+def _leaves(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        yield from (_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"])
 
 
 @pytest.mark.slow
@@ -63,6 +68,10 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     assert "Running stage 'sample@tabletop-vanilla-0-val'" not in log
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
     assert "lam1" in show
+    metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]
+    leaves = {f"{f}:{k}" for f, d in metrics.items() for k in _leaves(d["data"])}
+    assert 0 < len(leaves) < 60                                  # what `dvc exp show` has as metric columns
+    assert "metrics/headline/val/tabletop.json:delta.q25.lo" in leaves
     from mlflow.tracking import MlflowClient
 
     from trajdiff.tracking import EXPERIMENT

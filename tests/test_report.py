@@ -175,6 +175,12 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert csv.method.tolist() == ["constrained", "vanilla", "uniform"] and T1_KEYS <= set(csv.columns)
         assert (out / "violation_cdf.png").stat().st_size > 0
         assert (out / "violation_hist.png").stat().st_size > 0
+        head = json.loads((tmp_path / "metrics/headline" / split / f"{name}.json").read_text())
+        assert set(head) == {"constrained", "vanilla", "delta"} and set(head["delta"]) == {"q25", "feasible_permille"}
+        assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
+        q = pd.read_csv(out / "violation_log10_quantiles.csv")
+        assert list(q.columns) == ["level", "constrained", "vanilla", "uniform"] and q.level.iloc[-1] == 1.0
+        assert (q.drop(columns="level").diff().iloc[1:] >= 0).all().all()           # quantiles rise with the level
     _run_stage(monkeypatch, "report.py")
 
     summary = json.loads((tmp_path / "reports" / "summary.json").read_text())

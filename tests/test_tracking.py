@@ -55,3 +55,37 @@ def test_artifacts_of_the_projects_own_store_stay_in_the_project(tmp_path, monke
     monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path / "new")
     with pytest.raises(TrackingError, match="outside this project"):
         tracking._experiment_id(MlflowClient(tracking_uri=tracking.tracking_uri()))
+
+
+@pytest.mark.slow
+def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path):
+    import mlflow.pyfunc
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from trajdiff.config import SamplingParams
+    from trajdiff.models import load_trained
+    from trajdiff.problems import get_problem
+    from trajdiff.sampler import model_samples
+    from trajdiff.tracking import download_registered_weights, register_model
+
+    model_file = project["dir"] / "models/tabletop/constrained-0.pt"
+    problem = get_problem("tabletop")
+    _, p = problem.sample_instances(2, 1_000_000)
+    with stage_run("register", profile="smoke", params={}) as run:
+        info = register_model(run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p,
+                              tags={"seed": 0})
+    assert info["model_uri"] == "models:/t-tabletop-constrained@seed-0" and info["version"] == 1
+    loaded = mlflow.pyfunc.load_model(info["model_uri"])
+    got = loaded.predict(pd.DataFrame(p, columns=[f"p{i}" for i in range(p.shape[1])]),
+                         params={"n_samples": 3, "seed": 5, "guidance": 4.0})
+    assert got.row.tolist() == [0, 0, 0, 1, 1, 1] and got.sample_idx.tolist() == [0, 1, 2] * 2
+    model, schedule, norm, config = load_trained(model_file, problem, use_ema=True)
+    cfg = SamplingParams(guidance={"tabletop": 4.0}, rescale=0.0, sampler="ddpm", ddim_steps=50, use_ema=True,
+                         batch_size=6, seed=5, precision="fp32")
+    want, _ = model_samples(problem, model, schedule, norm, p, n_samples=3, prediction=config["model"]["prediction"],
+                            cfg=cfg, generator=torch.Generator().manual_seed(5), progress=False)
+    np.testing.assert_array_equal(got[[f"x{i}" for i in range(problem.x_dim)]].to_numpy(), want)
+    weights = download_registered_weights(info["model_uri"], tmp_path)   # what `trajdiff solve` loads
+    assert weights.read_bytes() == model_file.read_bytes()

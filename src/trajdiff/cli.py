@@ -49,6 +49,10 @@ def _solve(args) -> int:
             from .tracking import download_model
 
             model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+        elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
+            from .tracking import download_registered_weights
+
+            model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
         if not model.exists():
             print(f"error: model file not found: {model}", file=sys.stderr)
             return 2
@@ -69,7 +73,7 @@ def main(argv=None) -> int:
     s.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), help="tabletop goal corner")
     s.add_argument("--obstacle", nargs=3, type=float, action="append", metavar=("X", "Y", "R"),
                    help="an obstacle disc; repeat for each (tabletop 4, twocar 2)")
-    s.add_argument("--model", default="uniform", help="train-stage model file, an MLflow runs:/ URI, or 'uniform'")
+    s.add_argument("--model", default="uniform", help="train-stage model file, an MLflow runs:/ or models:/<name>@<alias> URI, or 'uniform'")
     s.add_argument("--samples", type=_positive_int, default=16, help="candidates to sample and solve (>= 1)")
     s.add_argument("--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)")
     s.add_argument("--guidance", type=_weight, default=4.0, help="CFG weight w (>= 0; the paper: 4)")

@@ -316,6 +316,30 @@ def table1_frame(t1: dict) -> pd.DataFrame:
     return pd.DataFrame([{"method": m, **d["pooled"]} for m, d in t1.items()])
 
 
+def headline(t1: dict, boot: dict) -> dict:
+    """The few numbers an experiment comparison needs: per arm q25 and feasible ratio, and the two-level
+    constrained - vanilla intervals (metrics/headline/<split>/<problem>.json, the stage's declared metric)."""
+    out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")}
+           for m, d in t1.items() if m in ("constrained", "vanilla")}
+    out["delta"] = {s: {k: b[k] for k in ("estimate", "lo", "hi")} for s, b in boot.items()}
+    return out
+
+
+def log_violation_quantiles(samples: pd.DataFrame, *, levels: int = 101, floor: float = 1e-6) -> pd.DataFrame:
+    """log10 V at evenly spaced quantile levels, one column per method: the ECDF as a DVC plot can draw it.
+
+    Returns:
+        columns level (0..1) and one per method (log10 of V clipped below at floor).
+    """
+    q = np.linspace(0.0, 1.0, levels)
+    cols = {"level": q}
+    for m in ordered_methods(samples.method.unique()):
+        v = samples.violation[samples.method == m].to_numpy(float)
+        v = v[np.isfinite(v)]
+        cols[m] = np.log10(np.clip(np.quantile(v, q), floor, None)) if len(v) else np.full(levels, np.nan)
+    return pd.DataFrame(cols)
+
+
 def ecdf(v: np.ndarray, *, floor: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
     """Empirical CDF points (sorted values clipped below at floor for log axes, cumulative shares)."""
     v = np.asarray(v, float)

@@ -162,8 +162,8 @@ def markdown_val(val: dict, problems) -> str:
         t = val.get(p)
         if not t:
             continue
-        for m, d in t["table1"].items():
-            d = d["pooled"]
+        for m in ordered_methods(t["table1"]):
+            d = t["table1"][m]["pooled"]
             rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {_pm(d, 'mean', 'std')} | "
                         f"{num(d.get('q25'))} | {num(d.get('feasible_permille'), 1)}‰ | {d.get('n')} |")
         for stat, unit in (("q25", ""), ("feasible_permille", "‰")):

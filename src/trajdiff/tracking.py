@@ -245,3 +245,101 @@ def download_model(uri: str, dst: Path) -> Path:
     import mlflow.artifacts
 
     return Path(mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri()))
+
+
+# ---- models in the MLflow Model Registry ------------------------------------------------------
+PYFUNC_ARTIFACT = "weights"  # the train stage's .pt file inside the logged MLflow model
+
+
+def _sampler_model_class():
+    """The pyfunc wrapper, defined on first use so that importing this module does not import mlflow."""
+    import mlflow.pyfunc
+
+    class CandidateSampler(mlflow.pyfunc.PythonModel):
+        """predict(problem parameters) -> candidate solutions, from a train-stage model file.
+
+        Input: a DataFrame with one row per problem instance, columns p0..p{P-1} (physical parameters,
+        the order of data/<problem>/problems.parquet). Params: n_samples (per row), seed, guidance (CFG w).
+        Output: a DataFrame with columns row, sample_idx and x0..x{D-1} (physical units).
+        """
+
+        def load_context(self, context):
+            from .diffusion.train import load_checkpoint
+            from .models import load_trained
+            from .problems import get_problem
+
+            path = context.artifacts[PYFUNC_ARTIFACT]
+            config = load_checkpoint(path)["config"]
+            self.problem = get_problem(config["problem"], **config["problem_options"])
+            self.model, self.schedule, self.norm, self.config = load_trained(path, self.problem, use_ema=True)
+
+        def predict(self, context, model_input, params=None):
+            import numpy as np
+            import pandas as pd
+            import torch
+
+            from .config import SamplingParams
+            from .sampler import model_samples
+
+            params = {"n_samples": 10, "seed": 0, "guidance": 4.0, **(params or {})}
+            p = np.asarray(model_input[[f"p{i}" for i in range(self.problem.param_dim)]], dtype=float)
+            n = int(params["n_samples"])
+            cfg = SamplingParams(guidance={self.problem.name: float(params["guidance"])}, rescale=0.0, sampler="ddpm",
+                                 ddim_steps=50, use_ema=True, batch_size=max(len(p) * n, 1), seed=int(params["seed"]),
+                                 precision="fp32")
+            x, _ = model_samples(self.problem, self.model, self.schedule, self.norm, p, n_samples=n,
+                                 prediction=self.config["model"]["prediction"], cfg=cfg,
+                                 generator=torch.Generator().manual_seed(int(params["seed"])), progress=False)
+            out = pd.DataFrame(x, columns=[f"x{i}" for i in range(x.shape[1])])
+            out.insert(0, "sample_idx", np.tile(np.arange(n), len(p)))
+            out.insert(0, "row", np.repeat(np.arange(len(p)), n))
+            return out
+
+    return CandidateSampler
+
+
+def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, example_p, tags: dict) -> dict:
+    """Log a train-stage model file as an MLflow pyfunc model in `run` and register it as `name`@`alias`.
+
+    The .pt file stays the source of truth (DVC versions it); the registered model wraps a copy with the
+    network, schedule, normaliser and sampler, so mlflow.pyfunc.load_model("models:/<name>@<alias>").predict(p)
+    returns candidate solutions. Loading a pyfunc model unpickles its wrapper (code): use it for models you
+    trust; `trajdiff solve --model models:/...` only takes the weights-only .pt file out of it.
+
+    Args:
+        example_p: [k, P] physical parameters of a few instances (the input example and signature).
+    Returns:
+        {"name", "version", "alias", "model_uri", "run_id"}.
+    """
+    import mlflow
+    import numpy as np
+    import pandas as pd
+    from mlflow.models import infer_signature
+
+    example = pd.DataFrame(np.asarray(example_p, float), columns=[f"p{i}" for i in range(np.shape(example_p)[1])])
+    mlflow.set_tracking_uri(tracking_uri())
+    with mlflow.start_run(run_id=run.run_id):
+        sampler = _sampler_model_class()()
+        out_example = pd.DataFrame({"row": [0], "sample_idx": [0], "x0": [0.0]})
+        signature = infer_signature(example, out_example, params={"n_samples": 10, "seed": 0, "guidance": 4.0})
+        info = mlflow.pyfunc.log_model(name="pyfunc", python_model=sampler, artifacts={PYFUNC_ARTIFACT: str(model_file)},
+                                       signature=signature, input_example=example, pip_requirements=["trajdiff"],
+                                       registered_model_name=name, await_registration_for=0)
+    client = run.client
+    version = info.registered_model_version
+    client.set_registered_model_alias(name, alias, version)
+    for k, v in tags.items():
+        client.set_model_version_tag(name, version, k, str(v))
+    return {"name": name, "version": int(version), "alias": alias, "model_uri": f"models:/{name}@{alias}",
+            "run_id": run.run_id}
+
+
+def download_registered_weights(uri: str, dst: Path) -> Path:
+    """The weights-only .pt file of a registered model (models:/<name>@<alias> or models:/<name>/<version>)."""
+    import mlflow.artifacts
+
+    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri()))
+    found = sorted((local / "artifacts").glob("*.pt"))
+    if not found:
+        raise TrackingError(f"{uri} holds no .pt weights under artifacts/ (not a trajdiff model)")
+    return found[0]
