@@ -34,7 +34,7 @@ loss:
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
 sampling:
-  guidance: {tabletop: 4.0, twocar: 4.0}
+  guidance: {tabletop: 4.0, twocar: 1.0}
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50

@@ -55,7 +55,7 @@ loss:                         # per variant: vanilla has no options; constrained
     guide_rescale: 0.7
 
 sampling:                     # guidance = the CFG weight w, per problem (a sweep of one leaves the other cached)
-  guidance: {tabletop: 4.0, twocar: 4.0}
+  guidance: {tabletop: 4.0, twocar: 1.0}   # twocar: w = 1 beat w = 4 on val (README: How the recipe was decided)
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50

@@ -12,5 +12,6 @@ sample:
 warmstart:                      # the paper used 20 problems; ours >= 100 (spec §6)
   tabletop: {n_problems: 100, n_samples: 10}
   twocar: {n_problems: 100, n_samples: 10}
+sampling: {guidance: {tabletop: 4.0, twocar: 4.0}}   # the paper's w for both problems
 loss:
   constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5 default); default.yaml uses per_sample
