@@ -5,7 +5,7 @@ BIN     = $(VENV)/bin
 PROFILE ?= default
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: setup run test smoke ui bench clean
+.PHONY: setup run test lint smoke ui bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ setup: $(BIN)/.installed
 run: setup  ## render the profile into params.yaml and run the whole pipeline
 	$(BIN)/python -m trajdiff.config use $(PROFILE)
 	TRAJDIFF_PIPELINE_ID=$(PROFILE)-$$(date +%Y%m%d-%H%M%S) $(BIN)/dvc repro
+
+lint: setup  ## ruff: lint and format check (line length 120)
+	$(BIN)/ruff check src stages tests benchmarks .ci
+	$(BIN)/ruff format --check src stages tests benchmarks .ci
 
 smoke:
 	$(MAKE) run PROFILE=smoke

@@ -28,10 +28,13 @@ stages:
         - stages/gt_violation.py
         - src/trajdiff/gt_violation.py
         - src/trajdiff/diffusion/schedule.py
+        - src/trajdiff/problems
         - data/${item}
       params:
         - gt_violation
+        - problem.${item}
         - model.diffusion_steps
+        - runtime
       outs:
         - gt/${item}/curve.parquet
         - gt/${item}/curve.png
@@ -44,10 +47,10 @@ stages:
             y: mean
             cache: false
 
-  train:
+  train:                      # one model per (problem, trained arm, seed); the arm's loss is params loss.<arm>
     matrix:
       problem: ${problems}
-      variant: [vanilla, constrained]
+      variant: ${variants}
       seed: ${seeds}
     cmd: python stages/train.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
     deps:
@@ -61,6 +64,8 @@ stages:
       - model
       - train
       - loss.${item.variant}
+      - runtime
+      - problem.${item.problem}
     outs:
       - models/${item.problem}/${item.variant}-${item.seed}.pt
       - plots/train/${item.problem}-${item.variant}-${item.seed}.png
@@ -75,7 +80,7 @@ stages:
   register:                   # each model into the MLflow Model Registry (the .pt file stays the source of truth)
     matrix:
       problem: ${problems}
-      variant: [vanilla, constrained]
+      variant: ${variants}
       seed: ${seeds}
     cmd: python stages/register.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
     deps:
@@ -94,7 +99,7 @@ stages:
   sample:                     # split val decides recipes; split test is reported (spec §6)
     matrix:
       problem: ${problems}
-      variant: [vanilla, constrained]
+      variant: ${variants}
       seed: ${seeds}
       split: [val, test]
     cmd: >-
@@ -122,8 +127,10 @@ stages:
       - sampling.batch_size
       - sampling.seed
       - sampling.precision
-      - sample.${item.problem}
+      - sample_sizes.${item.problem}
       - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
     outs:
       - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
       - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
@@ -144,8 +151,9 @@ stages:
     params:
       - sampling.seed
       - seeds
-      - sample.${item.problem}
+      - sample_sizes.${item.problem}
       - generate.${item.problem}.seed
+      - problem.${item.problem}
     outs:
       - samples/${item.split}/${item.problem}/uniform.parquet
       - metrics/sample/${item.split}/${item.problem}/uniform.json:
@@ -157,6 +165,7 @@ stages:
       cmd: python stages/warmstart.py --problem ${item}
       deps:
         - stages/warmstart.py
+        - src/trajdiff/arms.py
         - src/trajdiff/warmstart.py
         - src/trajdiff/solve.py
         - src/trajdiff/problems
@@ -168,6 +177,8 @@ stages:
         - warmstart.${item}
         - solver
         - seeds
+        - variants
+        - problem.${item}
       outs:
         - tables/test/${item}/warmstart.parquet
       metrics:
@@ -181,6 +192,7 @@ stages:
     cmd: python stages/evaluate.py --problem ${item.problem} --split ${item.split}
     deps:
       - stages/evaluate.py
+      - src/trajdiff/arms.py
       - src/trajdiff/evaluate.py
       - src/trajdiff/figures.py
       - src/trajdiff/splits.py
@@ -188,6 +200,7 @@ stages:
     params:
       - evaluate
       - seeds
+      - variants
     outs:
       - tables/${item.split}/${item.problem}/table1.csv
       - tables/${item.split}/${item.problem}/violation_cdf.png
@@ -204,6 +217,7 @@ stages:
     cmd: python stages/report.py
     deps:
       - stages/report.py
+      - src/trajdiff/arms.py
       - src/trajdiff/report.py
       - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py
@@ -213,6 +227,7 @@ stages:
       - data
     params:
       - problems
+      - variants
       - seeds
       - profile
       - evaluate

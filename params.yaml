@@ -1,7 +1,9 @@
 # Rendered from profiles/ by `python -m trajdiff.config use default`; sweep with dvc exp run -S key=value.
 profile: default
 problems: [tabletop, twocar]
+variants: [vanilla, constrained]
 seeds: [0, 1, 2]
+runtime: {threads: 2, device: auto}
 problem:
   tabletop:
     n_steps: 80
@@ -27,8 +29,7 @@ model:
   cond_hidden: [256, 512]
   null_token: learned
 train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: cosine, warmup_steps: 0, lr_min_ratio: 0.0,
-  grad_clip: 1.0, precision: fp32, ema_decay: 0.995, p_uncond: 0.1, threads: 2, log_every: 25, val_every: 20,
-  checkpoint_every: 20}
+  grad_clip: 1.0, precision: fp32, ema_decay: 0.995, p_uncond: 0.1, log_every: 25, val_every: 20, checkpoint_every_epochs: 20}
 loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
@@ -42,7 +43,7 @@ sampling:
   batch_size: 2000
   seed: 0
   precision: fp32
-sample:
+sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
 evaluate:

@@ -1,4 +1,5 @@
 """CI check after the smoke pipeline: every expected key in reports/summary.json, and an MLflow run per stage."""
+
 import json
 import math
 import sys
@@ -25,19 +26,27 @@ def main() -> int:
     errors = []
     for problem in params["problems"]:
         for method in ("constrained", "vanilla", "uniform"):
-            for table, keys in (("table1", ("mean", "std", "q25", "median", "feasible_permille")),
-                                ("table2", ("converged_rate",))):
+            for table, keys in (
+                ("table1", ("mean", "std", "q25", "median", "feasible_permille")),
+                ("table2", ("converged_rate",)),
+            ):
                 entry = summary.get(problem, {}).get(method, {}).get(table)
                 if entry is None:
                     errors.append(f"summary.json lacks {problem}.{method}.{table}")
                     continue
                 errors += [f"summary.json lacks {problem}.{method}.{table}.{k}" for k in keys if k not in entry]
-    errors += [f"non-finite value at {p}" for p in finite({k: v for k, v in summary.items()})
-               if "table2" not in p or "converged_rate" in p]
+    errors += [
+        f"non-finite value at {p}"
+        for p in finite({k: v for k, v in summary.items()})
+        if "table2" not in p or "converged_rate" in p
+    ]
     client = MlflowClient(tracking_uri=tracking_uri())
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.kind = 'stage'", max_results=5000) if exp else []
-    seen = {(r.data.tags.get("stage"), r.data.tags.get("problem"), r.data.tags.get("variant"), r.data.tags.get("seed")) for r in runs}
+    seen = {
+        (r.data.tags.get("stage"), r.data.tags.get("problem"), r.data.tags.get("variant"), r.data.tags.get("seed"))
+        for r in runs
+    }
     stages = {s for s, *_ in seen}
     expected_stages = {"generate", "gt_violation", "train", "sample", "warmstart", "evaluate", "report"}
     errors += [f"no MLflow run for stage {s}" for s in sorted(expected_stages - stages)]

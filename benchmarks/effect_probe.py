@@ -8,6 +8,7 @@ A probe decides, so it never reads the test problems (spec §6): `--split test` 
     .venv/bin/python benchmarks/effect_probe.py --problem tabletop --epochs 220 --lr-schedule cosine \
         --variants vanilla constrained --seeds 0 --n-problems 100 --threads 1
 """
+
 import argparse
 import json
 import time
@@ -16,8 +17,9 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import train_denoiser
+from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.evaluate import violation_stats
 from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
@@ -50,10 +52,20 @@ def main() -> None:
         raise SystemExit(f"effect_probe: {err}") from None
     params = load_params()
     set_threads(args.threads)
-    tp, mp, lp = params.train, params.model, params.loss.constrained
-    tp = tp.model_copy(update={k: v for k, v in dict(epochs=args.epochs, lr=args.lr, lr_schedule=args.lr_schedule,
-                                                         warmup_steps=args.warmup_steps, batch_size=args.batch_size).items()
-                               if v is not None})
+    tp, mp, lp = params.train, params.model, params.loss_term("constrained")
+    tp = tp.model_copy(
+        update={
+            k: v
+            for k, v in dict(
+                epochs=args.epochs,
+                lr=args.lr,
+                lr_schedule=args.lr_schedule,
+                warmup_steps=args.warmup_steps,
+                batch_size=args.batch_size,
+            ).items()
+            if v is not None
+        }
+    )
     if args.width:
         mp = mp.model_copy(update={"mlp_width": args.width})
     lp = lp.model_copy(update={k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode).items() if v is not None})
@@ -61,35 +73,60 @@ def main() -> None:
     data = Path("data") / args.problem
     norm = load_normaliser(data)
     x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    ids, p = evaluation_problems(problem, pd.read_parquet(data / "problems.parquet"), args.split, args.n_problems,
-                                 data_seed=params.generate[args.problem].seed, user="effect_probe")
+    ids, p = evaluation_problems(
+        problem,
+        pd.read_parquet(data / "problems.parquet"),
+        args.split,
+        args.n_problems,
+        data_seed=params.generate[args.problem].seed,
+        user="effect_probe",
+    )
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
     for seed in args.seeds:
         for variant in args.variants:
-            constrained = variant == "constrained"
+            term = lp if params.loss_term(variant) is not None else None  # the arm's term, with the overrides
+            constrained = term is not None
             torch.manual_seed(seed)
             model = build_model(problem, mp)
-            kw = dict(prediction=mp.prediction, p_uncond=tp.p_uncond, **(lp.model_dump() if constrained else {}))
+            loss = HybridLoss.from_params(
+                schedule,
+                prediction=mp.prediction,
+                p_uncond=tp.p_uncond,
+                term=term,
+                violation_fn=problem.model_violation(norm) if constrained else None,
+                mu_curve=load_mu_curve(Path("gt") / args.problem) if constrained else None,
+            )
             t0 = time.perf_counter()
-            res = train_denoiser(model, schedule, x_train=x_tr, y_train=y_tr,
-                                 violation_fn=problem.model_violation(norm) if constrained else None,
-                                 mu_curve=load_mu_curve(Path("gt") / args.problem) if constrained else None,
-                                 loss_kwargs=kw, epochs=tp.epochs, batch_size=tp.batch_size, lr=tp.lr,
-                                 lr_schedule=tp.lr_schedule, warmup_steps=tp.warmup_steps,
-                                 lr_min_ratio=tp.lr_min_ratio, grad_clip=tp.grad_clip, precision=tp.precision, ema_decay=tp.ema_decay,
-                                 seed=seed, progress=False, log_every=0)
+            trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr), tp, seed=seed)
+            res = trainer.fit(progress=False)
             train_s = time.perf_counter() - t0
-            res["ema"].copy_to(model)
-            model.eval()
-            x, _ = model_samples(problem, model, schedule, norm, p, n_samples=args.n_samples,
-                                 prediction=mp.prediction, cfg=params.sampling,
-                                 generator=torch.Generator().manual_seed(seed), progress=False)
+            model = trainer.ema_model().eval()
+            x, _ = model_samples(
+                problem,
+                model,
+                schedule,
+                norm,
+                p,
+                n_samples=args.n_samples,
+                prediction=mp.prediction,
+                cfg=params.sampling,
+                generator=torch.Generator().manual_seed(seed),
+                progress=False,
+            )
             t = samples_table(problem, x, p, ids, n_samples=args.n_samples, method=variant, model_seed=seed).to_pandas()
-            row = {"problem": args.problem, "split": args.split, "variant": variant, "seed": seed, "steps": res["steps"],
-                   "train_s": round(train_s, 1), "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
-                   "width": mp.mlp_width, "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
-                   **violation_stats(t.violation.to_numpy()),
-                   "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")}}
+            row = {
+                "problem": args.problem,
+                "split": args.split,
+                "variant": variant,
+                "seed": seed,
+                "steps": res["steps"],
+                "train_s": round(train_s, 1),
+                "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
+                "width": mp.mlp_width,
+                "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
+                **violation_stats(t.violation.to_numpy()),
+                "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")},
+            }
             print(json.dumps(row), flush=True)
             if args.out:
                 with open(args.out, "a") as f:

@@ -9,6 +9,7 @@ A probe decides, so it reads val only (spec §6).
     .venv/bin/python benchmarks/projection_probe.py --problem tabletop --arms constrained-0 uniform \
         --steps 30 100 300 --lr 0.01 0.03 --threads 1
 """
+
 import argparse
 import json
 from pathlib import Path
@@ -38,9 +39,15 @@ def main() -> None:
     problem = problem_from(params, args.problem)
     data = Path("data") / args.problem
     norm = load_normaliser(data)
-    sp = params.sample[args.problem]
-    ids, p_all = evaluation_problems(problem, pd.read_parquet(data / "problems.parquet"), "val", sp.n_val_problems,
-                                     data_seed=params.generate[args.problem].seed, user="projection_probe")
+    sp = params.sample_sizes[args.problem]
+    ids, p_all = evaluation_problems(
+        problem,
+        pd.read_parquet(data / "problems.parquet"),
+        "val",
+        sp.n_val_problems,
+        data_seed=params.generate[args.problem].seed,
+        user="projection_probe",
+    )
     p_by_id = dict(zip(ids, p_all))
     for arm in args.arms:
         df = pd.read_parquet(Path("samples/val") / args.problem / f"{arm}.parquet")
@@ -54,16 +61,25 @@ def main() -> None:
             for lr in args.lr:
                 res = project(problem, norm, x0, p, steps=steps, lr=lr)
                 dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
-                row = {"problem": args.problem, "split": "val", "arm": arm, "steps": steps, "lr": lr, "n": len(x0),
-                       "feasible_permille_raw": 1000 * float((v0 < FEASIBLE_TOL).mean()),
-                       "feasible_permille": 1000 * float((res.violation < FEASIBLE_TOL).mean()),
-                       "v_mean_raw": float(v0.mean()), "v_mean": float(res.violation.mean()),
-                       "v_q25": float(np.quantile(res.violation, 0.25)),
-                       "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
-                       "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
-                       "steps_taken_mean": float(res.steps_taken.mean()),
-                       "projection_s_per_sample": res.wall_s / len(x0), "sampling_s_per_sample": t_sample,
-                       "threads": args.threads}
+                row = {
+                    "problem": args.problem,
+                    "split": "val",
+                    "arm": arm,
+                    "steps": steps,
+                    "lr": lr,
+                    "n": len(x0),
+                    "feasible_permille_raw": 1000 * float((v0 < FEASIBLE_TOL).mean()),
+                    "feasible_permille": 1000 * float((res.violation < FEASIBLE_TOL).mean()),
+                    "v_mean_raw": float(v0.mean()),
+                    "v_mean": float(res.violation.mean()),
+                    "v_q25": float(np.quantile(res.violation, 0.25)),
+                    "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
+                    "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+                    "steps_taken_mean": float(res.steps_taken.mean()),
+                    "projection_s_per_sample": res.wall_s / len(x0),
+                    "sampling_s_per_sample": t_sample,
+                    "threads": args.threads,
+                }
                 print(json.dumps(row), flush=True)
                 if args.out:
                     with open(args.out, "a") as f:

@@ -1,4 +1,5 @@
 """Benchmark: constrained vs vanilla training step time per problem, measured in one run."""
+
 import argparse
 import time
 
@@ -18,8 +19,9 @@ def step_time(model, schedule, opt, x, y, *, violation_fn, mu, prediction, reps:
     times = []
     for i in range(reps + 2):
         t0 = time.perf_counter()
-        out = hybrid_loss(model, schedule, x, y, generator=gen, prediction=prediction, violation_fn=violation_fn,
-                          mu_curve=mu, lam=0.1)
+        out = hybrid_loss(
+            model, schedule, x, y, generator=gen, prediction=prediction, violation_fn=violation_fn, mu_curve=mu, lam=0.1
+        )
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         opt.step()
@@ -33,16 +35,22 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--precision", default="bf16", choices=["bf16", "none"],
-                    help="also time the constrained step at this autocast precision (none: skip)")
+    ap.add_argument(
+        "--precision",
+        default="bf16",
+        choices=["bf16", "none"],
+        help="also time the constrained step at this autocast precision (none: skip)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     mp = ModelParams(**render_profile(args.profile)["model"])
-    print(f"model: {mp.denoiser} ({'width %d x %d' % (mp.mlp_width, mp.mlp_blocks) if mp.denoiser == 'mlp' else mp.base_width}), "
-          f"prediction {mp.prediction}, {args.threads} threads")
+    size = f"width {mp.mlp_width} x {mp.mlp_blocks}" if mp.denoiser == "mlp" else mp.base_width
+    print(f"model: {mp.denoiser} ({size}), prediction {mp.prediction}, {args.threads} threads")
     amp = args.precision != "none"
-    print(f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}"
-          + (f" {args.precision + ' c. ms':>11s} {'vs fp32':>7s}" if amp else ""))
+    print(
+        f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}"
+        + (f" {args.precision + ' c. ms':>11s} {'vs fp32':>7s}" if amp else "")
+    )
     for name in ("tabletop", "twocar"):
         problem = get_problem(name)
         norm = problem.normaliser()
@@ -57,16 +65,51 @@ def main() -> None:
             # interleave the two so machine load hits both alike
             tv, tc, ta = [], [], []
             for _ in range(3):
-                tv.append(step_time(model, schedule, opt, x, y, violation_fn=None, mu=None, prediction=mp.prediction, reps=args.reps // 3))
-                tc.append(step_time(model, schedule, opt, x, y, violation_fn=problem.model_violation(norm), mu=mu,
-                                    prediction=mp.prediction, reps=args.reps // 3))
+                tv.append(
+                    step_time(
+                        model,
+                        schedule,
+                        opt,
+                        x,
+                        y,
+                        violation_fn=None,
+                        mu=None,
+                        prediction=mp.prediction,
+                        reps=args.reps // 3,
+                    )
+                )
+                tc.append(
+                    step_time(
+                        model,
+                        schedule,
+                        opt,
+                        x,
+                        y,
+                        violation_fn=problem.model_violation(norm),
+                        mu=mu,
+                        prediction=mp.prediction,
+                        reps=args.reps // 3,
+                    )
+                )
                 if amp:
-                    ta.append(step_time(AutocastModel(model, args.precision, "cpu"), schedule, opt, x, y,
-                                        violation_fn=problem.model_violation(norm), mu=mu,
-                                        prediction=mp.prediction, reps=args.reps // 3))
+                    ta.append(
+                        step_time(
+                            AutocastModel(model, args.precision, "cpu"),
+                            schedule,
+                            opt,
+                            x,
+                            y,
+                            violation_fn=problem.model_violation(norm),
+                            mu=mu,
+                            prediction=mp.prediction,
+                            reps=args.reps // 3,
+                        )
+                    )
             v, c = min(tv), min(tc)
-            print(f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}"
-                  + (f" {min(ta) * 1e3:11.1f} {min(ta) / c:7.2f}" if amp else ""))
+            print(
+                f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}"
+                + (f" {min(ta) * 1e3:11.1f} {min(ta) / c:7.2f}" if amp else "")
+            )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 # The `default` profile (a laptop, 2 CPUs): the base every other profile overrides.
 profile: default
 problems: [tabletop, twocar]
+variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); uniform is always sampled
 seeds: [0, 1, 2]
+runtime: {threads: 2, device: auto}   # torch threads of every stage; device auto = CUDA when present
 
 problem:                      # the problem definitions (spec §2, §3)
   tabletop: {n_steps: 80, radius_range: [0.3, 1.0]}
@@ -37,12 +39,11 @@ train:
   precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast
   ema_decay: 0.995
   p_uncond: 0.1
-  threads: 2
   log_every: 25
   val_every: 20
-  checkpoint_every: 20
+  checkpoint_every_epochs: 20
 
-loss:                         # per variant: vanilla has no options; constrained = the paper's hybrid loss
+loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
   constrained:
     lam: 0.1                  # lambda of the hybrid loss
@@ -64,7 +65,7 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   seed: 0
   precision: fp32
 
-sample:                       # Table 1 on test; the same statistics on val problems decide recipes
+sample_sizes:                 # Table 1 on test; the same statistics on val problems decide recipes
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
 

@@ -1,9 +1,18 @@
 """DVC stage `evaluate`: Table 1 (raw-sample violation) of one split with two-level bootstrap CIs, and its figures."""
+
 import argparse
 from pathlib import Path
 
-from trajdiff.evaluate import (headline, load_samples, log_violation_quantiles, paired_bootstrap, seed_pair_wins,
-                               table1, table1_frame)
+from trajdiff.arms import ordered
+from trajdiff.evaluate import (
+    headline,
+    load_samples,
+    log_violation_quantiles,
+    paired_bootstrap,
+    seed_pair_wins,
+    table1,
+    table1_frame,
+)
 from trajdiff.figures import violation_cdf_figure, violation_hist_figure
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.runtime import load_params
@@ -23,17 +32,28 @@ def main() -> None:
     if args.problem not in params.problems:
         raise SystemExit(f"problem {args.problem!r} is not in params.problems {list(params.problems)}")
     cfg, out = params.evaluate, Path("tables") / args.split / args.problem
-    samples = load_samples(Path("samples") / args.split / args.problem, params.seeds)
+    samples = load_samples(Path("samples") / args.split / args.problem, params.seeds, methods=ordered(params.variants))
     stage_params = {"evaluate": cfg.model_dump(), "seeds": list(params.seeds), "split": args.split}
     with stage_run("evaluate", profile=params.profile, params=stage_params, problem=args.problem) as run:
         run.set_tags({"split": args.split})
         t1 = table1(samples)
         boot = {s: paired_bootstrap(samples, stat=s, n_boot=cfg.bootstrap, seed=cfg.seed) for s in STATS}
-        given = {s: paired_bootstrap(samples, stat=s, n_boot=cfg.bootstrap, seed=cfg.seed, resample_seeds=False)
-                 for s in STATS}
+        given = {
+            s: paired_bootstrap(samples, stat=s, n_boot=cfg.bootstrap, seed=cfg.seed, resample_seeds=False)
+            for s in STATS
+        }
         pairs = {s: seed_pair_wins(samples, stat=s) for s in STATS}
-        write_json({"table1": t1, "bootstrap": boot, "bootstrap_given_models": given, "seed_pairs": pairs,
-                    "split": args.split, "profile": params.profile}, out / "table1.json")
+        write_json(
+            {
+                "table1": t1,
+                "bootstrap": boot,
+                "bootstrap_given_models": given,
+                "seed_pairs": pairs,
+                "split": args.split,
+                "profile": params.profile,
+            },
+            out / "table1.json",
+        )
         write_json(headline(t1, boot), Path("metrics/headline") / args.split / f"{args.problem}.json")
         write_bytes_atomic(table1_frame(t1).to_csv(index=False).encode(), out / "table1.csv")
         quantiles = log_violation_quantiles(samples).to_csv(index=False, float_format="%.6g")
@@ -41,10 +61,21 @@ def main() -> None:
         title = f"{args.problem} ({args.split}): violation of raw samples"
         violation_cdf_figure(samples, out / "violation_cdf.png", title=title)
         violation_hist_figure(samples, out / "violation_hist.png", title=title)
-        run.log_metrics({"table1": {m: {**d["pooled"], "seed_spread": d["seed_spread"] or {}} for m, d in t1.items()},
-                         "bootstrap": boot, "bootstrap_given_models": given,
-                         "seed_pair_wins": {s: pairs[s]["wins"] for s in STATS}})
-        for f in ("table1.json", "table1.csv", "violation_cdf.png", "violation_hist.png", "violation_log10_quantiles.csv"):
+        run.log_metrics(
+            {
+                "table1": {m: {**d["pooled"], "seed_spread": d["seed_spread"] or {}} for m, d in t1.items()},
+                "bootstrap": boot,
+                "bootstrap_given_models": given,
+                "seed_pair_wins": {s: pairs[s]["wins"] for s in STATS},
+            }
+        )
+        for f in (
+            "table1.json",
+            "table1.csv",
+            "violation_cdf.png",
+            "violation_hist.png",
+            "violation_log10_quantiles.csv",
+        ):
             run.log_artifact(out / f)
 
 

@@ -1,4 +1,5 @@
 """DVC stage `generate`: solve a problem's train/val/test instances from many random starts."""
+
 import argparse
 from pathlib import Path
 
@@ -15,11 +16,20 @@ def main() -> None:
     params = load_params()
     problem, gen = problem_from(params, args.problem), params.generate[args.problem]
     out = Path("data") / args.problem
-    stage_params = {"problem": params.problem[args.problem].model_dump(), "generate": gen.model_dump(),
-                    "solver": params.solver.model_dump()}
+    stage_params = {
+        "problem": params.problem[args.problem].model_dump(),
+        "generate": gen.model_dump(),
+        "solver": params.solver.model_dump(),
+    }
     with stage_run("generate", profile=params.profile, params=stage_params, problem=args.problem) as run:
-        metrics, timings = generate(problem, solver_spec(params, args.problem), out, workers=params.solver.workers,
-                                    cluster=cluster_address(), **gen.model_dump(exclude={"max_iter"}))
+        metrics, timings = generate(
+            problem,
+            solver_spec(params, args.problem),
+            out,
+            workers=params.solver.workers,
+            cluster=cluster_address(),
+            **gen.model_dump(exclude={"max_iter"}),
+        )
         write_json(normalisation_from(problem, out).to_dict(), out / "normalisation.json")
         write_json(metrics, Path("metrics/generate") / f"{args.problem}.json")
         write_parquet(timings, Path("metrics/generate") / f"{args.problem}_timings.parquet")

@@ -1,4 +1,5 @@
 """DVC stage `gt_violation`: the ground-truth violation curve over all diffusion steps (paper Fig. 4-6)."""
+
 import argparse
 import json
 from pathlib import Path
@@ -11,7 +12,7 @@ from trajdiff.generate import load_split
 from trajdiff.gt_violation import pick_points, plot_corruption, plot_curve, violation_curve
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_parquet
 from trajdiff.problems import Normaliser
-from trajdiff.runtime import load_params, problem_from, set_threads
+from trajdiff.runtime import load_params, problem_from, set_up
 from trajdiff.tracking import stage_run
 
 
@@ -20,7 +21,7 @@ def main() -> None:
     ap.add_argument("--problem", required=True)
     args = ap.parse_args()
     params = load_params()
-    set_threads(params.train.threads)
+    set_up(params)
     problem, cfg = problem_from(params, args.problem), params.gt_violation
     data, out = Path("data") / args.problem, Path("gt") / args.problem
     norm = Normaliser.from_dict(json.loads((data / "normalisation.json").read_text()))
@@ -39,8 +40,13 @@ def main() -> None:
         fig = new_figure(figsize=(14, 2.6))
         plot_corruption(fig, problem, norm, schedule, x[idx[0]], p[idx[0]], generator=gen)
         save_figure(fig, out / "corruption.png")
-        metrics = {"mu_t0": curve["mean"].iloc[0], "mu_t10": curve["mean"].iloc[min(10, len(curve) - 1)],
-                   "mu_tmax": curve["mean"].iloc[-1], "n_points": int(len(idx)), "n_draws": cfg.n_draws}
+        metrics = {
+            "mu_t0": curve["mean"].iloc[0],
+            "mu_t10": curve["mean"].iloc[min(10, len(curve) - 1)],
+            "mu_tmax": curve["mean"].iloc[-1],
+            "n_points": int(len(idx)),
+            "n_draws": cfg.n_draws,
+        }
         write_json(metrics, Path("metrics/gt_violation") / f"{args.problem}.json")
         run.log_metrics(metrics)
         run.log_series([{"step": int(r.t), "gt_mean": r.mean, "gt_q975": r.q975} for r in curve.itertuples()])

@@ -1,11 +1,13 @@
 """DVC stage `report`: reports/summary.json and reports/report.md (Tables 1-2 beside the paper's, claims, figures)."""
+
 import json
 import sys
 from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.evaluate import candidate_batches, load_samples, ordered_methods, table2, time_bootstraps
+from trajdiff.arms import ordered
+from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
@@ -30,29 +32,46 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     tboot = time_bootstraps(warm, n_boot=ev.bootstrap, seed=ev.seed) if warm is not None else {}
     tgiven = time_bootstraps(warm, n_boot=ev.bootstrap, seed=ev.seed, resample_seeds=False) if warm is not None else {}
     pooled = {m: d["pooled"] for m, d in t1["table1"].items()}
-    entry = {m: {"table1": pooled.get(m), "table2": t2.get(m), "per_seed": t1["table1"].get(m, {}).get("per_seed"),
-                 "terms": t1["table1"].get(m, {}).get("terms")} for m in ordered_methods(set(pooled) | set(t2))}
-    verdicts = claims(pooled, t1["bootstrap"], t2, tboot, given=t1["bootstrap_given_models"], pairs=t1["seed_pairs"],
-                      tgiven=tgiven)
+    entry = {
+        m: {
+            "table1": pooled.get(m),
+            "table2": t2.get(m),
+            "per_seed": t1["table1"].get(m, {}).get("per_seed"),
+            "terms": t1["table1"].get(m, {}).get("terms"),
+        }
+        for m in ordered(set(pooled) | set(t2))
+    }
+    verdicts = claims(
+        pooled, t1["bootstrap"], t2, tboot, given=t1["bootstrap_given_models"], pairs=t1["seed_pairs"], tgiven=tgiven
+    )
 
-    problem, label = problem_from(params, name), name
+    problem, variants = problem_from(params, name), ordered(params.variants)
+    label = problem.label
     seed = 0 if 0 in params.seeds else params.seeds[0]
     probs = pd.read_parquet(Path("data") / name / "problems.parquet")
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     figs = {}
-    shown = load_samples(samples_dir, [seed], uniform=False, with_x=True)
+    shown = load_samples(samples_dir, [seed], methods=variants, uniform=False, with_x=True)
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
-        problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed)
+        problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed
+    )
     figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
-        load_samples(samples_dir, params.seeds), figdir / f"{name}_violation_cdf.png", title=label)
+        load_samples(samples_dir, params.seeds, methods=variants), figdir / f"{name}_violation_cdf.png", title=label
+    )
     if warm is not None:
         figs[f"{label}: CDF of the warm-start time (converged runs)"] = solve_time_cdf_figure(
-            warm, figdir / f"{name}_solve_time_cdf.png", title=label)
-    return {"entry": entry, "verdicts": verdicts, "figures": figs, "val": val,
-            "bootstrap": {**t1["bootstrap"], "time_median": tboot},
-            "bootstrap_given_models": {**t1["bootstrap_given_models"], "time_median": tgiven},
-            "seed_pairs": t1["seed_pairs"],
-            "candidates": candidate_batches(warm, ev.candidates_k) if warm is not None else {}}
+            warm, figdir / f"{name}_solve_time_cdf.png", title=label
+        )
+    return {
+        "entry": entry,
+        "verdicts": verdicts,
+        "figures": figs,
+        "val": val,
+        "bootstrap": {**t1["bootstrap"], "time_median": tboot},
+        "bootstrap_given_models": {**t1["bootstrap_given_models"], "time_median": tgiven},
+        "seed_pairs": t1["seed_pairs"],
+        "candidates": candidate_batches(warm, ev.candidates_k) if warm is not None else {},
+    }
 
 
 def headline(summary: dict, problems) -> dict:
@@ -61,14 +80,23 @@ def headline(summary: dict, problems) -> dict:
     for p in problems:
         for m, d in summary[p].items():
             t1, t2 = d["table1"] or {}, d["table2"] or {}
-            out[f"{p}.{m}"] = {"v_mean": t1.get("mean"), "v_q25": t1.get("q25"), "feasible_permille": t1.get("feasible_permille"),
-                               "time_median": t2.get("time_median"), "converged_rate": t2.get("converged_rate")}
+            out[f"{p}.{m}"] = {
+                "v_mean": t1.get("mean"),
+                "v_q25": t1.get("q25"),
+                "feasible_permille": t1.get("feasible_permille"),
+                "time_median": t2.get("time_median"),
+                "converged_rate": t2.get("converged_rate"),
+            }
         for key in ("bootstrap", "bootstrap_given_models"):
             b = summary[key][p]
-            out[f"{p}.{key}"] = {k: {s: b[k][s] for s in ("estimate", "lo", "hi")} for k in ("q25", "feasible_permille")}
+            out[f"{p}.{key}"] = {
+                k: {s: b[k][s] for s in ("estimate", "lo", "hi")} for k in ("q25", "feasible_permille")
+            }
         out[f"{p}.seed_pair_wins"] = {k: v["wins"] for k, v in summary["seed_pairs"][p].items()}
-        out[f"{p}.val"] = {m: {k: d["pooled"][k] for k in ("mean", "q25", "feasible_permille")}
-                           for m, d in summary["val"][p]["table1"].items()}
+        out[f"{p}.val"] = {
+            m: {k: d["pooled"][k] for k in ("mean", "q25", "feasible_permille")}
+            for m, d in summary["val"][p]["table1"].items()
+        }
         out[f"{p}.claim"] = {k: VERDICT_CODE[c["verdict"]] for k, c in summary["claims"][p].items()}
     return out
 
@@ -88,11 +116,15 @@ def main() -> None:
             for k in keys:
                 summary[k][name] = r[k]
             figures.update(r["figures"])
-        curves = {n: pd.read_parquet(Path("gt") / n / "curve.parquet") for n in problems
-                  if (Path("gt") / n / "curve.parquet").exists()}
+        curves = {
+            n: pd.read_parquet(Path("gt") / n / "curve.parquet")
+            for n in problems
+            if (Path("gt") / n / "curve.parquet").exists()
+        }
         if curves:
             figures["Ground-truth violation of forward-noised training data (paper Fig. 4)"] = gt_curves_figure(
-                curves, figdir / "gt_curves.png")
+                curves, figdir / "gt_curves.png"
+            )
         write_json(summary, out / "summary.json")
         rel = {cap: Path(path).relative_to(out).as_posix() for cap, path in figures.items()}
         md = render_markdown(summary, summary["claims"], problems=problems, figures=rel, solver=params.solver.method)

@@ -1,4 +1,5 @@
 """DVC stage `sample`: candidate solutions for unseen val or test problems, from a model or uniform."""
+
 import argparse
 from pathlib import Path
 
@@ -6,9 +7,10 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
+from trajdiff.arms import ARMS
 from trajdiff.io import write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
-from trajdiff.runtime import device, load_params, problem_from, set_threads
+from trajdiff.runtime import load_params, problem_from, set_up
 from trajdiff.sampler import model_samples, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
@@ -19,44 +21,86 @@ SPLIT_STREAM = {"test": 0, "val": 1}  # val draws its noise from another stream 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
-    ap.add_argument("--method", required=True, choices=["vanilla", "constrained", "uniform"])
-    ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for uniform)")
+    ap.add_argument("--method", required=True, choices=list(ARMS), help="the arm (trajdiff.arms)")
+    ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for an arm without a model)")
     ap.add_argument("--split", required=True, choices=EVAL_SPLITS)
     args = ap.parse_args()
     params = load_params()
-    set_threads(params.train.threads)
-    problem, cfg, sp = problem_from(params, args.problem), params.sampling, params.sample[args.problem]
-    n_problems, n_samples = ((sp.n_val_problems, sp.n_val_samples) if args.split == "val"
-                             else (sp.n_test_problems, sp.n_samples))
+    dev, trained = set_up(params), ARMS[args.method].trained
+    problem, cfg, sp = problem_from(params, args.problem), params.sampling, params.sample_sizes[args.problem]
+    n_problems, n_samples = (
+        (sp.n_val_problems, sp.n_val_samples) if args.split == "val" else (sp.n_test_problems, sp.n_samples)
+    )
     data = Path("data") / args.problem
-    ids, p = evaluation_problems(problem, pd.read_parquet(data / "problems.parquet"), args.split, n_problems,
-                                 data_seed=params.generate[args.problem].seed, user="sample")
-    seed = 0 if args.method == "uniform" else args.seed
-    name = args.method if args.method == "uniform" else f"{args.method}-{seed}"
+    ids, p = evaluation_problems(
+        problem,
+        pd.read_parquet(data / "problems.parquet"),
+        args.split,
+        n_problems,
+        data_seed=params.generate[args.problem].seed,
+        user="sample",
+    )
+    seed = args.seed if trained else 0
+    name = f"{args.method}-{seed}" if trained else args.method
     stream = lambda s: torch.Generator().manual_seed(cfg.seed * 1_000_003 + s + 7_919 * SPLIT_STREAM[args.split])  # noqa: E731
-    stage_params = {"sampling": cfg.model_dump(), "sample": sp.model_dump(), "seeds": list(params.seeds),
-                    "split": args.split}
-    with stage_run("sample", profile=params.profile, params=stage_params, problem=args.problem,
-                   variant=args.method, seed=seed if args.method != "uniform" else "") as run:
+    stage_params = {
+        "sampling": cfg.model_dump(),
+        "sample_sizes": sp.model_dump(),
+        "seeds": list(params.seeds),
+        "split": args.split,
+    }
+    with stage_run(
+        "sample",
+        profile=params.profile,
+        params=stage_params,
+        problem=args.problem,
+        variant=args.method,
+        seed=seed if trained else "",
+    ) as run:
         run.set_tags({"split": args.split})
-        if args.method == "uniform":  # one block of guesses per model seed, so every arm has as many rows
+        if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
             norm = load_normaliser(data)
-            tables = [samples_table(problem, uniform_samples(problem, norm, n_problems, n_samples, stream(s)),
-                                    p, ids, n_samples=n_samples, method="uniform", model_seed=s) for s in params.seeds]
+            tables = [
+                samples_table(
+                    problem,
+                    uniform_samples(problem, norm, n_problems, n_samples, stream(s)),
+                    p,
+                    ids,
+                    n_samples=n_samples,
+                    method=args.method,
+                    model_seed=s,
+                )
+                for s in params.seeds
+            ]
             table, per_sample = pa.concat_tables(tables), 0.0
         else:
-            dev = device()
-            model, schedule, norm, config = load_trained(Path("models") / args.problem / f"{name}.pt", problem,
-                                                         use_ema=cfg.use_ema, device=dev)
-            x, per_sample = model_samples(problem, model, schedule, norm, p, n_samples=n_samples,
-                                          prediction=config["model"]["prediction"], cfg=cfg, generator=stream(seed),
-                                          device=dev)
+            model, schedule, norm, config = load_trained(
+                Path("models") / args.problem / f"{name}.pt", problem, use_ema=cfg.use_ema, device=dev
+            )
+            x, per_sample = model_samples(
+                problem,
+                model,
+                schedule,
+                norm,
+                p,
+                n_samples=n_samples,
+                prediction=config["model"]["prediction"],
+                cfg=cfg,
+                generator=stream(seed),
+                device=dev,
+            )
             table = samples_table(problem, x, p, ids, n_samples=n_samples, method=args.method, model_seed=seed)
         write_parquet(table, Path("samples") / args.split / args.problem / f"{name}.parquet")
         v = table.column("violation").to_numpy()
-        metrics = {"sample_time_per_sample_s": per_sample, "n": int(len(v)), "violation_mean": float(v.mean()),
-                   "feasible_permille": float((v < 1e-3).mean() * 1000), "weights": "ema" if cfg.use_ema else "raw",
-                   "device": str(device()), "split": args.split}
+        metrics = {
+            "sample_time_per_sample_s": per_sample,
+            "n": int(len(v)),
+            "violation_mean": float(v.mean()),
+            "feasible_permille": float((v < 1e-3).mean() * 1000),
+            "weights": "ema" if cfg.use_ema else "raw",
+            "device": str(dev),
+            "split": args.split,
+        }
         write_json(metrics, Path("metrics/sample") / args.split / args.problem / f"{name}.json")
         run.log_metrics(metrics)
         run.set_tags({"weights": metrics["weights"]})

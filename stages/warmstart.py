@@ -1,10 +1,12 @@
 """DVC stage `warmstart`: feed sampled candidates to the NLP solver and time the solves (paper Table 2)."""
+
 import argparse
 import json
 from pathlib import Path
 
 import pandas as pd
 
+from trajdiff.arms import BASELINE, ordered
 from trajdiff.io import write_json, write_parquet
 from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
 from trajdiff.tracking import stage_run
@@ -21,26 +23,36 @@ def main() -> None:
     problem, wp = problem_from(params, args.problem), params.warmstart[args.problem]
     data, samples_dir = Path("data") / args.problem, Path("samples") / SPLIT / args.problem
     timing_dir = Path("metrics/sample") / SPLIT / args.problem
-    arms = [f"{v}-{s}" for v in ("constrained", "vanilla") for s in params.seeds]
-    samples = pd.concat([pd.read_parquet(samples_dir / f"{a}.parquet") for a in arms + ["uniform"]], ignore_index=True)
+    variants = ordered(params.variants)
+    files = [f"{v}-{s}" for v in variants for s in params.seeds] + [BASELINE]
+    samples = pd.concat([pd.read_parquet(samples_dir / f"{f}.parquet") for f in files], ignore_index=True)
     starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples, order_seed=wp.order_seed)
     sample_time = {}
-    for v in ("constrained", "vanilla"):
+    for v in variants:
         for s in params.seeds:
             sample_time[(v, s)] = json.loads((timing_dir / f"{v}-{s}.json").read_text())["sample_time_per_sample_s"]
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
     with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
-        table = warm_start(problem, solver_spec(params, args.problem), starts, pd.read_parquet(data / "problems.parquet"),
-                           sample_time, best_known(pd.read_parquet(data / "attempts.parquet")),
-                           workers=params.solver.workers, cluster=cluster_address())
+        table = warm_start(
+            problem,
+            solver_spec(params, args.problem),
+            starts,
+            pd.read_parquet(data / "problems.parquet"),
+            sample_time,
+            best_known(pd.read_parquet(data / "attempts.parquet")),
+            workers=params.solver.workers,
+            cluster=cluster_address(),
+        )
         out = Path("tables") / SPLIT / args.problem / "warmstart.parquet"
         write_parquet(table, out)
         df = table.to_pandas()
         metrics = {}  # the declared metric: two numbers per method (the report has the rest)
         for method, grp in df.groupby("method"):
             ok = grp[grp.converged]
-            metrics[method] = {"converged_rate": float(grp.converged.mean()),
-                               "median_total_time_s": float(ok.total_time_s.median()) if len(ok) else None}
+            metrics[method] = {
+                "converged_rate": float(grp.converged.mean()),
+                "median_total_time_s": float(ok.total_time_s.median()) if len(ok) else None,
+            }
         write_json(metrics, Path("metrics/warmstart") / f"{args.problem}.json")
         run.log_metrics(metrics)
 

@@ -1,4 +1,5 @@
 """Shared fixtures: a small real data set generated once per test session."""
+
 from __future__ import annotations
 
 import os
@@ -34,8 +35,20 @@ def small_data(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name in ("tabletop", "twocar"):
         problem = get_problem(name)
-        generate(problem, SolverSpec(name), root / name, n_train=6, n_val=2, n_test=2, starts=3, test_starts=2,
-                 seed=0, dedupe_tol=1e-3, workers=1, progress=False)
+        generate(
+            problem,
+            SolverSpec(name),
+            root / name,
+            n_train=6,
+            n_val=2,
+            n_test=2,
+            starts=3,
+            test_starts=2,
+            seed=0,
+            dedupe_tol=1e-3,
+            workers=1,
+            progress=False,
+        )
         out[name] = root / name
     return out
 
@@ -49,7 +62,7 @@ def _tiny_params() -> dict:
     raw["problems"] = ["tabletop"]
     raw["seeds"] = [0]
     raw["generate"]["tabletop"].update(n_train=8, n_val=2, n_test=3, starts=2, test_starts=2)
-    raw["sample"]["tabletop"].update(n_test_problems=3, n_samples=2, n_val_problems=4, n_val_samples=1)
+    raw["sample_sizes"]["tabletop"].update(n_test_problems=3, n_samples=2, n_val_problems=4, n_val_samples=1)
     raw["warmstart"]["tabletop"].update(n_problems=2, n_samples=2)
     return raw
 
@@ -72,12 +85,94 @@ def project(tmp_path_factory):
             (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / item)
     (proj / "params.yaml").write_text(yaml.safe_dump(_tiny_params(), sort_keys=False))
     uri = f"sqlite:///{root / 'mlflow.db'}"
-    env = dict(os.environ, PATH=f"{BIN}:{os.environ['PATH']}", TRAJDIFF_PIPELINE_ID="e2e-test",
-               OMP_NUM_THREADS="1", MLFLOW_TRACKING_URI=uri, GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t",
-               GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    audit = root / "audit"  # every stage process records the files it reads (tests/audit/sitecustomize.py)
+    audit.mkdir()
+    env = dict(
+        os.environ,
+        PATH=f"{BIN}:{os.environ['PATH']}",
+        TRAJDIFF_PIPELINE_ID="e2e-test",
+        TRAJDIFF_AUDIT_DIR=str(audit),
+        PYTHONPATH=str(ROOT / "tests" / "audit"),
+        OMP_NUM_THREADS="1",
+        MLFLOW_TRACKING_URI=uri,
+        GIT_AUTHOR_NAME="t",
+        GIT_AUTHOR_EMAIL="t@t",
+        GIT_COMMITTER_NAME="t",
+        GIT_COMMITTER_EMAIL="t@t",
+    )
     run_cmd(["git", "init", "-q", "-b", "main"], proj, env)
     run_cmd([str(BIN / "dvc"), "init", "-q"], proj, env)
     log = run_cmd([str(BIN / "dvc"), "repro"], proj, env)
     run_cmd(["git", "add", "-A"], proj, env)
     run_cmd(["git", "commit", "-qm", "tiny pipeline"], proj, env)
-    return {"dir": proj, "env": env, "log": log, "uri": uri}
+    audited = sorted(audit.glob("*.json"))
+    env.pop("TRAJDIFF_AUDIT_DIR")
+    return {"dir": proj, "env": env, "log": log, "uri": uri, "audit": audited}
+
+
+def train_params(**over):
+    """config.TrainParams with small-test defaults (epochs 1, batch 16, lr 1e-3, checkpoints every epoch)."""
+    from trajdiff.config import TrainParams
+
+    base = dict(
+        epochs=1,
+        batch_size=16,
+        lr=1e-3,
+        lr_schedule="constant",
+        warmup_steps=0,
+        lr_min_ratio=0.0,
+        grad_clip=1.0,
+        precision="fp32",
+        ema_decay=0.995,
+        p_uncond=0.1,
+        log_every=50,
+        val_every=1,
+        checkpoint_every_epochs=1,
+    )
+    return TrainParams(**{**base, **over})
+
+
+def fit(
+    model,
+    schedule,
+    *,
+    x_train,
+    y_train,
+    x_val=None,
+    y_val=None,
+    violation_fn=None,
+    mu_curve=None,
+    loss_kwargs=None,
+    seed=0,
+    checkpoint_path=None,
+    checkpoint_every_steps=None,
+    extra_state=None,
+    max_steps=None,
+    on_log=None,
+    **train,
+):
+    """Train with the Trainer as the train stage does; returns fit()'s summary plus the trainer."""
+    from trajdiff.diffusion.losses import HybridLoss
+    from trajdiff.diffusion.train import TrainData, Trainer
+
+    kw = dict(loss_kwargs or {})
+    loss = HybridLoss(
+        schedule,
+        prediction=kw.pop("prediction", "eps"),
+        p_uncond=train.get("p_uncond", 0.1),
+        violation_fn=violation_fn,
+        mu_curve=mu_curve,
+        **kw,
+    )
+    trainer = Trainer(
+        model,
+        schedule,
+        loss,
+        TrainData(x_train, y_train, x_val, y_val),
+        train_params(**train),
+        seed=seed,
+        checkpoint_path=checkpoint_path,
+        checkpoint_every_steps=checkpoint_every_steps,
+        extra_state=extra_state,
+    )
+    return {**trainer.fit(max_steps=max_steps, on_log=on_log, progress=False), "trainer": trainer}

@@ -1,4 +1,5 @@
 """Scale-out: solves on a local Dask cluster give the same bytes as the local process pool."""
+
 from __future__ import annotations
 
 import hashlib

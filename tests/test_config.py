@@ -1,4 +1,5 @@
 """Params: profiles render and validate; bad params stop with the key named."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,21 +29,28 @@ def test_committed_params_yaml_is_a_rendered_profile():
 def test_paper_profile_has_the_papers_sizes():
     p = validate(render_profile("paper"))
     assert (p.model.denoiser, p.model.prediction, p.model.base_width, p.model.mults) == ("unet", "eps", 128, (4, 4, 8))
-    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.loss.constrained.lam) == (200, 512, 8e-5, 0.1)
-    assert p.sample["tabletop"].n_test_problems == 200 and p.sample["twocar"].n_test_problems == 500
+    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.loss["constrained"].lam) == (200, 512, 8e-5, 0.1)
+    assert p.sample_sizes["tabletop"].n_test_problems == 200 and p.sample_sizes["twocar"].n_test_problems == 500
     assert p.gt_violation.n_points == 128 and p.gt_violation.n_draws == 100
 
 
-@pytest.mark.parametrize("path, value, needle", [
-    (("train", "lrr"), 1.0, "train.lrr: unknown key; allowed here: ['batch_size'"),
-    (("loss", "constrained", "mu_mode"), "mean", "loss.constrained.mu_mode: Input should be 'curve' or 'per_sample'"),
-    (("loss", "vanilla", "lam"), 0.1, "loss.vanilla"),
-    (("train", "lr"), "fast", "train.lr: Input should be a valid number"),
-    (("train", "lr"), -1.0, "train.lr: Input should be greater than 0"),
-    (("model", "prediction"), "x0", "model.prediction: Input should be 'eps' or 'v'"),
-    (("generate", "twocar", "n_test"), 0, "generate.twocar.n_test"),
-    (("solver", "method"), "snopt", "solver.method: Input should be 'ipopt' or 'sqpmethod'"),
-])
+@pytest.mark.parametrize(
+    "path, value, needle",
+    [
+        (("train", "lrr"), 1.0, "train.lrr: unknown key; allowed here: ['batch_size'"),
+        (
+            ("loss", "constrained", "mu_mode"),
+            "mean",
+            "loss.constrained.mu_mode: Input should be 'curve' or 'per_sample'",
+        ),
+        (("loss", "vanilla", "lam"), 0.1, "loss.vanilla"),
+        (("train", "lr"), "fast", "train.lr: Input should be a valid number"),
+        (("train", "lr"), -1.0, "train.lr: Input should be greater than 0"),
+        (("model", "prediction"), "x0", "model.prediction: Input should be 'eps' or 'v'"),
+        (("generate", "twocar", "n_test"), 0, "generate.twocar.n_test"),
+        (("solver", "method"), "snopt", "solver.method: Input should be 'ipopt' or 'sqpmethod'"),
+    ],
+)
 def test_bad_params_name_the_key_and_what_is_allowed(path, value, needle):
     raw = render_profile("smoke")
     node = raw
@@ -56,19 +64,24 @@ def test_bad_params_name_the_key_and_what_is_allowed(path, value, needle):
 
 def test_cross_section_rules_are_checked():
     raw = render_profile("smoke")
-    raw["sample"]["tabletop"]["n_test_problems"] = 10_000
-    with pytest.raises(ParamsError, match="sample.tabletop.n_test_problems=10000 exceeds generate.tabletop.n_test"):
+    raw["sample_sizes"]["tabletop"]["n_test_problems"] = 10_000
+    with pytest.raises(
+        ParamsError, match="sample_sizes.tabletop.n_test_problems=10000 exceeds generate.tabletop.n_test"
+    ):
         validate(raw)
     raw = render_profile("smoke")
-    raw["sample"]["tabletop"]["n_val_problems"] = 10_000   # val instances are drawn, not solved: no bound
+    raw["sample_sizes"]["tabletop"]["n_val_problems"] = 10_000  # val instances are drawn, not solved: no bound
     validate(raw)
 
 
-@pytest.mark.parametrize("key, value, needle", [
-    ("seeds", [0, 0, 1], "seeds must be unique, got [0, 0, 1]"),
-    ("seeds", [-1, 2], "seeds must be >= 0"),
-    ("problems", ["tabletop", "tabletop"], "problems must be unique"),
-])
+@pytest.mark.parametrize(
+    "key, value, needle",
+    [
+        ("seeds", [0, 0, 1], "seeds must be unique, got [0, 0, 1]"),
+        ("seeds", [-1, 2], "seeds must be >= 0"),
+        ("problems", ["tabletop", "tabletop"], "problems must be unique"),
+    ],
+)
 def test_seeds_and_problems_are_unique(key, value, needle):
     """Duplicated seeds would count a model twice in Table 1 (DVC's matrix would collapse them)."""
     raw = render_profile("smoke")
@@ -85,12 +98,15 @@ def test_unknown_profile_and_missing_file(tmp_path):
         load_params(tmp_path / "nope.yaml")
 
 
-@pytest.mark.parametrize("guidance, needle", [
-    ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
-    ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
-    ({"tabletop": 4.0, "twocar": float("inf")}, "sampling.guidance.twocar: Input should be a finite number"),
-    ({"tabletop": -1.0, "twocar": 1.0}, "sampling.guidance.tabletop: Input should be greater than or equal to 0"),
-])
+@pytest.mark.parametrize(
+    "guidance, needle",
+    [
+        ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
+        ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
+        ({"tabletop": 4.0, "twocar": float("inf")}, "sampling.guidance.twocar: Input should be a finite number"),
+        ({"tabletop": -1.0, "twocar": 1.0}, "sampling.guidance.tabletop: Input should be greater than or equal to 0"),
+    ],
+)
 def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     raw = render_profile("smoke")
     raw["sampling"]["guidance"] = guidance
@@ -99,14 +115,21 @@ def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     assert needle in str(err.value)
 
 
-@pytest.mark.parametrize("path, value, needle", [
-    (("model", "cond_hidden"), [0, 64], "model.cond_hidden.0: Input should be greater than or equal to 1"),
-    (("model", "mults"), [0, 2], "model.mults.0: Input should be greater than or equal to 1"),
-    (("sampling", "ddim_steps"), 600, "sampling.ddim_steps=600 exceeds model.diffusion_steps=500"),
-    (("train", "epochs"), True, "train.epochs: Value error, expected a number, got True"),
-    (("generate", "tabletop", "dedupe_tol"), float("inf"), "generate.tabletop.dedupe_tol: Input should be a finite number"),
-    (("loss", "constrained", "lam"), float("inf"), "loss.constrained.lam: Input should be a finite number"),
-    (("loss", "constrained", "lam"), float("nan"), "loss.constrained.lam: Input should be a finite number"),
-])
+@pytest.mark.parametrize(
+    "path, value, needle",
+    [
+        (("model", "cond_hidden"), [0, 64], "model.cond_hidden.0: Input should be greater than or equal to 1"),
+        (("model", "mults"), [0, 2], "model.mults.0: Input should be greater than or equal to 1"),
+        (("sampling", "ddim_steps"), 600, "sampling.ddim_steps=600 exceeds model.diffusion_steps=500"),
+        (("train", "epochs"), True, "train.epochs: Value error, expected a number, got True"),
+        (
+            ("generate", "tabletop", "dedupe_tol"),
+            float("inf"),
+            "generate.tabletop.dedupe_tol: Input should be a finite number",
+        ),
+        (("loss", "constrained", "lam"), float("inf"), "loss.constrained.lam: Input should be a finite number"),
+        (("loss", "constrained", "lam"), float("nan"), "loss.constrained.lam: Input should be a finite number"),
+    ],
+)
 def test_values_that_used_to_pass_silently_are_errors(path, value, needle):
     test_bad_params_name_the_key_and_what_is_allowed(path, value, needle)

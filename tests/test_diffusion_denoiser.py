@@ -1,18 +1,21 @@
 """Denoiser shapes, CFG null handling, parameter counts, factory and EMA."""
+
 import pytest
 import torch
 
 from trajdiff.diffusion.denoiser import EMA, ResMLP, UNet1D, build_denoiser, count_parameters
-
-
 
 SMALL = dict(base_width=8, mults=(1, 2, 4), cond_hidden=(16, 32))
 
 
 def _inputs(B, D, dy, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(B, D, generator=g), torch.randint(0, 500, (B,), generator=g), torch.rand(B, dy, generator=g),
-            torch.tensor([True, False] * (B // 2)))
+    return (
+        torch.randn(B, D, generator=g),
+        torch.randint(0, 500, (B,), generator=g),
+        torch.rand(B, dy, generator=g),
+        torch.tensor([True, False] * (B // 2)),
+    )
 
 
 @pytest.mark.parametrize("N,C,dy", [(80, 2, 14), (40, 4, 6), (10, 3, 4)])  # (10, 3): length padded 10 -> 12
@@ -43,8 +46,15 @@ def test_unet_rows_independent_and_layout():
 @pytest.mark.parametrize("kind", ["unet", "mlp"])
 def test_null_token(kind):
     torch.manual_seed(0)
-    make = lambda nt: build_denoiser(kind=kind, x_dim=21, n_steps=10, channels=2, cond_dim=5, null_token=nt,
-                                     **(SMALL if kind == "unet" else dict(width=16, n_blocks=2, cond_hidden=(16, 32))))
+    make = lambda nt: build_denoiser(
+        kind=kind,
+        x_dim=21,
+        n_steps=10,
+        channels=2,
+        cond_dim=5,
+        null_token=nt,
+        **(SMALL if kind == "unet" else dict(width=16, n_blocks=2, cond_hidden=(16, 32))),
+    )
     x, t, y, _ = _inputs(2, 21, 5)
     y2 = torch.rand(2, 5)
     on = torch.ones(2, dtype=torch.bool)
@@ -70,11 +80,18 @@ def test_paper_width_parameter_count():
 def test_resmlp_parameter_count_by_hand():
     w, D, dy, nb = 384, 161, 14, 4
     lin = lambda i, o: i * o + o
-    want = (lin(128, w) + lin(w, w)  # step embedding MLP
-            + lin(dy, 256) + lin(256, 512) + 512  # condition MLP + learned null
-            + lin(w + 512, w) + lin(D, w)  # embedding projection, input
-            + nb * (2 * w + lin(w, 2 * w) + 2 * lin(w, w))  # blocks: LayerNorm, FiLM, two linears
-            + 2 * w + lin(w, D))  # output LayerNorm + linear
+    want = (
+        lin(128, w)
+        + lin(w, w)  # step embedding MLP
+        + lin(dy, 256)
+        + lin(256, 512)
+        + 512  # condition MLP + learned null
+        + lin(w + 512, w)
+        + lin(D, w)  # embedding projection, input
+        + nb * (2 * w + lin(w, 2 * w) + 2 * lin(w, w))  # blocks: LayerNorm, FiLM, two linears
+        + 2 * w
+        + lin(w, D)
+    )  # output LayerNorm + linear
     m = ResMLP(dim=D, cond_dim=dy, width=w, n_blocks=nb)
     assert count_parameters(m) == want == 3_171_233
     out = m(*_inputs(4, D, dy))

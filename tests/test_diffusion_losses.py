@@ -1,4 +1,5 @@
 """hybrid_loss against a hand computation with a linear model and a quadratic violation."""
+
 import math
 
 import pytest
@@ -7,8 +8,6 @@ import torch
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.losses import cfg_combine, hybrid_loss
 from trajdiff.diffusion.schedule import DDPMSchedule
-
-
 
 K, B, D, DY = 10, 8, 3, 2
 
@@ -34,7 +33,7 @@ class Linear(torch.nn.Module):
 
 
 def quad(x, y):
-    return (x ** 2).sum(1)
+    return (x**2).sum(1)
 
 
 def data():
@@ -90,8 +89,13 @@ def hand(prediction, mu_of_row, w=0.5, lam=0.1, floor=1e-3, variance="beta"):
         ratios.append(v / max(mu, floor))
         floored.append(mu < floor)
     rm = sum(ratios) / len(ratios)
-    return dict(loss=l_diff + lam * rm, l_diff=l_diff, l_vio=sum(vs) / len(vs), ratio_mean=rm,
-                floor_frac=sum(floored) / len(floored))
+    return dict(
+        loss=l_diff + lam * rm,
+        l_diff=l_diff,
+        l_vio=sum(vs) / len(vs),
+        ratio_mean=rm,
+        floor_frac=sum(floored) / len(floored),
+    )
 
 
 CURVE = 0.5 + 0.1 * torch.arange(K, dtype=torch.float32)
@@ -101,8 +105,19 @@ CURVE = 0.5 + 0.1 * torch.arange(K, dtype=torch.float32)
 @pytest.mark.parametrize("mu_lag", [0, 1])
 def test_hybrid_loss_curve_by_hand(prediction, mu_lag):
     x0, y = data()
-    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      prediction=prediction, p_uncond=P, violation_fn=quad, lam=0.1, mu_curve=CURVE, mu_lag=mu_lag)
+    got = hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        prediction=prediction,
+        p_uncond=P,
+        violation_fn=quad,
+        lam=0.1,
+        mu_curve=CURVE,
+        mu_lag=mu_lag,
+    )
     want = hand(prediction, lambda b, t: CURVE[max(t - mu_lag, 0)].item())
     for k, v in want.items():
         assert got[k].item() == pytest.approx(v, rel=1e-5, abs=1e-6), k
@@ -112,8 +127,17 @@ def test_hybrid_loss_curve_by_hand(prediction, mu_lag):
 def test_floor_fraction():
     curve = torch.where(torch.arange(K) < 5, torch.tensor(1e-5), torch.tensor(2.0))
     x0, y = data()
-    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=P, violation_fn=quad, mu_curve=curve, mu_floor=1e-3)
+    got = hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=quad,
+        mu_curve=curve,
+        mu_floor=1e-3,
+    )
     want = hand("eps", lambda b, t: curve[max(t - 1, 0)].item())
     t, _, drop, _, _ = draws(SEED, P)
     frac = ((t[~drop] - 1).clamp_min(0) < 5).float().mean().item()
@@ -124,8 +148,17 @@ def test_floor_fraction():
 
 def test_posterior_variance_option():
     x0, y = data()
-    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=P, violation_fn=quad, mu_curve=CURVE, vio_variance="posterior")
+    got = hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=quad,
+        mu_curve=CURVE,
+        vio_variance="posterior",
+    )
     want = hand("eps", lambda b, t: CURVE[max(t - 1, 0)].item(), variance="posterior")
     assert got["ratio_mean"].item() == pytest.approx(want["ratio_mean"], rel=1e-5)
 
@@ -135,11 +168,27 @@ def test_dropped_rows_excluded():
     seen = []
     vf = lambda x, yy: (seen.append(len(x)), quad(x, yy))[1]
     _, _, drop, _, _ = draws(SEED, P)
-    hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                p_uncond=P, violation_fn=vf, mu_curve=CURVE)
+    hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=vf,
+        mu_curve=CURVE,
+    )
     assert seen == [int((~drop).sum())]
-    out = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=1.0, violation_fn=vf, mu_curve=CURVE)
+    out = hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=1.0,
+        violation_fn=vf,
+        mu_curve=CURVE,
+    )
     assert out["loss"].item() == out["l_diff"].item() and out["l_vio"].item() == 0.0
 
 
@@ -158,17 +207,36 @@ def test_per_sample_mu_by_hand():
     M = 4
     calls = []
     vf = lambda x, yy: (calls.append(tuple(x.shape)), quad(x, yy))[1]
-    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=P, violation_fn=vf, mu_mode="per_sample", mu_draws=M)
+    got = hybrid_loss(
+        Linear(),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=vf,
+        mu_mode="per_sample",
+        mu_draws=M,
+    )
     t, eps, drop, z, mu_noise = draws(SEED, P, mu_draws=M)
     n = int((~drop).sum())
     assert calls == [(n, D), (n * M, D)]  # x~ rows, then ONE batch of n * M ground-truth draws
 
     def mu_of_row(b, tb):
         tm = max(tb - 1, 0)
-        vals = [sum(max(-1.0, min(1.0, math.sqrt(abar(tm)) * x0[b, d].item()
-                                   + math.sqrt(1 - abar(tm)) * mu_noise[b, j, d].item())) ** 2 for d in range(D))
-                for j in range(M)]
+        vals = [
+            sum(
+                max(
+                    -1.0,
+                    min(
+                        1.0, math.sqrt(abar(tm)) * x0[b, d].item() + math.sqrt(1 - abar(tm)) * mu_noise[b, j, d].item()
+                    ),
+                )
+                ** 2
+                for d in range(D)
+            )
+            for j in range(M)
+        ]
         return sum(vals) / M
 
     want = hand("eps", mu_of_row)
@@ -180,8 +248,19 @@ def test_guided_variant_by_hand():
     """Authors' variant: guided out = (s+1) out_c - s out_u = w x + (s+1) c, clipped x0, posterior variance."""
     x0, y = data()
     w, c, s = 0.5, 0.2, 6.0
-    got = hybrid_loss(Linear(w, c), DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=P, violation_fn=quad, mu_curve=CURVE, guided=True, guide_scale=s, guide_rescale=0.0)
+    got = hybrid_loss(
+        Linear(w, c),
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=quad,
+        mu_curve=CURVE,
+        guided=True,
+        guide_scale=s,
+        guide_rescale=0.0,
+    )
     t, eps, drop, z, _ = draws(SEED, P)
     ratios = []
     for b in torch.nonzero(~drop).flatten().tolist():
@@ -215,8 +294,17 @@ def test_violation_gradient_reaches_network():
     torch.manual_seed(0)
     m = ResMLP(dim=D, cond_dim=DY, width=16, n_blocks=1, cond_hidden=(8, 16))
     x0, y = data()
-    out = hybrid_loss(m, DDPMSchedule(n_steps=K), x0, y, generator=torch.Generator().manual_seed(SEED),
-                      p_uncond=P, violation_fn=quad, mu_curve=CURVE, prediction="v")
+    out = hybrid_loss(
+        m,
+        DDPMSchedule(n_steps=K),
+        x0,
+        y,
+        generator=torch.Generator().manual_seed(SEED),
+        p_uncond=P,
+        violation_fn=quad,
+        mu_curve=CURVE,
+        prediction="v",
+    )
     out["ratio_mean"].backward()  # the violation term alone
     grads = [p.grad for p in m.parameters() if p.grad is not None]
     assert grads and sum(g.abs().sum().item() for g in grads) > 0

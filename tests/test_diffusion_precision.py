@@ -1,8 +1,10 @@
-"""Mixed precision (bf16 autocast on the CPU) and the learning-rate schedule of train_denoiser."""
+"""Mixed precision (bf16 autocast on the CPU) and the learning-rate schedule of the Trainer."""
+
 import math
 
 import pytest
 import torch
+from conftest import fit, train_params
 
 from trajdiff.config import TrainParams
 from trajdiff.diffusion.denoiser import ResMLP
@@ -10,7 +12,7 @@ from trajdiff.diffusion.losses import hybrid_loss
 from trajdiff.diffusion.precision import AutocastModel, check_precision
 from trajdiff.diffusion.sampling import sample
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import lr_at, train_denoiser
+from trajdiff.diffusion.train import lr_at
 
 D, DY, K = 9, 3, 50
 
@@ -33,8 +35,16 @@ def test_bf16_loss_is_close_to_fp32_and_outputs_are_fp32():
         net = AutocastModel(m, prec)
         out = net(x, torch.zeros(len(x), dtype=torch.long), y, torch.zeros(len(x), dtype=torch.bool))
         assert out.dtype == torch.float32
-        losses[prec] = hybrid_loss(net, sched, x, y, generator=torch.Generator().manual_seed(3), prediction="v",
-                                   violation_fn=lambda a, b: (a ** 2).sum(1), mu_curve=torch.ones(K))["loss"].item()
+        losses[prec] = hybrid_loss(
+            net,
+            sched,
+            x,
+            y,
+            generator=torch.Generator().manual_seed(3),
+            prediction="v",
+            violation_fn=lambda a, b: (a**2).sum(1),
+            mu_curve=torch.ones(K),
+        )["loss"].item()
     # bf16 keeps 8 mantissa bits: a relative error of a few 1e-3 on a mean of squares
     assert losses["bf16"] == pytest.approx(losses["fp32"], rel=2e-2)
     assert losses["bf16"] != losses["fp32"]  # autocast really ran in low precision
@@ -45,8 +55,9 @@ def test_bf16_training_learns_and_keeps_fp32_weights():
     res = {}
     for prec in ("fp32", "bf16"):
         m = model()
-        r = train_denoiser(m, sched, x_train=x, y_train=y, x_val=x, y_val=y, epochs=40, batch_size=16, lr=1e-3,
-                           seed=0, progress=False, precision=prec)
+        r = fit(
+            m, sched, x_train=x, y_train=y, x_val=x, y_val=y, epochs=40, batch_size=16, lr=1e-3, seed=0, precision=prec
+        )
         assert all(p.dtype == torch.float32 for p in m.parameters())
         res[prec] = r["val"]["raw"]["l_diff"]
     assert math.isfinite(res["bf16"]) and res["bf16"] < 0.5  # learned (an untrained v-loss is about 1)
@@ -57,8 +68,10 @@ def test_bf16_sampling_is_close_to_fp32():
     m, sched = model(), DDPMSchedule(n_steps=K)
     m.eval()
     y = torch.rand(32, DY, generator=torch.Generator().manual_seed(1))
-    xs = {p: sample(m, sched, y, generator=torch.Generator().manual_seed(0), x_dim=D, prediction="v", precision=p)
-          for p in ("fp32", "bf16")}
+    xs = {
+        p: sample(m, sched, y, generator=torch.Generator().manual_seed(0), x_dim=D, prediction="v", precision=p)
+        for p in ("fp32", "bf16")
+    }
     assert xs["bf16"].dtype == torch.float32
     err = (xs["bf16"] - xs["fp32"]).abs().mean().item()
     assert 0 < err < 0.05
@@ -70,8 +83,16 @@ def test_fp16_off_cuda_and_unknown_precision_raise_clear_errors():
     with pytest.raises(ValueError, match="unknown precision 'fp8'"):
         AutocastModel(model(), "fp8")
     with pytest.raises(ValueError, match="needs a CUDA device"):
-        train_denoiser(model(), DDPMSchedule(n_steps=K), x_train=data()[0], y_train=data()[1], epochs=1,
-                       batch_size=16, seed=0, progress=False, precision="fp16")
+        fit(
+            model(),
+            DDPMSchedule(n_steps=K),
+            x_train=data()[0],
+            y_train=data()[1],
+            epochs=1,
+            batch_size=16,
+            seed=0,
+            precision="fp16",
+        )
 
 
 def test_lr_schedule_by_hand():
@@ -89,17 +110,25 @@ def test_lr_schedule_by_hand():
 
 def test_cosine_schedule_is_applied_to_the_optimizer():
     (x, y), m = data(), model()
-    r = train_denoiser(m, DDPMSchedule(n_steps=K), x_train=x, y_train=y, epochs=3, batch_size=16, lr=1e-3,
-                       lr_schedule="cosine", seed=0, progress=False, log_every=0)
+    r = fit(
+        m,
+        DDPMSchedule(n_steps=K),
+        x_train=x,
+        y_train=y,
+        epochs=3,
+        batch_size=16,
+        lr=1e-3,
+        lr_schedule="cosine",
+        seed=0,
+        log_every=1,
+    )
     assert r["steps"] == 12
     # the last step ran at lr_at(11, 12): the EMA-free check is the optimizer's recorded lr
     assert r["optimizer_lr"] == pytest.approx(lr_at(11, 12, lr=1e-3, schedule="cosine"))
 
 
 def test_config_rejects_unknown_precision_and_schedule():
-    base = dict(epochs=1, batch_size=2, lr=1e-3, lr_schedule="cosine", warmup_steps=0, lr_min_ratio=0.0,
-                grad_clip=1.0, precision="bf16", ema_decay=0.9, p_uncond=0.1, threads=1, log_every=1,
-                val_every=1, checkpoint_every=1)
+    base = train_params(precision="bf16", lr_schedule="cosine").model_dump()
     TrainParams(**base)
     with pytest.raises(ValueError, match="precision"):
         TrainParams(**{**base, "precision": "fp8"})

@@ -1,12 +1,11 @@
 """Sampling: golden numbers, hand-written loops, and an oracle denoiser."""
+
 import pytest
 import torch
 
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.sampling import guided_output, sample
 from trajdiff.diffusion.schedule import DDPMSchedule
-
-
 
 Y = torch.tensor([[0.1, 0.5, 0.9], [0.8, 0.2, 0.4]])
 
@@ -24,11 +23,52 @@ def tiny():
 
 # computed once with torch 2.13 CPU (same with 1 or 2 threads)
 GOLDEN = {
-    "ddpm": (dict(), [-0.972578, 0.8301491, 1.0, 0.5801286, 0.9477614, 1.0, -0.5572397, -0.8689142, 0.4640696,
-                      0.4834103, 1.0, -1.0, 0.9045705, 0.9231696, -0.8954809, -1.0, 0.9796201, 0.2883176]),
-    "v_posterior_rescale": (dict(prediction="v", rescale=0.7, variance="posterior"),
-                            [-0.9871751, 0.5574836, 1.0, -0.117179, 0.8502611, 0.8817802, -0.0062537, -0.7847939,
-                             0.6128142, 0.5946389, 1.0, -1.0, 0.8948542, 0.932604, -0.6288289, -1.0, 0.8892615, 0.143004]),
+    "ddpm": (
+        dict(),
+        [
+            -0.972578,
+            0.8301491,
+            1.0,
+            0.5801286,
+            0.9477614,
+            1.0,
+            -0.5572397,
+            -0.8689142,
+            0.4640696,
+            0.4834103,
+            1.0,
+            -1.0,
+            0.9045705,
+            0.9231696,
+            -0.8954809,
+            -1.0,
+            0.9796201,
+            0.2883176,
+        ],
+    ),
+    "v_posterior_rescale": (
+        dict(prediction="v", rescale=0.7, variance="posterior"),
+        [
+            -0.9871751,
+            0.5574836,
+            1.0,
+            -0.117179,
+            0.8502611,
+            0.8817802,
+            -0.0062537,
+            -0.7847939,
+            0.6128142,
+            0.5946389,
+            1.0,
+            -1.0,
+            0.8948542,
+            0.932604,
+            -0.6288289,
+            -1.0,
+            0.8892615,
+            0.143004,
+        ],
+    ),
 }
 
 
@@ -41,7 +81,8 @@ def test_golden_sampling_loop(sch, tiny, name):
 
 
 def _hand_loop(model, sch, y, seed, w):
-    """Ancestral DDPM written out: two separate (unbatched) passes, guided eps, clipped x0, posterior mean, beta noise."""
+    """Ancestral DDPM written out: two separate (unbatched) passes, guided eps, clipped x0, posterior mean, beta
+    noise."""
     g = torch.Generator().manual_seed(seed)
     B = len(y)
     x = torch.randn(B, 9, generator=g)
@@ -97,20 +138,44 @@ class Oracle(torch.nn.Module):
 
 
 @pytest.mark.parametrize("prediction", ["eps", "v"])
-@pytest.mark.parametrize("kw", [dict(sampler="ddpm"), dict(sampler="ddpm", clip_x0=False, variance="posterior"),
-                                dict(sampler="ddim", ddim_steps=20), dict(sampler="ddim", ddim_steps=7, clip_x0=False)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(sampler="ddpm"),
+        dict(sampler="ddpm", clip_x0=False, variance="posterior"),
+        dict(sampler="ddim", ddim_steps=20),
+        dict(sampler="ddim", ddim_steps=7, clip_x0=False),
+    ],
+)
 def test_oracle_recovers_data_point(prediction, kw):
     sch = DDPMSchedule(n_steps=100)
     x_star = torch.linspace(-0.9, 0.9, 9)
-    x = sample(Oracle(sch, x_star, prediction), sch, Y, generator=torch.Generator().manual_seed(1), x_dim=9,
-               prediction=prediction, guidance=4.0, rescale=0.7, **kw)
+    x = sample(
+        Oracle(sch, x_star, prediction),
+        sch,
+        Y,
+        generator=torch.Generator().manual_seed(1),
+        x_dim=9,
+        prediction=prediction,
+        guidance=4.0,
+        rescale=0.7,
+        **kw,
+    )
     assert torch.allclose(x, x_star.expand(2, 9), atol=1e-4)
 
 
 def test_ddim_deterministic_and_progress(sch, tiny):
     ticks = []
-    a = sample(tiny, sch, Y, generator=torch.Generator().manual_seed(3), x_dim=9, sampler="ddim", ddim_steps=10,
-               progress=lambda i, n: ticks.append((i, n)))
+    a = sample(
+        tiny,
+        sch,
+        Y,
+        generator=torch.Generator().manual_seed(3),
+        x_dim=9,
+        sampler="ddim",
+        ddim_steps=10,
+        progress=lambda i, n: ticks.append((i, n)),
+    )
     b = sample(tiny, sch, Y, generator=torch.Generator().manual_seed(3), x_dim=9, sampler="ddim", ddim_steps=10)
     assert torch.equal(a, b) and ticks[0] == (0, 10) and len(ticks) == 10
     with pytest.raises(ValueError):

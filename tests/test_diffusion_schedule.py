@@ -1,12 +1,11 @@
 """DDPMSchedule against hand-derived closed forms."""
+
 import math
 
 import pytest
 import torch
 
 from trajdiff.diffusion.schedule import DDPMSchedule
-
-
 
 K, S = 500, 0.008
 
@@ -76,7 +75,9 @@ def test_posterior_mean_scalar(sch):
     got = sch.posterior_mean(torch.tensor([[x0h]]), torch.tensor([[xt]]), torch.tensor([t]))
     assert got.item() == pytest.approx(want, rel=1e-5)
     # at t = 0 the posterior mean is the clean estimate itself
-    assert sch.posterior_mean(torch.tensor([[x0h]]), torch.tensor([[xt]]), torch.tensor([0])).item() == pytest.approx(x0h, abs=1e-6)
+    assert sch.posterior_mean(torch.tensor([[x0h]]), torch.tensor([[xt]]), torch.tensor([0])).item() == pytest.approx(
+        x0h, abs=1e-6
+    )
 
 
 def test_reverse_step_scalar(sch):
@@ -87,7 +88,9 @@ def test_reverse_step_scalar(sch):
     post_var = beta * (1 - abp) / (1 - ab)
     T, X, E, Z = torch.tensor([t]), torch.tensor([[xt]]), torch.tensor([[e]]), torch.tensor([[z]])
     assert sch.reverse_step(X, T, E, Z).item() == pytest.approx(mean + math.sqrt(beta) * z, rel=1e-5)
-    assert sch.reverse_step(X, T, E, Z, variance="posterior").item() == pytest.approx(mean + math.sqrt(post_var) * z, rel=1e-5)
+    assert sch.reverse_step(X, T, E, Z, variance="posterior").item() == pytest.approx(
+        mean + math.sqrt(post_var) * z, rel=1e-5
+    )
     assert sch.reverse_step(X, T, E, None).item() == pytest.approx(mean, rel=1e-5)
     # clip_x0: x0_hat = (xt - sqrt(1-ab) e) / sqrt(ab) clipped to [-1, 1], then the posterior mean
     x0h = max(-1.0, min(1.0, (xt - math.sqrt(1 - ab) * 3.0) / math.sqrt(ab)))

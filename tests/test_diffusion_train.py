@@ -1,14 +1,16 @@
-"""train_denoiser: learning, determinism, bit-identical resume, NaN guard, checkpoint contents."""
+"""Trainer: learning, determinism, bit-identical resume, NaN guard, checkpoint contents."""
+
 import os
 
 import pytest
 import torch
+from conftest import fit
 
+from trajdiff.diffusion.checkpoint import load_checkpoint
 from trajdiff.diffusion.denoiser import ResMLP
+from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import evaluate, load_checkpoint, train_denoiser
-
-
+from trajdiff.diffusion.train import validation_losses
 
 D, DY, K = 9, 3, 50
 
@@ -34,11 +36,14 @@ def vio(x, y):  # cheap differentiable "violation": distance of the first coordi
 
 
 MU = torch.linspace(0.01, 1.0, K)
-BASE = dict(x_train=XT, y_train=YT, x_val=XV, y_val=YV, batch_size=16, lr=1e-3, seed=0, progress=False)
+BASE = dict(x_train=XT, y_train=YT, x_val=XV, y_val=YV, batch_size=16, lr=1e-3, seed=0)
 
 
 def run(m=None, **kw):
-    return train_denoiser(m or model(), DDPMSchedule(n_steps=K), **{**BASE, **kw})
+    kw = {**BASE, **kw}
+    if kw["x_val"] is None:
+        kw["y_val"] = None
+    return fit(m or model(), DDPMSchedule(n_steps=K), **kw)
 
 
 def params_equal(a, b):
@@ -47,7 +52,7 @@ def params_equal(a, b):
 
 def test_training_lowers_validation_loss():
     m = model()
-    before = evaluate(m, DDPMSchedule(n_steps=K), XV, YV, batch_size=16, loss_kwargs=dict(prediction="v"))["l_diff"]
+    before = validation_losses(m, HybridLoss(DDPMSchedule(n_steps=K), prediction="v"), XV, YV, batch_size=16)["l_diff"]
     logs = []
     out = run(m, epochs=75, loss_kwargs=dict(prediction="v"), log_every=50, on_log=lambda s, d: logs.append((s, d)))
     assert out["steps"] == 300 and out["completed"] and len(out["val_history"]) == 75
@@ -70,8 +75,14 @@ def test_same_seed_same_weights_and_constrained_run():
 
 
 def test_resume_is_bit_identical(tmp_path):
-    kw = dict(epochs=4, violation_fn=vio, mu_curve=MU, loss_kwargs=dict(mu_mode="per_sample", mu_draws=3),
-              log_every=5, extra_state={"norm": {"lo": [0.0], "hi": [1.0]}})
+    kw = dict(
+        epochs=4,
+        violation_fn=vio,
+        mu_curve=MU,
+        loss_kwargs=dict(mu_mode="per_sample", mu_draws=3),
+        log_every=5,
+        extra_state={"norm": {"lo": [0.0], "hi": [1.0]}},
+    )
     ref = model()
     r_ref = run(ref, **kw)
 
@@ -86,7 +97,8 @@ def test_resume_is_bit_identical(tmp_path):
     r2 = run(second, checkpoint_path=path, **kw)
     assert r2["completed"] and r2["steps"] == r_ref["steps"] == 16
     assert params_equal(second, ref)
-    assert all(torch.equal(r2["ema"].shadow[k], r_ref["ema"].shadow[k]) for k in r_ref["ema"].shadow)
+    ema2, ema_ref = r2["trainer"].ema.shadow, r_ref["trainer"].ema.shadow
+    assert all(torch.equal(ema2[k], ema_ref[k]) for k in ema_ref)
     assert r2["history"] == r_ref["history"] and r2["val"] == r_ref["val"]
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
@@ -102,7 +114,7 @@ def test_resume_after_crash_in_callback(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run(model(), checkpoint_path=path, checkpoint_every=4, on_log=crash, **kw)
+        run(model(), checkpoint_path=path, checkpoint_every_steps=4, on_log=crash, **kw)
     assert load_checkpoint(path)["state"]["step"] == 8
     resumed = model()
     run(resumed, checkpoint_path=path, **kw)
@@ -123,6 +135,6 @@ def test_nan_raises_and_writes_no_checkpoint(tmp_path):
         return vio(x, y) * (float("nan") if calls["n"] > 5 else 1.0)
 
     with pytest.raises(FloatingPointError, match="step 6"):
-        run(epochs=2, violation_fn=late_nan, mu_curve=MU, checkpoint_path=path, checkpoint_every=2, x_val=None)
+        run(epochs=2, violation_fn=late_nan, mu_curve=MU, checkpoint_path=path, checkpoint_every_steps=2, x_val=None)
     assert load_checkpoint(path)["state"]["step"] == 4  # the last good checkpoint, not the broken step
     assert os.listdir(tmp_path) == ["ckpt.pt"]

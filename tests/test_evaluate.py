@@ -1,12 +1,24 @@
 """Table 1 / Table 2 statistics and the paired problem bootstrap against hand-computed values."""
+
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from trajdiff.evaluate import (_stat_fn, _weighted_q, candidate_batches, ci_excludes_zero, paired_bootstrap,
-                               seed_pair_wins, table1, table1_frame, table2, time_bootstraps, violation_stats)
+from trajdiff.evaluate import (
+    _stat_fn,
+    _weighted_q,
+    candidate_batches,
+    ci_excludes_zero,
+    paired_bootstrap,
+    seed_pair_wins,
+    table1,
+    table1_frame,
+    table2,
+    time_bootstraps,
+    violation_stats,
+)
 
 V0 = [0.0, 0.0005, 0.002, 1.0, 3.0]
 V1 = [0.0, 0.0, 2.0, 4.0, 4.0]
@@ -15,8 +27,17 @@ V1 = [0.0, 0.0, 2.0, 4.0, 4.0]
 def _samples(method, seed, v, problem_ids=None):
     v = np.asarray(v, float)
     pid = np.arange(len(v)) if problem_ids is None else np.asarray(problem_ids)
-    return pd.DataFrame({"problem_id": pid, "method": method, "model_seed": seed, "sample_idx": 0,
-                         "violation": v, "v_goal": 0.25 * v, "v_obstacle": 0.75 * v})
+    return pd.DataFrame(
+        {
+            "problem_id": pid,
+            "method": method,
+            "model_seed": seed,
+            "sample_idx": 0,
+            "violation": v,
+            "v_goal": 0.25 * v,
+            "v_obstacle": 0.75 * v,
+        }
+    )
 
 
 def test_violation_stats_by_hand():
@@ -26,7 +47,7 @@ def test_violation_stats_by_hand():
     assert s["mean"] == pytest.approx(0.8005)
     assert s["std"] == pytest.approx(np.sqrt(6.79600275 / 4))
     assert s["std"] == pytest.approx(1.3034572298, rel=1e-9)
-    assert s["q25"] == pytest.approx(0.0005)      # h = 4 * 0.25 = 1 -> the second value
+    assert s["q25"] == pytest.approx(0.0005)  # h = 4 * 0.25 = 1 -> the second value
     assert s["median"] == pytest.approx(0.002)
     assert s["feasible_permille"] == pytest.approx(400.0)  # 0 and 0.0005 are < 1e-3
 
@@ -41,8 +62,15 @@ def test_violation_stats_degenerate_is_json_safe():
 
 
 def test_table1_pooled_per_seed_spread_terms():
-    df = pd.concat([_samples("vanilla", 0, V0), _samples("vanilla", 1, V1), _samples("uniform", 0, [5.0, 6.0]),
-                    _samples("constrained", 0, V0), _samples("constrained", 1, V0)])
+    df = pd.concat(
+        [
+            _samples("vanilla", 0, V0),
+            _samples("vanilla", 1, V1),
+            _samples("uniform", 0, [5.0, 6.0]),
+            _samples("constrained", 0, V0),
+            _samples("constrained", 1, V0),
+        ]
+    )
     t1 = table1(df)
     assert list(t1) == ["constrained", "vanilla", "uniform"]
     van = t1["vanilla"]
@@ -54,8 +82,9 @@ def test_table1_pooled_per_seed_spread_terms():
     assert van["pooled"]["feasible_permille"] == pytest.approx(400.0)
     assert van["per_seed"]["0"]["mean"] == pytest.approx(0.8005)
     # seed 1: deviations -2 -2 0 2 2 -> std sqrt(16 / 4) = 2; q25 at h = 1 -> 0
-    assert van["per_seed"]["1"] == pytest.approx({"n": 5, "mean": 2.0, "std": 2.0, "q25": 0.0,
-                                                  "median": 2.0, "feasible_permille": 400.0})
+    assert van["per_seed"]["1"] == pytest.approx(
+        {"n": 5, "mean": 2.0, "std": 2.0, "q25": 0.0, "median": 2.0, "feasible_permille": 400.0}
+    )
     # std (ddof 1) of two values = |a - b| / sqrt(2)
     assert van["seed_spread"]["mean"] == pytest.approx(1.1995 / np.sqrt(2))
     assert van["seed_spread"]["q25"] == pytest.approx(0.0005 / np.sqrt(2))
@@ -85,7 +114,7 @@ def test_paired_bootstrap_clear_winner_excludes_zero():
     f = paired_bootstrap(df, stat="feasible_permille", n_boot=300, seed=0)
     assert f["estimate"] == pytest.approx(t1["constrained"]["pooled"]["feasible_permille"])  # vanilla has none
     assert f["lo"] > 0 and f["p_a_better"] == 1.0
-    assert paired_bootstrap(df, stat="q25", n_boot=300, seed=0) == q   # seeded: reproducible
+    assert paired_bootstrap(df, stat="q25", n_boot=300, seed=0) == q  # seeded: reproducible
 
 
 def test_paired_bootstrap_identical_methods_gives_zero():
@@ -100,7 +129,7 @@ def test_paired_bootstrap_identical_methods_gives_zero():
 
 def test_weighted_quantile_equals_quantile_of_resampled_pool():
     rng = np.random.default_rng(4)
-    sizes = np.array([3, 1, 5, 2])                       # unequal samples per problem
+    sizes = np.array([3, 1, 5, 2])  # unequal samples per problem
     owner = np.repeat(np.arange(4), sizes)
     v = rng.normal(size=len(owner))
     order = np.argsort(v)
@@ -112,21 +141,35 @@ def test_weighted_quantile_equals_quantile_of_resampled_pool():
 
 def _warm():
     rows = [  # method, converged, total, wall, iterations, rel_objective
-        ("constrained", True, 1.0, 0.5, 10, 0.0), ("constrained", True, 2.0, 1.5, 20, 0.0005),
-        ("constrained", True, 3.0, 2.5, 30, 0.1), ("constrained", False, 100.0, 99.0, 999, np.nan),
-        ("uniform", False, 50.0, 50.0, 500, np.nan), ("uniform", False, 60.0, 60.0, 500, np.nan),
+        ("constrained", True, 1.0, 0.5, 10, 0.0),
+        ("constrained", True, 2.0, 1.5, 20, 0.0005),
+        ("constrained", True, 3.0, 2.5, 30, 0.1),
+        ("constrained", False, 100.0, 99.0, 999, np.nan),
+        ("uniform", False, 50.0, 50.0, 500, np.nan),
+        ("uniform", False, 60.0, 60.0, 500, np.nan),
     ]
-    df = pd.DataFrame(rows, columns=["method", "converged", "total_time_s", "solve_wall_s", "iterations", "rel_objective"])
-    return df.assign(problem_id=[0, 1, 0, 1, 0, 1], model_seed=0, sample_idx=0, status="x", sample_time_s=0.0,
-                     solve_cpu_s=df.solve_wall_s, objective=1.0, violation=0.0, best_known=1.0)
+    df = pd.DataFrame(
+        rows, columns=["method", "converged", "total_time_s", "solve_wall_s", "iterations", "rel_objective"]
+    )
+    return df.assign(
+        problem_id=[0, 1, 0, 1, 0, 1],
+        model_seed=0,
+        sample_idx=0,
+        status="x",
+        sample_time_s=0.0,
+        solve_cpu_s=df.solve_wall_s,
+        objective=1.0,
+        violation=0.0,
+        best_known=1.0,
+    )
 
 
 def test_table2_by_hand():
     t2 = table2(_warm())
     c = t2["constrained"]
     assert c["n"] == 4 and c["n_converged"] == 3
-    assert c["converged_rate"] == pytest.approx(0.75)   # the failed run stays in the denominator ...
-    assert c["time_mean"] == pytest.approx(2.0)         # ... but not in the time statistics
+    assert c["converged_rate"] == pytest.approx(0.75)  # the failed run stays in the denominator ...
+    assert c["time_mean"] == pytest.approx(2.0)  # ... but not in the time statistics
     assert c["time_std"] == pytest.approx(1.0)
     assert c["time_q25"] == pytest.approx(1.5)
     assert c["time_median"] == pytest.approx(2.0)
@@ -144,8 +187,10 @@ def test_table2_by_hand():
 def test_time_bootstraps_only_present_pairs():
     warm = _warm()
     tb = time_bootstraps(warm, n_boot=50, seed=0)
-    assert tb == {}                                     # uniform never converged, vanilla absent
-    warm = pd.concat([warm, warm[warm.method == "constrained"].assign(method="vanilla", total_time_s=lambda d: d.total_time_s * 2)])
+    assert tb == {}  # uniform never converged, vanilla absent
+    warm = pd.concat(
+        [warm, warm[warm.method == "constrained"].assign(method="vanilla", total_time_s=lambda d: d.total_time_s * 2)]
+    )
     tb = time_bootstraps(warm, n_boot=50, seed=0)
     assert list(tb) == ["constrained_vs_vanilla"]
     assert tb["constrained_vs_vanilla"]["estimate"] == pytest.approx(2.0 - 4.0)
@@ -174,11 +219,20 @@ def test_two_level_pool_weights_equal_the_explicitly_built_pool(stat):
     cs, cp = rng.multinomial(3, [1 / 3] * 3, size=6), rng.multinomial(8, [1 / 8] * 8, size=6)
     got = fn(cs, cp)
     for b in range(6):
-        pool = np.concatenate([g.violation[(g.model_seed == s) & (g.problem_id == p)].to_numpy()
-                               for si, s in enumerate(seeds) for _ in range(cs[b, si])
-                               for pi, p in enumerate(problems) for _ in range(cp[b, pi])])
-        want = 1000 * (pool < 1e-3).mean() if stat == "feasible_permille" else np.quantile(
-            pool, {"q25": 0.25, "median": 0.5}[stat])
+        pool = np.concatenate(
+            [
+                g.violation[(g.model_seed == s) & (g.problem_id == p)].to_numpy()
+                for si, s in enumerate(seeds)
+                for _ in range(cs[b, si])
+                for pi, p in enumerate(problems)
+                for _ in range(cp[b, pi])
+            ]
+        )
+        want = (
+            1000 * (pool < 1e-3).mean()
+            if stat == "feasible_permille"
+            else np.quantile(pool, {"q25": 0.25, "median": 0.5}[stat])
+        )
         assert got[b] == pytest.approx(want, abs=1e-12)
 
 
@@ -186,7 +240,7 @@ def test_two_level_bootstrap_is_wider_and_problem_only_keeps_its_label():
     df = _seeded(np.random.default_rng(3), n_seeds=3, n_problems=40)
     two = paired_bootstrap(df, stat="q25", n_boot=400, seed=0)
     given = paired_bootstrap(df, stat="q25", n_boot=400, seed=0, resample_seeds=False)
-    assert two["estimate"] == given["estimate"]                      # the same data, the same point estimate
+    assert two["estimate"] == given["estimate"]  # the same data, the same point estimate
     assert two["resampled"] == "seeds+problems" and given["resampled"] == "problems"
     assert two["n_seeds_a"] == two["n_seeds_b"] == 3
     assert two["hi"] - two["lo"] > given["hi"] - given["lo"]
@@ -194,12 +248,16 @@ def test_two_level_bootstrap_is_wider_and_problem_only_keeps_its_label():
 
 def test_seed_pair_wins_by_hand():
     # q25 (h = 3 * 0.25 = 0.75): constrained seeds 0.75 and 10.75; vanilla 5.75 and 0 + 0.75 * 0.25 = 0.1875
-    df = pd.concat([_samples("constrained", 0, [0, 1, 2, 3], [0, 0, 1, 1]),
-                    _samples("constrained", 1, [10, 11, 12, 13], [0, 0, 1, 1]),
-                    _samples("vanilla", 4, [5, 6, 7, 8], [0, 0, 1, 1]),
-                    _samples("vanilla", 5, [0, 0.25, 0.5, 1], [0, 0, 1, 1])])
+    df = pd.concat(
+        [
+            _samples("constrained", 0, [0, 1, 2, 3], [0, 0, 1, 1]),
+            _samples("constrained", 1, [10, 11, 12, 13], [0, 0, 1, 1]),
+            _samples("vanilla", 4, [5, 6, 7, 8], [0, 0, 1, 1]),
+            _samples("vanilla", 5, [0, 0.25, 0.5, 1], [0, 0, 1, 1]),
+        ]
+    )
     w = seed_pair_wins(df, stat="q25")
-    assert w["pairs"] == 4 and w["wins"] == 1 and w["ties"] == 0    # only (0 vs 4): 0.75 < 5.75
+    assert w["pairs"] == 4 and w["wins"] == 1 and w["ties"] == 0  # only (0 vs 4): 0.75 < 5.75
     assert w["per_pair"] == [[0, 4, -5.0], [0, 5, 0.5625], [1, 4, 5.0], [1, 5, 10.5625]]
 
 
@@ -234,8 +292,8 @@ def test_two_level_interval_covers_the_true_difference_and_the_problem_only_one_
             cover[b["resampled"]].append(b["lo"] <= truth <= b["hi"])
             width[b["resampled"]].append(b["hi"] - b["lo"])
     two, given = np.mean(cover["seeds+problems"]), np.mean(cover["problems"])
-    assert 0.86 <= two <= 0.99, two               # about 95 % (the percentile bootstrap of 10 seeds is a bit short)
-    assert given < two - 0.15, (given, two)       # problem-only intervals ignore seed spread: they under-cover
+    assert 0.86 <= two <= 0.99, two  # about 95 % (the percentile bootstrap of 10 seeds is a bit short)
+    assert given < two - 0.15, (given, two)  # problem-only intervals ignore seed spread: they under-cover
     assert np.mean(width["seeds+problems"]) > 1.3 * np.mean(width["problems"])
 
 
@@ -254,11 +312,21 @@ def test_two_level_interval_tightens_with_more_seeds():
 
 def test_candidate_batches_by_hand():
     # one problem, one seed: three starts, sampled at 0.01 s each
-    warm = pd.DataFrame({"method": "constrained", "model_seed": 0, "problem_id": 7, "sample_idx": [0, 1, 2],
-                         "converged": [False, True, True], "solve_wall_s": [0.5, 0.3, 0.2],
-                         "objective": [np.nan, 2.2, 2.0], "best_known": 2.0, "sample_time_s": 0.01})
+    warm = pd.DataFrame(
+        {
+            "method": "constrained",
+            "model_seed": 0,
+            "problem_id": 7,
+            "sample_idx": [0, 1, 2],
+            "converged": [False, True, True],
+            "solve_wall_s": [0.5, 0.3, 0.2],
+            "objective": [np.nan, 2.2, 2.0],
+            "best_known": 2.0,
+            "sample_time_s": 0.01,
+        }
+    )
     c = candidate_batches(warm, ks=(1, 2, 3, 5))["constrained"]
-    assert set(c) == {"1", "2", "3"}                                # k = 5 > the 3 starts: skipped
+    assert set(c) == {"1", "2", "3"}  # k = 5 > the 3 starts: skipped
     assert c["1"]["any_converged_rate"] == 0.0 and c["1"]["time_to_first_median"] is None
     assert c["2"]["time_to_first_median"] == pytest.approx(2 * 0.01 + 0.3)
     assert c["2"]["best_rel_objective_mean"] == pytest.approx(0.1) and c["2"]["at_best_rate"] == 0.0

@@ -1,4 +1,6 @@
-"""The generate stage: stored optima are feasible, bytes do not depend on workers, failures leave nothing half-written."""
+"""The generate stage: stored optima are feasible, bytes do not depend on workers, failures leave nothing
+half-written."""
+
 from __future__ import annotations
 
 import hashlib
@@ -88,8 +90,13 @@ def test_interrupted_generate_leaves_no_partial_output(tmp_path):
     proj = _project(tmp_path, n_train=400)
     log = tmp_path.parent / f"{tmp_path.name}-stderr.log"
     with open(log, "w") as err:
-        proc = subprocess.Popen([sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"], cwd=proj,
-                                stderr=err, stdout=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"],
+            cwd=proj,
+            stderr=err,
+            stdout=subprocess.DEVNULL,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
         deadline = time.time() + 120
         while time.time() < deadline and "generate tabletop" not in log.read_text():
             time.sleep(0.2)
@@ -104,9 +111,14 @@ def test_interrupted_generate_leaves_no_partial_output(tmp_path):
 
 def test_bad_params_stop_the_stage_with_the_key_named(tmp_path):
     proj = _project(tmp_path, n_train=-3)
-    out = subprocess.run([sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"], cwd=proj,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "stages/generate.py"), "--problem", "tabletop"],
+        cwd=proj,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode != 0
     assert "generate.tabletop.n_train" in out.stderr and "greater than or equal to 1" in out.stderr
-    assert "Traceback" not in out.stderr                  # the message only
+    assert "Traceback" not in out.stderr  # the message only
     assert not (proj / "data").exists()

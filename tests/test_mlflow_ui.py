@@ -1,4 +1,5 @@
 """The MLflow UI over a real pipeline's store: REST API and a headless-Chromium render."""
+
 from __future__ import annotations
 
 import json
@@ -9,10 +10,8 @@ import socket
 import subprocess
 import time
 import urllib.request
-from pathlib import Path
 
 import pytest
-
 from conftest import BIN, ROOT
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -25,8 +24,11 @@ def _free_port() -> int:
 
 
 def _api(base: str, path: str, body: dict | None = None) -> dict:
-    req = urllib.request.Request(base + path, data=None if body is None else json.dumps(body).encode(),
-                                 headers={"Content-Type": "application/json"})
+    req = urllib.request.Request(
+        base + path,
+        data=None if body is None else json.dumps(body).encode(),
+        headers={"Content-Type": "application/json"},
+    )
     with urllib.request.urlopen(req, timeout=30) as resp:
         return json.loads(resp.read())
 
@@ -37,9 +39,24 @@ def ui(project, tmp_path_factory):
     port = _free_port()
     log = tmp_path_factory.mktemp("ui") / "server.log"
     with open(log, "w") as fh:
-        proc = subprocess.Popen([str(BIN / "mlflow"), "ui", "--backend-store-uri", project["uri"], "--host", "127.0.0.1",
-                                 "--port", str(port), "--workers", "1"], stdout=fh, stderr=subprocess.STDOUT,
-                                cwd=project["dir"], start_new_session=True)
+        proc = subprocess.Popen(
+            [
+                str(BIN / "mlflow"),
+                "ui",
+                "--backend-store-uri",
+                project["uri"],
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--workers",
+                "1",
+            ],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=project["dir"],
+            start_new_session=True,
+        )
     base = f"http://127.0.0.1:{port}"
     t0, ok = time.time(), False
     while time.time() - t0 < 120 and proc.poll() is None:
@@ -61,13 +78,24 @@ def ui(project, tmp_path_factory):
 @pytest.mark.slow
 def test_rest_api_shows_the_pipeline_and_its_stages(ui):
     exp = _api(ui["base"], "/api/2.0/mlflow/experiments/get-by-name?experiment_name=trajdiff")["experiment"]
-    runs = _api(ui["base"], "/api/2.0/mlflow/runs/search",
-                {"experiment_ids": [exp["experiment_id"]], "filter": "tags.pipeline_id = 'e2e-test'", "max_results": 500})["runs"]
+    runs = _api(
+        ui["base"],
+        "/api/2.0/mlflow/runs/search",
+        {"experiment_ids": [exp["experiment_id"]], "filter": "tags.pipeline_id = 'e2e-test'", "max_results": 500},
+    )["runs"]
     tags = [{t["key"]: t["value"] for t in r["data"].get("tags", [])} for r in runs]
     parents = [r for r, t in zip(runs, tags) if t.get("kind") == "pipeline"]
     assert len(parents) == 1
     stage_runs = [(r, t) for r, t in zip(runs, tags) if t.get("kind") == "stage"]
-    assert {t["stage"] for _, t in stage_runs} >= {"generate", "gt_violation", "train", "sample", "evaluate", "warmstart", "report"}
+    assert {t["stage"] for _, t in stage_runs} >= {
+        "generate",
+        "gt_violation",
+        "train",
+        "sample",
+        "evaluate",
+        "warmstart",
+        "report",
+    }
     assert all(t["mlflow.parentRunId"] == parents[0]["info"]["run_id"] for _, t in stage_runs)
     train, _ = next((r, t) for r, t in stage_runs if t["stage"] == "train")
     assert any(m["key"] == "final.l_diff" for m in train["data"]["metrics"])
@@ -75,7 +103,9 @@ def test_rest_api_shows_the_pipeline_and_its_stages(ui):
     arts = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={train['info']['run_id']}&path=model")
     assert arts.get("files"), arts
     report, _ = next((r, t) for r, t in stage_runs if t["stage"] == "report")
-    files = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={report['info']['run_id']}&path=report").get("files", [])
+    files = _api(ui["base"], f"/api/2.0/mlflow/artifacts/list?run_id={report['info']['run_id']}&path=report").get(
+        "files", []
+    )
     assert any(f["path"].endswith("report.md") for f in files), files
     print(f"MLflow UI answered /health after {ui['startup_s']:.1f} s")
 
@@ -85,9 +115,19 @@ def test_rest_api_shows_the_pipeline_and_its_stages(ui):
 def test_experiment_page_renders_the_runs_in_chromium(ui, project, tmp_path):
     exp = _api(ui["base"], "/api/2.0/mlflow/experiments/get-by-name?experiment_name=trajdiff")["experiment"]
     url = f"{ui['base']}/#/experiments/{exp['experiment_id']}/runs"
-    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-             "--disable-background-networking", "--disable-component-update", "--disable-sync",
-             f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,900", "--virtual-time-budget=30000"]
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--window-size=1400,900",
+        "--virtual-time-budget=30000",
+    ]
     dom = subprocess.run([CHROMIUM, *flags, "--dump-dom", url], capture_output=True, text=True, timeout=180).stdout
     assert "pipeline e2e-test" in dom, dom[-2000:]
     shot_dir = ROOT / "test-artifacts"

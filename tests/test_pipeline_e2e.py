@@ -1,16 +1,29 @@
 """End to end on a tiny profile in a fresh project copy: `dvc repro`, MLflow runs, a sweep, a DVC remote."""
+
 from __future__ import annotations
 
 import json
 import math
 
 import pytest
+from conftest import BIN
+from conftest import run_cmd as _run
 
-from conftest import BIN, run_cmd as _run
-STAGES = ("generate@tabletop", "gt_violation@tabletop", "train@tabletop-vanilla-0", "train@tabletop-constrained-0",
-          "register@tabletop-constrained-0", "sample@tabletop-constrained-0-val", "sample@tabletop-constrained-0-test", "sample_uniform@tabletop-val",
-          "sample_uniform@tabletop-test", "evaluate@tabletop-val", "evaluate@tabletop-test", "warmstart@tabletop",
-          "report")
+STAGES = (
+    "generate@tabletop",
+    "gt_violation@tabletop",
+    "train@tabletop-vanilla-0",
+    "train@tabletop-constrained-0",
+    "register@tabletop-constrained-0",
+    "sample@tabletop-constrained-0-val",
+    "sample@tabletop-constrained-0-test",
+    "sample_uniform@tabletop-val",
+    "sample_uniform@tabletop-test",
+    "evaluate@tabletop-val",
+    "evaluate@tabletop-test",
+    "warmstart@tabletop",
+    "report",
+)
 
 
 @pytest.mark.slow
@@ -22,7 +35,7 @@ def test_dvc_repro_runs_every_stage(project):
     for method in ("constrained", "vanilla", "uniform"):
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
-        assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1   # val: its own count
+        assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1  # val: its own count
     assert summary["val"]["tabletop"]["split"] == "val"
     md = (proj / "reports/report.md").read_text()
     assert "Claims" in md and "How the recipe was decided" in md
@@ -35,6 +48,7 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     from mlflow.tracking import MlflowClient
 
     from trajdiff.tracking import EXPERIMENT
+
     client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.pipeline_id = 'e2e-test'")
@@ -42,8 +56,16 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     stages = [r for r in runs if r.data.tags.get("kind") == "stage"]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     assert {r.data.tags["mlflow.parentRunId"] for r in stages} == {parents[0].info.run_id}
-    assert {r.data.tags["stage"] for r in stages} == {"generate", "gt_violation", "train", "register", "sample",
-                                                     "evaluate", "warmstart", "report"}
+    assert {r.data.tags["stage"] for r in stages} == {
+        "generate",
+        "gt_violation",
+        "train",
+        "register",
+        "sample",
+        "evaluate",
+        "warmstart",
+        "report",
+    }
     assert all(r.info.status == "FINISHED" for r in stages)
     train = [r for r in stages if r.data.tags["stage"] == "train"]
     assert {r.data.tags["variant"] for r in train} == {"vanilla", "constrained"}
@@ -70,11 +92,12 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     assert "lam1" in show
     metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]
     leaves = {f"{f}:{k}" for f, d in metrics.items() for k in _leaves(d["data"])}
-    assert 0 < len(leaves) < 60                                  # what `dvc exp show` has as metric columns
+    assert 0 < len(leaves) < 60  # what `dvc exp show` has as metric columns
     assert "metrics/headline/val/tabletop.json:delta.q25.lo" in leaves
     from mlflow.tracking import MlflowClient
 
     from trajdiff.tracking import EXPERIMENT
+
     client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.dvc_exp = 'lam1'")
@@ -93,6 +116,8 @@ def test_outputs_round_trip_through_a_directory_remote(project, tmp_path):
     assert not (clone / "models/tabletop/constrained-0.pt").exists()  # only its .gitignore is in git
     _run([str(BIN / "dvc"), "pull"], clone, env)
     assert (clone / "models/tabletop/constrained-0.pt").exists()
-    assert (clone / "data/tabletop/solutions.parquet").read_bytes() == (proj / "data/tabletop/solutions.parquet").read_bytes()
+    assert (clone / "data/tabletop/solutions.parquet").read_bytes() == (
+        proj / "data/tabletop/solutions.parquet"
+    ).read_bytes()
     status = _run([str(BIN / "dvc"), "status"], clone, env)
     assert "up to date" in status, status

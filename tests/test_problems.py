@@ -1,4 +1,5 @@
 """The two problems: torch V equals CasADi V, instances obey the rules, the NLP reaches known optima."""
+
 from __future__ import annotations
 
 import numpy as np

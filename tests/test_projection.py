@@ -1,4 +1,5 @@
 """Terminal projection: lowers V, stays in the box, leaves feasible samples and steps=0 untouched."""
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +15,7 @@ def test_projection_lowers_v_of_infeasible_guesses_and_never_leaves_the_box(name
     norm = normalisation_from(problem, small_data[name])
     _, p, _ = load_split(problem, small_data[name], "train")
     rng = np.random.default_rng(0)
-    x0 = norm.x_from_unit(rng.uniform(-1, 1, size=(16, problem.x_dim)))     # hand-made: uniform in the box
+    x0 = norm.x_from_unit(rng.uniform(-1, 1, size=(16, problem.x_dim)))  # hand-made: uniform in the box
     pp = p[rng.integers(len(p), size=16)]
     with torch.no_grad():
         v0 = problem.violation(torch.as_tensor(x0), torch.as_tensor(pp)).numpy()
@@ -24,9 +25,10 @@ def test_projection_lowers_v_of_infeasible_guesses_and_never_leaves_the_box(name
     assert (z >= -1 - 1e-12).all() and (z <= 1 + 1e-12).all()
     assert (res.violation <= v0).all() and np.median(res.violation / v0) < 0.2
     assert res.steps_taken.max() <= 200 and res.x.shape == x0.shape
-    with torch.no_grad():   # the reported V is V of the returned x
-        np.testing.assert_allclose(problem.violation(torch.as_tensor(res.x), torch.as_tensor(pp)).numpy(),
-                                   res.violation, rtol=1e-12)
+    with torch.no_grad():  # the reported V is V of the returned x
+        np.testing.assert_allclose(
+            problem.violation(torch.as_tensor(res.x), torch.as_tensor(pp)).numpy(), res.violation, rtol=1e-12
+        )
 
 
 def test_zero_steps_and_feasible_samples_come_back_bit_for_bit(small_data):
@@ -38,7 +40,7 @@ def test_zero_steps_and_feasible_samples_come_back_bit_for_bit(small_data):
     assert np.array_equal(same.x, guesses) and (same.steps_taken == 0).all()
     with torch.no_grad():
         v = problem.violation(torch.as_tensor(x), torch.as_tensor(p)).numpy()
-    done = v < 1e-4                                                           # IPOPT optima: already feasible
+    done = v < 1e-4  # IPOPT optima: already feasible
     assert done.any()
     res = project(problem, norm, x, p, steps=50)
     assert np.array_equal(res.x[done], x[done]) and (res.steps_taken[done] == 0).all()

@@ -1,17 +1,36 @@
 """Git sees exactly what it should: cached DVC outputs are ignored, cache: false metrics and plots are not."""
+
 import subprocess
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHED = ["data/tabletop/solutions.parquet", "models/twocar/vanilla-0.pt", "samples/val/tabletop/uniform.parquet",
-          "gt/tabletop/curve.parquet", "gt/twocar/corruption.png", "plots/train/tabletop-vanilla-0.png",
-          "tables/test/tabletop/table1.csv", "tables/val/twocar/violation_cdf.png", "tables/test/twocar/warmstart.parquet",
-          "reports/report.md", "reports/figures/gt_curves.png", "checkpoints/tabletop/vanilla-0.pt"]
-GIT_TRACKED = ["tables/test/tabletop/table1.json", "tables/val/twocar/table1.json",
-               "metrics/sample/val/twocar/constrained-2.json", "metrics/train/tabletop-vanilla-0.json", "plots/train/twocar-vanilla-1.csv",
-               "gt/tabletop/curve.csv", "reports/summary.json", "metrics/generate/twocar_timings.parquet", "dvc.lock"]
+CACHED = [
+    "data/tabletop/solutions.parquet",
+    "models/twocar/vanilla-0.pt",
+    "samples/val/tabletop/uniform.parquet",
+    "gt/tabletop/curve.parquet",
+    "gt/twocar/corruption.png",
+    "plots/train/tabletop-vanilla-0.png",
+    "tables/test/tabletop/table1.csv",
+    "tables/val/twocar/violation_cdf.png",
+    "tables/test/twocar/warmstart.parquet",
+    "reports/report.md",
+    "reports/figures/gt_curves.png",
+    "checkpoints/tabletop/vanilla-0.pt",
+]
+GIT_TRACKED = [
+    "tables/test/tabletop/table1.json",
+    "tables/val/twocar/table1.json",
+    "metrics/sample/val/twocar/constrained-2.json",
+    "metrics/train/tabletop-vanilla-0.json",
+    "plots/train/twocar-vanilla-1.csv",
+    "gt/tabletop/curve.csv",
+    "reports/summary.json",
+    "metrics/generate/twocar_timings.parquet",
+    "dvc.lock",
+]
 
 
 def ignored(path: str) -> bool:

@@ -1,4 +1,5 @@
 """The report: markdown tables, claim verdicts, and the evaluate + report stages end to end on synthetic inputs."""
+
 import itertools
 import json
 import math
@@ -16,19 +17,42 @@ from trajdiff.config import render_profile
 from trajdiff.generate import instances_table, params_from_table, split_instances
 from trajdiff.io import write_parquet
 from trajdiff.problems import get_problem
-from trajdiff.report import PAPER_TABLE1, PAPER_TABLE2, claims, markdown_seeds_terms, markdown_table1, markdown_table2
+from trajdiff.report import claims, markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
 from trajdiff.sampler import samples_table
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
 T1_KEYS = {"n", "mean", "std", "q25", "median", "feasible_permille"}
-T2_KEYS = {"n", "n_converged", "converged_rate", "time_mean", "time_std", "time_q25", "time_median", "solve_median",
-           "sample_median", "solve_mean",
-           "iterations_mean", "iterations_median", "rel_objective_mean", "rel_objective_median", "best_known_rate"}
+T2_KEYS = {
+    "n",
+    "n_converged",
+    "converged_rate",
+    "time_mean",
+    "time_std",
+    "time_q25",
+    "time_median",
+    "solve_median",
+    "sample_median",
+    "solve_mean",
+    "iterations_mean",
+    "iterations_median",
+    "rel_objective_mean",
+    "rel_objective_median",
+    "best_known_rate",
+}
 
 
 def _boot(est, lo, hi, stat="q25"):
-    return {"estimate": est, "lo": lo, "hi": hi, "p_a_better": 0.9, "n_problems": 20, "n_boot": 100, "stat": stat,
-            "a": "constrained", "b": "vanilla"}
+    return {
+        "estimate": est,
+        "lo": lo,
+        "hi": hi,
+        "p_a_better": 0.9,
+        "n_problems": 20,
+        "n_boot": 100,
+        "stat": stat,
+        "a": "constrained",
+        "b": "vanilla",
+    }
 
 
 def _t2(med, n_conv=20):
@@ -39,14 +63,21 @@ def test_claim_verdicts():
     t1 = {"constrained": {"q25": 0.04, "feasible_permille": 58.3}, "vanilla": {"q25": 0.11, "feasible_permille": 8.5}}
     boot = {"q25": _boot(-0.07, -0.1, -0.03), "feasible_permille": _boot(49.8, -2.0, 90.0, "feasible_permille")}
     t2 = {"constrained": _t2(1.36), "vanilla": _t2(1.37), "uniform": _t2(22.7)}
-    tb = {"constrained_vs_uniform": _boot(-21, -25, -18), "vanilla_vs_uniform": _boot(-21, -25, -17),
-          "constrained_vs_vanilla": _boot(-0.01, -0.2, 0.2)}
+    tb = {
+        "constrained_vs_uniform": _boot(-21, -25, -18),
+        "vanilla_vs_uniform": _boot(-21, -25, -17),
+        "constrained_vs_vanilla": _boot(-0.01, -0.2, 0.2),
+    }
     c = claims(t1, boot, t2, tb)
     assert [c[k]["verdict"] for k in "abcd"] == ["supported", "inconclusive", "supported", "supported"]
     assert "-0.100" in c["a"]["text"] and "20 problems" in c["a"]["text"]
     # wrong-side CI, a wide time CI, and too few converged runs
-    c = claims(t1, {"q25": _boot(0.07, 0.03, 0.1), "feasible_permille": _boot(5, 1, 9)}, t2,
-               {**tb, "constrained_vs_vanilla": _boot(0.1, -0.9, 1.0)})
+    c = claims(
+        t1,
+        {"q25": _boot(0.07, 0.03, 0.1), "feasible_permille": _boot(5, 1, 9)},
+        t2,
+        {**tb, "constrained_vs_vanilla": _boot(0.1, -0.9, 1.0)},
+    )
     assert [c[k]["verdict"] for k in "abcd"] == ["not supported", "supported", "supported", "inconclusive"]
     c = claims(t1, boot, {**t2, "vanilla": _t2(3.0)}, tb)
     assert c["d"]["verdict"] == "not supported"
@@ -57,13 +88,20 @@ def test_claim_verdicts():
 
 def test_verdicts_follow_the_two_level_interval_not_the_problem_only_one():
     t1 = {"constrained": {"q25": 0.04, "feasible_permille": 58.3}, "vanilla": {"q25": 0.11, "feasible_permille": 8.5}}
-    two = {"q25": {**_boot(-0.07, -0.2, 0.05), "resampled": "seeds+problems", "n_seeds_a": 3, "n_seeds_b": 3},
-           "feasible_permille": {**_boot(49.8, 10.0, 90.0, "feasible_permille"), "resampled": "seeds+problems"}}
-    given = {"q25": {**_boot(-0.07, -0.1, -0.03), "resampled": "problems"},
-             "feasible_permille": {**_boot(49.8, 30.0, 70.0, "feasible_permille"), "resampled": "problems"}}
-    pairs = {"q25": {"a": "constrained", "wins": 7, "pairs": 9}, "feasible_permille": {"a": "constrained", "wins": 9, "pairs": 9}}
+    two = {
+        "q25": {**_boot(-0.07, -0.2, 0.05), "resampled": "seeds+problems", "n_seeds_a": 3, "n_seeds_b": 3},
+        "feasible_permille": {**_boot(49.8, 10.0, 90.0, "feasible_permille"), "resampled": "seeds+problems"},
+    }
+    given = {
+        "q25": {**_boot(-0.07, -0.1, -0.03), "resampled": "problems"},
+        "feasible_permille": {**_boot(49.8, 30.0, 70.0, "feasible_permille"), "resampled": "problems"},
+    }
+    pairs = {
+        "q25": {"a": "constrained", "wins": 7, "pairs": 9},
+        "feasible_permille": {"a": "constrained", "wins": 9, "pairs": 9},
+    }
     c = claims(t1, two, {}, {}, given=given, pairs=pairs)
-    assert c["a"]["verdict"] == "inconclusive"          # the problem-only CI excludes 0, the two-level one does not
+    assert c["a"]["verdict"] == "inconclusive"  # the problem-only CI excludes 0, the two-level one does not
     assert c["b"]["verdict"] == "supported"
     assert "resampling 3 × 3 model seeds and 20 problems" in c["a"]["text"]
     assert "given these trained models" in c["a"]["text"] and "[-0.100, -0.030]" in c["a"]["text"]
@@ -75,19 +113,42 @@ def test_markdown_tables_hold_the_paper_numbers():
     md1 = markdown_table1(ours, ["tabletop", "twocar"])
     assert "| Tabletop | Constr. Diff. | ours | 1.00 ± 2.00 | 1.0e-04 | 12.5‰ |" in md1
     assert "4.80 ± 5.61" in md1 and "58.3‰" in md1 and "545.66 ± 294.71" in md1 and "353.96" in md1
-    md2 = markdown_table2({"twocar": {"uniform": {"n": 10, "n_converged": 5, "converged_rate": 0.5, "time_mean": 40.0,
-                                                  "time_std": 1.0, "time_q25": 30.0, "time_median": 35.0}}}, ["twocar"])
+    md2 = markdown_table2(
+        {
+            "twocar": {
+                "uniform": {
+                    "n": 10,
+                    "n_converged": 5,
+                    "converged_rate": 0.5,
+                    "time_mean": 40.0,
+                    "time_std": 1.0,
+                    "time_q25": 30.0,
+                    "time_median": 35.0,
+                }
+            }
+        },
+        ["twocar"],
+    )
     assert "| Two-car | Uniform | ours | 40.00 ± 1.00 | 30.00 | 35.00 | 5/10 (50 %) |" in md2
     assert "46.17 ± 20.63" in md2 and "43.54" in md2
-    assert set(PAPER_TABLE1) == set(PAPER_TABLE2) == {"tabletop", "twocar"}
+    for name in ("tabletop", "twocar"):  # each built-in problem carries the paper's numbers of both tables
+        assert set(paper_table(name, 1)) == set(paper_table(name, 2)) == {"constrained", "vanilla", "uniform"}
+    assert paper_table("no_such_problem", 1) == {}
 
 
 def test_per_seed_and_term_tables():
-    summary = {"tabletop": {
-        "vanilla": {"per_seed": {"0": {"mean": 2.0, "std": 1.0, "q25": 0.5, "median": 1.5, "feasible_permille": 10.0},
-                                 "1": {"mean": 3.0, "std": 2.0, "q25": 0.25, "median": 2.5, "feasible_permille": 0.0}},
-                    "terms": {"goal": 0.125, "obstacle": 2.375}},
-        "uniform": {"per_seed": None, "terms": None}}}
+    summary = {
+        "tabletop": {
+            "vanilla": {
+                "per_seed": {
+                    "0": {"mean": 2.0, "std": 1.0, "q25": 0.5, "median": 1.5, "feasible_permille": 10.0},
+                    "1": {"mean": 3.0, "std": 2.0, "q25": 0.25, "median": 2.5, "feasible_permille": 0.0},
+                },
+                "terms": {"goal": 0.125, "obstacle": 2.375},
+            },
+            "uniform": {"per_seed": None, "terms": None},
+        }
+    }
     md = markdown_seeds_terms(summary, ["tabletop", "twocar"])
     assert "| Diffusion | 0 | 2.00 ± 1.00 | 0.50 | 1.50 | 10.0‰ |" in md
     assert "| Diffusion | 1 | 3.00 ± 2.00 | 0.25 | 2.50 | 0.0‰ |" in md
@@ -100,15 +161,16 @@ def _fake_project(root: Path, params: dict) -> None:
     rng = np.random.default_rng(0)
     for k, name in enumerate(params["problems"]):
         problem = get_problem(name, **params["problem"][name])
-        sp, wp = params["sample"][name], params["warmstart"][name]
+        sp, wp = params["sample_sizes"][name], params["warmstart"][name]
         inst = split_instances(problem, seed=0, n_train=2, n_val=1, n_test=sp["n_test_problems"])
         write_parquet(instances_table(problem, inst), root / "data" / name / "problems.parquet")
         test = pd.read_parquet(root / "data" / name / "problems.parquet").query("split == 'test'")
         ids, p = test.problem_id.to_numpy(), params_from_table(problem, test)
         n = sp["n_samples"]
         for (method, scale, p0), split in itertools.product(
-                (("constrained", 0.05, 0.4), ("vanilla", 1.0, 0.05), ("uniform", 30.0, 0.0)), ("val", "test")):
-            for seed in ([0] if method == "uniform" else params["seeds"]):
+            (("constrained", 0.05, 0.4), ("vanilla", 1.0, 0.05), ("uniform", 30.0, 0.0)), ("val", "test")
+        ):
+            for seed in [0] if method == "uniform" else params["seeds"]:
                 x = problem.random_guesses(rng, len(ids) * n)
                 table = samples_table(problem, x, p, ids, n_samples=n, method=method, model_seed=seed)
                 # real x and schema; V replaced by draws whose level depends on the method (some exactly 0)
@@ -122,23 +184,51 @@ def _fake_project(root: Path, params: dict) -> None:
         rows = []
         for method, t0 in (("constrained", 1.0), ("vanilla", 1.05), ("uniform", 20.0)):
             m = len(params["seeds"]) * wp["n_problems"] * wp["n_samples"]
-            conv = np.arange(m) > 0                                   # one failed run per method
+            conv = np.arange(m) > 0  # one failed run per method
             solve = t0 * rng.uniform(0.8, 1.2, m)
             obj = np.where(conv, 3.0 * (1 + rng.exponential(0.01, m)), np.nan)
-            rows.append(pd.DataFrame({
-                "problem_id": np.resize(ids[: wp["n_problems"]], m), "method": method,
-                "model_seed": np.repeat(params["seeds"], m // len(params["seeds"])),
-                "sample_idx": np.arange(m) // wp["n_problems"] % wp["n_samples"], "solve_order": np.arange(m), "converged": conv, "status": np.where(conv, "Solve_Succeeded", "Failed"),
-                "iterations": rng.integers(5, 50, m), "solve_cpu_s": solve, "solve_wall_s": solve,
-                "sample_time_s": 0.0 if method == "uniform" else 0.01, "objective": obj, "violation": 0.0,
-                "best_known": 3.0}))
+            rows.append(
+                pd.DataFrame(
+                    {
+                        "problem_id": np.resize(ids[: wp["n_problems"]], m),
+                        "method": method,
+                        "model_seed": np.repeat(params["seeds"], m // len(params["seeds"])),
+                        "sample_idx": np.arange(m) // wp["n_problems"] % wp["n_samples"],
+                        "solve_order": np.arange(m),
+                        "converged": conv,
+                        "status": np.where(conv, "Solve_Succeeded", "Failed"),
+                        "iterations": rng.integers(5, 50, m),
+                        "solve_cpu_s": solve,
+                        "solve_wall_s": solve,
+                        "sample_time_s": 0.0 if method == "uniform" else 0.01,
+                        "objective": obj,
+                        "violation": 0.0,
+                        "best_known": 3.0,
+                    }
+                )
+            )
         warm = pd.concat(rows, ignore_index=True)
         warm = warm.assign(total_time_s=warm.sample_time_s + warm.solve_wall_s, rel_objective=warm.objective / 3.0 - 1)
-        write_parquet(pa.Table.from_pandas(warm, preserve_index=False), root / "tables" / "test" / name / "warmstart.parquet")
+        write_parquet(
+            pa.Table.from_pandas(warm, preserve_index=False), root / "tables" / "test" / name / "warmstart.parquet"
+        )
         t = np.arange(0, 500, 50)
         mean = 0.01 * (k + 1) * np.exp(t / 100)
-        curve = pd.DataFrame({"t": t, "mean": mean, "sd": mean, "ci_lo": 0.9 * mean, "ci_hi": 1.1 * mean, "q025": 0.2 * mean,
-                              "q25": 0.5 * mean, "median": mean, "q975": 3 * mean, "mean_goal": mean / 2, "mean_obstacle": mean / 2})
+        curve = pd.DataFrame(
+            {
+                "t": t,
+                "mean": mean,
+                "sd": mean,
+                "ci_lo": 0.9 * mean,
+                "ci_hi": 1.1 * mean,
+                "q025": 0.2 * mean,
+                "q25": 0.5 * mean,
+                "median": mean,
+                "q975": 3 * mean,
+                "mean_goal": mean / 2,
+                "mean_obstacle": mean / 2,
+            }
+        )
         write_parquet(pa.Table.from_pandas(curve, preserve_index=False), root / "gt" / name / "curve.parquet")
 
 
@@ -180,36 +270,59 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
         q = pd.read_csv(out / "violation_log10_quantiles.csv")
         assert list(q.columns) == ["level", "constrained", "vanilla", "uniform"] and q.level.iloc[-1] == 1.0
-        assert (q.drop(columns="level").diff().iloc[1:] >= 0).all().all()           # quantiles rise with the level
+        assert (q.drop(columns="level").diff().iloc[1:] >= 0).all().all()  # quantiles rise with the level
     _run_stage(monkeypatch, "report.py")
 
     summary = json.loads((tmp_path / "reports" / "summary.json").read_text())
     problems = list(params["problems"])
-    assert set(summary) == {"profile", "bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val",
-                            "claims", *problems} and summary["profile"] == "smoke"
+    assert (
+        set(summary)
+        == {"profile", "bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val", "claims", *problems}
+        and summary["profile"] == "smoke"
+    )
     for name in problems:
         assert set(summary[name]) == {"constrained", "vanilla", "uniform"}
-        for m, d in summary[name].items():
-            assert set(d) == {"table1", "table2", "per_seed", "terms"} and set(d["table1"]) == T1_KEYS and set(d["table2"]) == T2_KEYS
-            n_runs = len(params["seeds"]) * params["warmstart"][name]["n_problems"] * params["warmstart"][name]["n_samples"]
+        for d in summary[name].values():
+            assert (
+                set(d) == {"table1", "table2", "per_seed", "terms"}
+                and set(d["table1"]) == T1_KEYS
+                and set(d["table2"]) == T2_KEYS
+            )
+            n_runs = (
+                len(params["seeds"]) * params["warmstart"][name]["n_problems"] * params["warmstart"][name]["n_samples"]
+            )
             assert d["table2"]["n"] == n_runs and d["table2"]["n_converged"] == n_runs - 1
-        assert set(summary["candidates"][name]["constrained"]) == {"1"}         # k = 5, 10 exceed the smoke n_samples
+        assert set(summary["candidates"][name]["constrained"]) == {"1"}  # k = 5, 10 exceed the smoke n_samples
         assert summary["val"][name]["split"] == "val"
         b = summary["bootstrap"][name]
         assert set(b) == set(summary["bootstrap_given_models"][name]) == {"q25", "feasible_permille", "time_median"}
         assert set(b["time_median"]) == {"constrained_vs_uniform", "vanilla_vs_uniform", "constrained_vs_vanilla"}
         assert set(summary["claims"][name]) == set("abcd")
-        assert summary["claims"][name]["c"]["verdict"] == "supported"        # uniform is 20x slower
+        assert summary["claims"][name]["c"]["verdict"] == "supported"  # uniform is 20x slower
         assert summary[name]["constrained"]["table1"]["q25"] < summary[name]["vanilla"]["table1"]["q25"]
         for key, v in _finite_leaves({"t": summary[name], "b": b}):
             if not isinstance(v, str):
                 assert isinstance(v, (int, float)) and math.isfinite(v), key
     md = (tmp_path / "reports" / "report.md").read_text()
-    for text in ("## Table 1", "## Table 2", "## Claims", "| Problem | Method | Source | Mean(±STD) | 25%-Quantile |",
-                 "Feasible Ratio", "4.80 ± 5.61", "19.32 ± 14.70", "(a) constrained has a lower", "(d) constrained",
-                 "Table 2 taken apart", "A batch of k candidates", "How the recipe was decided",
-                 "given these trained models", "seed pairs favouring constrained"):
+    for text in (
+        "## Table 1",
+        "## Table 2",
+        "## Claims",
+        "| Problem | Method | Source | Mean(±STD) | 25%-Quantile |",
+        "Feasible Ratio",
+        "4.80 ± 5.61",
+        "19.32 ± 14.70",
+        "(a) constrained has a lower",
+        "(d) constrained",
+        "Table 2 taken apart",
+        "A batch of k candidates",
+        "How the recipe was decided",
+        "given these trained models",
+        "seed pairs favouring constrained",
+    ):
         assert text in md
-    figs = [f"{n}_{kind}.png" for n in problems for kind in ("samples", "violation_cdf", "solve_time_cdf")] + ["gt_curves.png"]
+    figs = [f"{n}_{kind}.png" for n in problems for kind in ("samples", "violation_cdf", "solve_time_cdf")] + [
+        "gt_curves.png"
+    ]
     for f in figs:
         assert (tmp_path / "reports" / "figures" / f).stat().st_size > 0 and f"](figures/{f})" in md

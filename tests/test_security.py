@@ -1,8 +1,9 @@
 """Model and checkpoint files are loaded weights-only: a crafted pickle is refused and runs nothing."""
+
 import pytest
 import torch
 
-from trajdiff.diffusion.train import UnsafeModelFileError, load_checkpoint, save_checkpoint
+from trajdiff.diffusion.checkpoint import UnsafeModelFileError, load_checkpoint, save_checkpoint
 from trajdiff.models import load_trained
 from trajdiff.problems import get_problem
 
@@ -39,22 +40,27 @@ def test_crafted_model_file_is_refused_by_the_sample_and_solve_route(tmp_path):
 
 
 def test_our_own_checkpoint_still_loads(tmp_path):
-    state = {"model": {"w": torch.ones(2)}, "generator": torch.Generator().manual_seed(0).get_state(),
-             "state": {"step": 3, "history": [{"loss": 0.5}]}, "extra_state": {"config_hash": "ab"}, "scaler": None}
+    state = {
+        "model": {"w": torch.ones(2)},
+        "generator": torch.Generator().manual_seed(0).get_state(),
+        "state": {"step": 3, "history": [{"loss": 0.5}]},
+        "extra_state": {"config_hash": "ab"},
+        "scaler": None,
+    }
     save_checkpoint(tmp_path / "ck.pt", state)
     back = load_checkpoint(tmp_path / "ck.pt")
     assert back["state"] == state["state"] and torch.equal(back["model"]["w"], state["model"]["w"])
 
 
 def test_corrupt_or_stale_checkpoint_is_discarded_not_blocking(tmp_path):
-    from trajdiff.diffusion.train import discard_stale_checkpoint
+    from trajdiff.diffusion.checkpoint import discard_stale_checkpoint
 
     ck = tmp_path / "ck.pt"
     ck.write_bytes(b"not a torch file")
-    (tmp_path / "ck.pt.tmp123").write_bytes(b"half written")
+    (tmp_path / ".ck.pt.tmp-123").write_bytes(b"half written")
     with pytest.warns(UserWarning, match="discarding unreadable checkpoint"):
         assert discard_stale_checkpoint(ck, "h1") is False
-    assert not ck.exists() and not (tmp_path / "ck.pt.tmp123").exists()
+    assert not ck.exists() and not (tmp_path / ".ck.pt.tmp-123").exists()
     save_checkpoint(ck, {"extra_state": {"config_hash": "h1"}})
     assert discard_stale_checkpoint(ck, "h1") is True and ck.exists()
     assert discard_stale_checkpoint(ck, "h2") is False and not ck.exists()

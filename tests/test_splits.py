@@ -1,4 +1,5 @@
 """Split roles: val decides, test is read only by the reporting stages; val instances extend the solved ones."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -26,8 +27,13 @@ def test_test_split_is_refused_outside_the_reporting_stages():
 
 
 def test_probe_tool_refuses_test_with_a_message():
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks/effect_probe.py"), "--split", "test"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks/effect_probe.py"), "--split", "test"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert out.returncode != 0
     assert "effect_probe may not read the test problems" in out.stderr and "Traceback" not in out.stderr
 
@@ -38,7 +44,7 @@ def test_val_problems_extend_the_solved_val_instances_and_avoid_test():
     table = pd.DataFrame(instances_table(problem, inst).to_pylist())
     ids, p = evaluation_problems(problem, table, "val", 6, data_seed=5, user="sample")
     solved = inst[inst.split == "val"]
-    assert len(ids) == 6 and ids[:2].tolist() == solved.problem_id.tolist()      # the solved ones are the prefix
+    assert len(ids) == 6 and ids[:2].tolist() == solved.problem_id.tolist()  # the solved ones are the prefix
     np.testing.assert_array_equal(p[:2], np.stack(solved.p.to_numpy()))
     assert not set(ids) & set(inst.problem_id[inst.split != "val"])
     t_ids, t_p = evaluation_problems(problem, table, "test", 3, data_seed=5, user="sample")
@@ -48,15 +54,20 @@ def test_val_problems_extend_the_solved_val_instances_and_avoid_test():
 
 
 def test_warm_start_order_interleaves_every_method_over_the_whole_order():
-    rows = [{"problem_id": pid, "method": m, "model_seed": s, "sample_idx": k}
-            for m in ("constrained", "vanilla", "uniform") for s in range(3) for pid in range(100, 200) for k in range(10)]
+    rows = [
+        {"problem_id": pid, "method": m, "model_seed": s, "sample_idx": k}
+        for m in ("constrained", "vanilla", "uniform")
+        for s in range(3)
+        for pid in range(100, 200)
+        for k in range(10)
+    ]
     samples = pd.DataFrame(rows)
     starts = pick_starts(samples, n_problems=100, n_samples=10, order_seed=0)
-    assert starts.solve_order.tolist() == list(range(len(starts)))           # submitted in solve order
+    assert starts.solve_order.tolist() == list(range(len(starts)))  # submitted in solve order
     assert len(starts) == 9000 and not starts.duplicated(["problem_id", "method", "model_seed", "sample_idx"]).any()
     tenth = starts.solve_order * 10 // len(starts)
     share = pd.crosstab(tenth, starts.method) / (len(starts) / 10)
     assert (share.to_numpy() > 0.28).all() and (share.to_numpy() < 0.39).all()  # each method ~1/3 of every tenth
     again = pick_starts(samples.sample(frac=1, random_state=1), n_problems=100, n_samples=10, order_seed=0)
-    pd.testing.assert_frame_equal(starts, again)                               # a function of the rows, not their order
+    pd.testing.assert_frame_equal(starts, again)  # a function of the rows, not their order
     assert not starts.equals(pick_starts(samples, n_problems=100, n_samples=10, order_seed=1))

@@ -1,4 +1,5 @@
 """MLflow as a dependency: an unreachable store fails fast, killed stages' runs end FAILED, artifacts stay home."""
+
 import shutil
 import subprocess
 import time
@@ -13,7 +14,7 @@ from trajdiff.tracking import EXPERIMENT, HTTP_DEFAULTS, TrackingError, stage_ru
 def test_unreachable_server_fails_within_30_s_naming_the_uri(monkeypatch):
     for key in HTTP_DEFAULTS:
         monkeypatch.delenv(key, raising=False)
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")   # discard port: nothing listens
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # discard port: nothing listens
     t0 = time.monotonic()
     with pytest.raises(SystemExit) as err:
         with stage_run("train", profile="smoke", params={}):
@@ -28,16 +29,24 @@ def test_run_left_running_by_a_killed_stage_is_marked_failed():
     with stage_run("sample", profile="smoke", params={}, problem="tabletop", variant="vanilla", seed=0) as first:
         pass
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
-    client.update_run(first.run_id, status="RUNNING")                  # as a SIGKILL leaves it ...
-    client.set_tag(first.run_id, "pid", str(dead.pid))                  # ... from a process that is gone
-    other = client.create_run(client.get_experiment_by_name(EXPERIMENT).experiment_id,
-                              tags={"stage": "sample", "problem": "tabletop", "variant": "vanilla", "seed": "0",
-                                    "host": "elsewhere", "pid": str(dead.pid)}).info.run_id
+    client.update_run(first.run_id, status="RUNNING")  # as a SIGKILL leaves it ...
+    client.set_tag(first.run_id, "pid", str(dead.pid))  # ... from a process that is gone
+    other = client.create_run(
+        client.get_experiment_by_name(EXPERIMENT).experiment_id,
+        tags={
+            "stage": "sample",
+            "problem": "tabletop",
+            "variant": "vanilla",
+            "seed": "0",
+            "host": "elsewhere",
+            "pid": str(dead.pid),
+        },
+    ).info.run_id
     with stage_run("sample", profile="smoke", params={}, problem="tabletop", variant="vanilla", seed=0) as second:
         pass
     assert client.get_run(first.run_id).info.status == "FAILED"
     assert client.get_run(first.run_id).data.tags["stale_marked_by"] == second.run_id
-    assert client.get_run(other).info.status == "RUNNING"                # another host's run is left alone
+    assert client.get_run(other).info.status == "RUNNING"  # another host's run is left alone
     tags = client.get_run(second.run_id).data.tags
     assert tags["mlflow.source.git.commit"] == tags["git_commit"] and tags["git_dirty"] in ("true", "false", "unknown")
 
@@ -51,7 +60,7 @@ def test_artifacts_of_the_projects_own_store_stay_in_the_project(tmp_path, monke
         pass
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
     assert client.get_run(run.run_id).info.artifact_uri.startswith((project.resolve() / "mlruns").as_uri())
-    shutil.copytree(project, tmp_path / "new")                          # a copied project, its store included
+    shutil.copytree(project, tmp_path / "new")  # a copied project, its store included
     monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path / "new")
     with pytest.raises(TrackingError, match="outside this project"):
         tracking._experiment_id(MlflowClient(tracking_uri=tracking.tracking_uri()))
@@ -74,18 +83,39 @@ def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path)
     problem = get_problem("tabletop")
     _, p = problem.sample_instances(2, 1_000_000)
     with stage_run("register", profile="smoke", params={}) as run:
-        info = register_model(run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p,
-                              tags={"seed": 0})
+        info = register_model(
+            run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p, tags={"seed": 0}
+        )
     assert info["model_uri"] == "models:/t-tabletop-constrained@seed-0" and info["version"] == 1
     loaded = mlflow.pyfunc.load_model(info["model_uri"])
-    got = loaded.predict(pd.DataFrame(p, columns=[f"p{i}" for i in range(p.shape[1])]),
-                         params={"n_samples": 3, "seed": 5, "guidance": 4.0})
+    got = loaded.predict(
+        pd.DataFrame(p, columns=[f"p{i}" for i in range(p.shape[1])]),
+        params={"n_samples": 3, "seed": 5, "guidance": 4.0},
+    )
     assert got.row.tolist() == [0, 0, 0, 1, 1, 1] and got.sample_idx.tolist() == [0, 1, 2] * 2
     model, schedule, norm, config = load_trained(model_file, problem, use_ema=True)
-    cfg = SamplingParams(guidance={"tabletop": 4.0}, rescale=0.0, sampler="ddpm", ddim_steps=50, use_ema=True,
-                         batch_size=6, seed=5, precision="fp32")
-    want, _ = model_samples(problem, model, schedule, norm, p, n_samples=3, prediction=config["model"]["prediction"],
-                            cfg=cfg, generator=torch.Generator().manual_seed(5), progress=False)
+    cfg = SamplingParams(
+        guidance={"tabletop": 4.0},
+        rescale=0.0,
+        sampler="ddpm",
+        ddim_steps=50,
+        use_ema=True,
+        batch_size=6,
+        seed=5,
+        precision="fp32",
+    )
+    want, _ = model_samples(
+        problem,
+        model,
+        schedule,
+        norm,
+        p,
+        n_samples=3,
+        prediction=config["model"]["prediction"],
+        cfg=cfg,
+        generator=torch.Generator().manual_seed(5),
+        progress=False,
+    )
     np.testing.assert_array_equal(got[[f"x{i}" for i in range(problem.x_dim)]].to_numpy(), want)
-    weights = download_registered_weights(info["model_uri"], tmp_path)   # what `trajdiff solve` loads
+    weights = download_registered_weights(info["model_uri"], tmp_path)  # what `trajdiff solve` loads
     assert weights.read_bytes() == model_file.read_bytes()

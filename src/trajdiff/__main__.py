@@ -1,4 +1,5 @@
 """`python -m trajdiff`: the same command line as `trajdiff` (solve, profile)."""
+
 import sys
 
 from .cli import main

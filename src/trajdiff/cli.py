@@ -1,4 +1,5 @@
 """Command line: `trajdiff solve` (online warm-started solving) and `trajdiff profile` (render params)."""
+
 from __future__ import annotations
 
 import argparse
@@ -32,18 +33,21 @@ def _weight(text: str) -> float:
     return w
 
 
+UNIFORM = "uniform"  # --model value: uniform random guesses instead of a model
+
+
 def _solve(args) -> int:
     from .online import make_params, plot_result, solve_online
     from .problems import get_problem
 
-    problem = get_problem(args.problem)
     try:
+        problem = get_problem(args.problem, implementation=args.implementation)
         p = make_params(problem, goal=args.goal, obstacles=args.obstacle or [])
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     model = None
-    if args.model and args.model != "uniform":
+    if args.model and args.model != UNIFORM:
         model = Path(args.model)
         if args.model.startswith("runs:/"):
             from .tracking import download_model
@@ -56,9 +60,18 @@ def _solve(args) -> int:
         if not model.exists():
             print(f"error: model file not found: {model}", file=sys.stderr)
             return 2
-    result = solve_online(problem, p, model_path=model, n_samples=args.samples, workers=args.workers,
-                          guidance=args.guidance, sampler=args.sampler, ddim_steps=args.ddim_steps, seed=args.seed,
-                          precision=args.precision)
+    result = solve_online(
+        problem,
+        p,
+        model_path=model,
+        n_samples=args.samples,
+        workers=args.workers,
+        guidance=args.guidance,
+        sampler=args.sampler,
+        ddim_steps=args.ddim_steps,
+        seed=args.seed,
+        precision=args.precision,
+    )
     print(result.table())
     if args.png:
         print(f"wrote {plot_result(problem, p, result, Path(args.png))}")
@@ -69,13 +82,26 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="trajdiff", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("solve", help="sample candidates from a model and warm-start the solver from them")
-    s.add_argument("--problem", required=True, choices=["tabletop", "twocar"])
+    s.add_argument("--problem", required=True, help="a registered problem (built in: tabletop, twocar)")
+    s.add_argument("--implementation", metavar="MODULE:CLASS", help="the Problem class of a problem of your own")
     s.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), help="tabletop goal corner")
-    s.add_argument("--obstacle", nargs=3, type=float, action="append", metavar=("X", "Y", "R"),
-                   help="an obstacle disc; repeat for each (tabletop 4, twocar 2)")
-    s.add_argument("--model", default="uniform", help="train-stage model file, an MLflow runs:/ or models:/<name>@<alias> URI, or 'uniform'")
+    s.add_argument(
+        "--obstacle",
+        nargs=3,
+        type=float,
+        action="append",
+        metavar=("X", "Y", "R"),
+        help="an obstacle disc; repeat for each (tabletop 4, twocar 2)",
+    )
+    s.add_argument(
+        "--model",
+        default=UNIFORM,
+        help="train-stage model file, an MLflow runs:/ or models:/<name>@<alias> URI, or 'uniform'",
+    )
     s.add_argument("--samples", type=_positive_int, default=16, help="candidates to sample and solve (>= 1)")
-    s.add_argument("--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)")
+    s.add_argument(
+        "--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)"
+    )
     s.add_argument("--guidance", type=_weight, default=4.0, help="CFG weight w (>= 0; the paper: 4)")
     s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm", help="reverse process")
     s.add_argument("--ddim-steps", type=_positive_int, default=50, help="DDIM steps (>= 1)")

@@ -1,16 +1,18 @@
 """Typed, validated params and the profiles (smoke / default / paper) that produce params.yaml."""
+
 from __future__ import annotations
 
 import argparse
 import copy
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-PROBLEM_NAMES = ("tabletop", "twocar")
-VARIANTS = ("vanilla", "constrained")
+from .arms import ARMS
+from .io import write_bytes_atomic
+
 PROFILES = ("smoke", "default", "paper")
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
@@ -33,12 +35,16 @@ class _Strict(BaseModel):
 
 
 PositiveInt = Annotated[int, Field(ge=1)]
+ProblemName = Annotated[str, Field(pattern=r"^[A-Za-z_]\w*$")]  # a registered problem (problems.PROBLEMS)
 
 
 # ---- per-problem sections ----------------------------------------------------------------
 class ProblemParams(_Strict):
     n_steps: int = Field(ge=2, le=1000)
     radius_range: tuple[float, float]
+    implementation: str | None = Field(
+        default=None, pattern=r"^[\w.]+:\w+$", description="'module:Class' of a problem defined outside trajdiff"
+    )
 
 
 class GenerateParams(_Strict):
@@ -52,7 +58,7 @@ class GenerateParams(_Strict):
     max_iter: int = Field(ge=1)
 
 
-class SampleParams(_Strict):
+class SampleSizeParams(_Strict):
     n_test_problems: int = Field(ge=1, description="unseen test problems for Table 1 (the first of generate's n_test)")
     n_samples: int = Field(ge=1, description="samples per test problem and model seed")
     n_val_problems: int = Field(ge=1, description="val problems whose raw samples decide recipes (no solves needed)")
@@ -100,14 +106,20 @@ class TrainParams(_Strict):
     precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
     ema_decay: float = Field(ge=0, lt=1)
     p_uncond: float = Field(ge=0, lt=1)
-    threads: int = Field(ge=1, le=256)
     log_every: int = Field(ge=1, description="steps between logged loss averages")
     val_every: int = Field(ge=1, description="epochs between validation losses")
-    checkpoint_every: int = Field(ge=1, description="epochs between resumable checkpoints")
+    checkpoint_every_epochs: int = Field(ge=1, description="epochs between resumable checkpoints")
 
 
-class ConstrainedLossParams(_Strict):
-    """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) (only the constrained variant reads it)."""
+class RuntimeParams(_Strict):
+    """Where the work runs: torch threads of every stage and the torch device (auto: CUDA when present)."""
+
+    threads: int = Field(ge=1, le=256)
+    device: Literal["auto", "cpu", "cuda"]
+
+
+class ViolationTermParams(_Strict):
+    """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) of an arm with violation_term."""
 
     lam: float = Field(ge=0)
     mu_mode: Literal["curve", "per_sample"]
@@ -119,15 +131,14 @@ class ConstrainedLossParams(_Strict):
     guide_rescale: float = Field(ge=0, le=1)
 
 
-class LossParams(_Strict):
-    """Per-variant loss options, so a sweep over the constrained term leaves vanilla models cached."""
-
-    vanilla: dict[str, float] = Field(default_factory=dict, max_length=0)
-    constrained: ConstrainedLossParams
+class NoLossOptions(_Strict):
+    """loss.<arm> of an arm trained with the plain diffusion loss: {}."""
 
 
 class SamplingParams(_Strict):
-    guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(min_length=1, description="CFG weight w per problem (paper: 4)")
+    guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(
+        min_length=1, description="CFG weight w per problem (paper: 4)"
+    )
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
     ddim_steps: int = Field(ge=1)
@@ -151,49 +162,89 @@ class EvaluateParams(_Strict):
 
 class Params(_Strict):
     profile: Literal["smoke", "default", "paper"]
-    problems: tuple[Literal["tabletop", "twocar"], ...] = Field(min_length=1)
+    problems: tuple[ProblemName, ...] = Field(min_length=1)
+    variants: tuple[str, ...] = Field(min_length=1, description="the trained arms (arms.ARMS with source 'model')")
     seeds: tuple[int, ...] = Field(min_length=1)
-    problem: dict[Literal["tabletop", "twocar"], ProblemParams]
-    generate: dict[Literal["tabletop", "twocar"], GenerateParams]
+    runtime: RuntimeParams
+    problem: dict[ProblemName, ProblemParams]
+    generate: dict[ProblemName, GenerateParams]
     solver: SolverParams
     gt_violation: GTParams
     model: ModelParams
     train: TrainParams
-    loss: LossParams
+    loss: dict[str, Any] = Field(description="per trained arm: ViolationTermParams, or {} (NoLossOptions)")
     sampling: SamplingParams
-    sample: dict[Literal["tabletop", "twocar"], SampleParams]
+    sample_sizes: dict[ProblemName, SampleSizeParams]
     evaluate: EvaluateParams
-    warmstart: dict[Literal["tabletop", "twocar"], WarmstartParams]
+    warmstart: dict[ProblemName, WarmstartParams]
+
+    @field_validator("loss", mode="after")
+    @classmethod
+    def _typed_loss_options(cls, loss: dict) -> dict:
+        """Each arm's loss options as the class its registration asks for (the violation term's, or none)."""
+        out, problems = {}, []
+        for arm, opts in loss.items():
+            if arm not in ARMS or not ARMS[arm].trained:
+                problems.append(f"loss.{arm}: not a registered trained arm ({[a for a in ARMS if ARMS[a].trained]})")
+                continue
+            kind = ViolationTermParams if ARMS[arm].violation_term else NoLossOptions
+            try:
+                out[arm] = kind.model_validate(opts if opts is not None else {})
+            except ValidationError as err:
+                problems += [
+                    f"loss.{arm}.{'.'.join(map(str, e['loc']))}: {e['msg']}"
+                    + (f" (got {e['input']!r})" if e["type"] not in ("missing", "extra_forbidden") else "")
+                    for e in err.errors()
+                ]
+        if problems:
+            raise ValueError("; ".join(problems))
+        return out
+
+    def loss_term(self, variant: str) -> ViolationTermParams | None:
+        """The violation-term options of a trained arm, None for the plain diffusion loss."""
+        opts = self.loss[variant]
+        return opts if isinstance(opts, ViolationTermParams) else None
 
     @model_validator(mode="after")
     def _every_problem_configured(self):
-        for key in ("problems", "seeds"):
+        for key in ("problems", "variants", "seeds"):
             values = list(getattr(self, key))
             if len(set(values)) != len(values):
                 raise ValueError(f"{key} must be unique, got {values}")
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"seeds must be >= 0, got {list(self.seeds)}")
         if self.sampling.ddim_steps > self.model.diffusion_steps:
-            raise ValueError(f"sampling.ddim_steps={self.sampling.ddim_steps} exceeds model.diffusion_steps="
-                             f"{self.model.diffusion_steps}")
-        unknown = sorted(set(self.sampling.guidance) - set(PROBLEM_NAMES))
+            raise ValueError(
+                f"sampling.ddim_steps={self.sampling.ddim_steps} exceeds model.diffusion_steps="
+                f"{self.model.diffusion_steps}"
+            )
+        known = set(self.problems) | set(self.problem)  # a profile may configure problems it does not run
+        unknown = sorted(set(self.sampling.guidance) - known)
         if unknown:
-            raise ValueError(f"sampling.guidance has unknown problems {unknown}; allowed: {list(PROBLEM_NAMES)}")
+            raise ValueError(f"sampling.guidance has unknown problems {unknown} (configured: {sorted(known)})")
+        trainable = [a for a, arm in ARMS.items() if arm.trained]
+        for v in self.variants:
+            if v not in trainable:
+                raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
+            if v not in self.loss:
+                raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
         missing = [p for p in self.problems if p not in self.sampling.guidance]
         if missing:
             raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
-        for section in ("problem", "generate", "sample", "warmstart"):
+        for section in ("problem", "generate", "sample_sizes", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:
                 raise ValueError(f"section '{section}' lacks entries for problems {missing}")
         for p in self.problems:
-            if self.sample[p].n_test_problems > self.generate[p].n_test:
-                raise ValueError(f"sample.{p}.n_test_problems={self.sample[p].n_test_problems} exceeds "
-                                 f"generate.{p}.n_test")
-            if self.warmstart[p].n_problems > self.sample[p].n_test_problems:
-                raise ValueError(f"warmstart.{p}.n_problems exceeds sample.{p}.n_test_problems")
-            if self.warmstart[p].n_samples > self.sample[p].n_samples:
-                raise ValueError(f"warmstart.{p}.n_samples exceeds sample.{p}.n_samples")
+            if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
+                raise ValueError(
+                    f"sample_sizes.{p}.n_test_problems={self.sample_sizes[p].n_test_problems} "
+                    f"exceeds generate.{p}.n_test"
+                )
+            if self.warmstart[p].n_problems > self.sample_sizes[p].n_test_problems:
+                raise ValueError(f"warmstart.{p}.n_problems exceeds sample_sizes.{p}.n_test_problems")
+            if self.warmstart[p].n_samples > self.sample_sizes[p].n_samples:
+                raise ValueError(f"warmstart.{p}.n_samples exceeds sample_sizes.{p}.n_samples")
         return self
 
 
@@ -241,7 +292,11 @@ def _deep_merge(base: dict, override: dict, prefix: str = "") -> dict:
     for key, val in (override or {}).items():
         if key not in out:
             raise ParamsError(f"profile override has unknown key {prefix}{key}; allowed: {sorted(out)}")
-        out[key] = _deep_merge(out[key], val, f"{prefix}{key}.") if isinstance(val, dict) and isinstance(out[key], dict) else val
+        out[key] = (
+            _deep_merge(out[key], val, f"{prefix}{key}.")
+            if isinstance(val, dict) and isinstance(out[key], dict)
+            else val
+        )
     return out
 
 
@@ -260,11 +315,12 @@ def render_profile(name: str, profiles_dir: Path = PROJECT_ROOT / "profiles") ->
 def write_profile(name: str, out: Path = PROJECT_ROOT / "params.yaml") -> Path:
     """Write the rendered profile to params.yaml, which DVC tracks value by value."""
     raw = render_profile(name)
-    header = f"# Rendered from profiles/ by `python -m trajdiff.config use {name}`; sweep with dvc exp run -S key=value.\n"
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(header + yaml.safe_dump(raw, sort_keys=False, default_flow_style=None, width=100))
-    tmp.replace(out)
-    return out
+    header = (
+        f"# Rendered from profiles/ by `python -m trajdiff.config use {name}`; sweep with dvc exp run -S key=value.\n"
+    )
+    return write_bytes_atomic(
+        (header + yaml.safe_dump(raw, sort_keys=False, default_flow_style=None, width=100)).encode(), out
+    )
 
 
 def main(argv=None) -> None:

@@ -1,4 +1,5 @@
 """Paper Tables 1-2: raw-sample violation statistics, two-level paired bootstraps, warm-start statistics."""
+
 from __future__ import annotations
 
 import math
@@ -8,9 +9,10 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
+from . import arms
+from .arms import BASELINE, PRIMARY
 from .problems import FEASIBLE_TOL
 
-METHOD_ORDER = ("constrained", "vanilla", "uniform")
 BEST_KNOWN_TOL = 1e-3  # rel_objective below this counts as reaching the best known optimum
 _QUANTILES = {"q25": 0.25, "median": 0.5}  # bootstrap quantile statistics (lower is better)
 
@@ -21,12 +23,6 @@ def _f(x) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def ordered_methods(methods) -> list[str]:
-    """Methods in the paper's order (constrained, vanilla, uniform), unknown ones after, sorted."""
-    present = set(methods)
-    return [m for m in METHOD_ORDER if m in present] + sorted(present - set(METHOD_ORDER))
 
 
 def violation_stats(v: np.ndarray) -> dict:
@@ -41,13 +37,19 @@ def violation_stats(v: np.ndarray) -> dict:
     v = np.asarray(v, dtype=float).ravel()
     fin = v[np.isfinite(v)]
     q25, med = np.quantile(fin, [0.25, 0.5]) if len(fin) else (None, None)
-    return {"n": int(len(v)), "mean": _f(fin.mean()) if len(fin) else None,
-            "std": _f(fin.std(ddof=1)) if len(fin) > 1 else None, "q25": _f(q25), "median": _f(med),
-            "feasible_permille": _f((v < FEASIBLE_TOL).mean() * 1000) if len(v) else None}
+    return {
+        "n": int(len(v)),
+        "mean": _f(fin.mean()) if len(fin) else None,
+        "std": _f(fin.std(ddof=1)) if len(fin) > 1 else None,
+        "q25": _f(q25),
+        "median": _f(med),
+        "feasible_permille": _f((v < FEASIBLE_TOL).mean() * 1000) if len(v) else None,
+    }
 
 
-def load_samples(sample_dir: str | Path, seeds, *, methods=("constrained", "vanilla"), uniform: bool = True,
-                 with_x: bool = False) -> pd.DataFrame:
+def load_samples(
+    sample_dir: str | Path, seeds, *, methods=PRIMARY, uniform: bool = True, with_x: bool = False
+) -> pd.DataFrame:
     """All sample rows of one problem: <method>-<seed>.parquet per method and seed, plus uniform.parquet.
 
     Args:
@@ -57,11 +59,13 @@ def load_samples(sample_dir: str | Path, seeds, *, methods=("constrained", "vani
         the concatenated rows (method as plain str).
     """
     d = Path(sample_dir)
-    paths = [d / f"{m}-{s}.parquet" for m in methods for s in seeds] + ([d / "uniform.parquet"] if uniform else [])
+    paths = [d / f"{m}-{s}.parquet" for m in methods for s in seeds] + ([d / f"{BASELINE}.parquet"] if uniform else [])
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise FileNotFoundError(f"missing sample files: {missing}")
-    frames = [pq.read_table(p, columns=[c for c in pq.read_schema(p).names if with_x or c != "x"]).to_pandas() for p in paths]
+    frames = [
+        pq.read_table(p, columns=[c for c in pq.read_schema(p).names if with_x or c != "x"]).to_pandas() for p in paths
+    ]
     out = pd.concat(frames, ignore_index=True)
     return out.assign(method=out.method.astype(str))
 
@@ -88,9 +92,13 @@ def table1(samples: pd.DataFrame) -> dict:
         if len(per_seed) > 1:
             frame = pd.DataFrame(per_seed.values(), dtype=float)
             spread = {k: _f(frame[k].std(ddof=1)) for k in ("mean", "q25", "feasible_permille")}
-        out[method] = {"pooled": violation_stats(g.violation.to_numpy()), "per_seed": per_seed,
-                       "seed_spread": spread, "terms": {c[2:]: _f(g[c].mean()) for c in terms}}
-    return {m: out[m] for m in ordered_methods(out)}
+        out[method] = {
+            "pooled": violation_stats(g.violation.to_numpy()),
+            "per_seed": per_seed,
+            "seed_spread": spread,
+            "terms": {c[2:]: _f(g[c].mean()) for c in terms},
+        }
+    return {m: out[m] for m in arms.ordered(out)}
 
 
 def _weighted_q(sorted_v: np.ndarray, weights: np.ndarray, q: float) -> np.ndarray:
@@ -131,6 +139,7 @@ def _stat_fn(g: pd.DataFrame, problems: np.ndarray, stat: str, value: str):
 
         def fn(cs, cp):
             return 1000.0 * np.einsum("bs,sp,bp->b", cs, feas, cp) / np.einsum("bs,sp,bp->b", cs, size, cp)
+
         return fn, seeds
     if stat in _QUANTILES:
         fin = np.isfinite(v)
@@ -146,9 +155,18 @@ def _counts(idx: np.ndarray, n: int) -> np.ndarray:
     return np.bincount((idx + n * np.arange(b)[:, None]).ravel(), minlength=b * n).reshape(b, n)
 
 
-def paired_bootstrap(samples: pd.DataFrame, *, a: str = "constrained", b: str = "vanilla", stat: str = "q25",
-                     n_boot: int = 2000, seed: int = 0, value: str = "violation", resample_seeds: bool = True,
-                     chunk: int = 250) -> dict:
+def paired_bootstrap(
+    samples: pd.DataFrame,
+    *,
+    a: str = PRIMARY[0],
+    b: str = PRIMARY[1],
+    stat: str = "q25",
+    n_boot: int = 2000,
+    seed: int = 0,
+    value: str = "violation",
+    resample_seeds: bool = True,
+    chunk: int = 250,
+) -> dict:
     """Paired bootstrap of stat(a) - stat(b) over the pooled samples of all model seeds.
 
     Two levels (resample_seeds=True, the claims' interval): each replicate draws each method's model seeds
@@ -169,8 +187,14 @@ def paired_bootstrap(samples: pd.DataFrame, *, a: str = "constrained", b: str = 
     """
     ga, gb = samples[samples.method == a], samples[samples.method == b]
     problems = np.intersect1d(ga.problem_id.unique(), gb.problem_id.unique())
-    base = {"stat": stat, "a": a, "b": b, "n_boot": int(n_boot), "n_problems": int(len(problems)),
-            "resampled": "seeds+problems" if resample_seeds else "problems"}
+    base = {
+        "stat": stat,
+        "a": a,
+        "b": b,
+        "n_boot": int(n_boot),
+        "n_problems": int(len(problems)),
+        "resampled": "seeds+problems" if resample_seeds else "problems",
+    }
     if not len(problems):
         return {**base, "n_seeds_a": 0, "n_seeds_b": 0, "estimate": None, "lo": None, "hi": None, "p_a_better": None}
     ga, gb = ga[ga.problem_id.isin(problems)], gb[gb.problem_id.isin(problems)]
@@ -184,20 +208,26 @@ def paired_bootstrap(samples: pd.DataFrame, *, a: str = "constrained", b: str = 
     idx_b = rng.integers(0, len(sb), size=(n_boot, len(sb)))
     diffs = []
     for i in range(0, n_boot, chunk):
-        cp = _counts(idx_p[i: i + chunk], len(problems))
-        ca = _counts(idx_a[i: i + chunk], len(sa)) if resample_seeds else np.ones((len(cp), len(sa)), np.int64)
-        cb = _counts(idx_b[i: i + chunk], len(sb)) if resample_seeds else np.ones((len(cp), len(sb)), np.int64)
+        cp = _counts(idx_p[i : i + chunk], len(problems))
+        ca = _counts(idx_a[i : i + chunk], len(sa)) if resample_seeds else np.ones((len(cp), len(sa)), np.int64)
+        cb = _counts(idx_b[i : i + chunk], len(sb)) if resample_seeds else np.ones((len(cp), len(sb)), np.int64)
         diffs.append(fa(ca, cp) - fb(cb, cp))
     d = np.concatenate(diffs)
     d = d[np.isfinite(d)]
     lo, hi = np.quantile(d, [0.025, 0.975]) if len(d) else (None, None)
     better = d > 0 if stat == "feasible_permille" else d < 0
-    return {**base, "estimate": _f(estimate), "lo": _f(lo), "hi": _f(hi),
-            "p_a_better": _f(better.mean()) if len(d) else None}
+    return {
+        **base,
+        "estimate": _f(estimate),
+        "lo": _f(lo),
+        "hi": _f(hi),
+        "p_a_better": _f(better.mean()) if len(d) else None,
+    }
 
 
-def seed_pair_wins(samples: pd.DataFrame, *, a: str = "constrained", b: str = "vanilla", stat: str = "q25",
-                   value: str = "violation") -> dict:
+def seed_pair_wins(
+    samples: pd.DataFrame, *, a: str = PRIMARY[0], b: str = PRIMARY[1], stat: str = "q25", value: str = "violation"
+) -> dict:
     """How many (seed of a, seed of b) model pairs favour a, each pair compared on the problems both have.
 
     Returns:
@@ -213,9 +243,15 @@ def seed_pair_wins(samples: pd.DataFrame, *, a: str = "constrained", b: str = "v
     per_a, per_b = fa(np.eye(len(sa), dtype=np.int64), ones(sa)), fb(np.eye(len(sb), dtype=np.int64), ones(sb))
     diff = per_a[:, None] - per_b[None, :]
     better = diff > 0 if stat == "feasible_permille" else diff < 0
-    return {"stat": stat, "a": a, "b": b, "wins": int(better.sum()), "ties": int((diff == 0).sum()),
-            "pairs": int(diff.size),
-            "per_pair": [[int(x), int(y), _f(diff[i, j])] for i, x in enumerate(sa) for j, y in enumerate(sb)]}
+    return {
+        "stat": stat,
+        "a": a,
+        "b": b,
+        "wins": int(better.sum()),
+        "ties": int((diff == 0).sum()),
+        "pairs": int(diff.size),
+        "per_pair": [[int(x), int(y), _f(diff[i, j])] for i, x in enumerate(sa) for j, y in enumerate(sb)],
+    }
 
 
 def ci_excludes_zero(boot: dict) -> bool:
@@ -240,21 +276,33 @@ def table2(warm: pd.DataFrame) -> dict:
     ok = w[w.converged].assign(at_best=lambda d: (d.rel_objective < BEST_KNOWN_TOL).astype(float))
     n = w.groupby("method").size()
     g = ok.groupby("method")
-    stats = pd.DataFrame({
-        "n_converged": g.size(), "time_mean": g.total_time_s.mean(), "time_std": g.total_time_s.std(ddof=1),
-        "time_q25": g.total_time_s.quantile(0.25), "time_median": g.total_time_s.median(),
-        "sample_median": g.sample_time_s.median(), "solve_median": g.solve_wall_s.median(),
-        "solve_mean": g.solve_wall_s.mean(), "iterations_mean": g.iterations.mean(),
-        "iterations_median": g.iterations.median(), "rel_objective_mean": g.rel_objective.mean(),
-        "rel_objective_median": g.rel_objective.median(), "best_known_rate": g.at_best.mean(),
-    }).reindex(n.index)
+    stats = pd.DataFrame(
+        {
+            "n_converged": g.size(),
+            "time_mean": g.total_time_s.mean(),
+            "time_std": g.total_time_s.std(ddof=1),
+            "time_q25": g.total_time_s.quantile(0.25),
+            "time_median": g.total_time_s.median(),
+            "sample_median": g.sample_time_s.median(),
+            "solve_median": g.solve_wall_s.median(),
+            "solve_mean": g.solve_wall_s.mean(),
+            "iterations_mean": g.iterations.mean(),
+            "iterations_median": g.iterations.median(),
+            "rel_objective_mean": g.rel_objective.mean(),
+            "rel_objective_median": g.rel_objective.median(),
+            "best_known_rate": g.at_best.mean(),
+        }
+    ).reindex(n.index)
     stats["n_converged"] = stats.n_converged.fillna(0)
     out = {}
-    for method in ordered_methods(n.index):
+    for method in arms.ordered(n.index):
         row = stats.loc[method]
-        out[method] = {"n": int(n[method]), "n_converged": int(row.n_converged),
-                       "converged_rate": _f(row.n_converged / n[method]),
-                       **{k: _f(row[k]) for k in stats.columns if k != "n_converged"}}
+        out[method] = {
+            "n": int(n[method]),
+            "n_converged": int(row.n_converged),
+            "converged_rate": _f(row.n_converged / n[method]),
+            **{k: _f(row[k]) for k in stats.columns if k != "n_converged"},
+        }
     return out
 
 
@@ -269,10 +317,14 @@ def time_bootstraps(warm: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0, re
     """
     ok = warm[warm.converged.astype(bool)]
     have = set(ok.method)
-    pairs = [("constrained", "uniform"), ("vanilla", "uniform"), ("constrained", "vanilla")]
-    return {f"{a}_vs_{b}": paired_bootstrap(ok, a=a, b=b, stat="median", value="total_time_s", n_boot=n_boot,
-                                            seed=seed, resample_seeds=resample_seeds)
-            for a, b in pairs if a in have and b in have}
+    pairs = arms.comparisons(have)
+    return {
+        f"{a}_vs_{b}": paired_bootstrap(
+            ok, a=a, b=b, stat="median", value="total_time_s", n_boot=n_boot, seed=seed, resample_seeds=resample_seeds
+        )
+        for a, b in pairs
+        if a in have and b in have
+    }
 
 
 def candidate_batches(warm: pd.DataFrame, ks=(1, 5, 10)) -> dict:
@@ -291,23 +343,35 @@ def candidate_batches(warm: pd.DataFrame, ks=(1, 5, 10)) -> dict:
         converged candidate, at_best_rate over all batches.
     """
     w = warm.assign(converged=warm.converged.astype(bool))
-    out: dict = {m: {} for m in ordered_methods(w.method.unique())}
+    out: dict = {m: {} for m in arms.ordered(w.method.unique())}
     for k in ks:
         sel = w[w.sample_idx < k]
         if not len(sel) or sel.groupby(["method", "model_seed", "problem_id"]).size().max() < k:
             continue
         sel = sel.assign(wall_ok=sel.solve_wall_s.where(sel.converged), obj_ok=sel.objective.where(sel.converged))
         g = sel.groupby(["method", "model_seed", "problem_id"])
-        batch = pd.DataFrame({"any": g.converged.any(), "t_sample": g.sample_time_s.first() * k,
-                              "wall": g.wall_ok.min(), "obj": g.obj_ok.min(), "best": g.best_known.first()})
+        batch = pd.DataFrame(
+            {
+                "any": g.converged.any(),
+                "t_sample": g.sample_time_s.first() * k,
+                "wall": g.wall_ok.min(),
+                "obj": g.obj_ok.min(),
+                "best": g.best_known.first(),
+            }
+        )
         batch["t_first"] = batch.t_sample + batch.wall
         batch["rel"] = batch.obj / batch.best - 1.0
         for m, d in batch.groupby(level="method"):
             ok = d[d["any"]]
-            out[m][str(k)] = {"n_batches": int(len(d)), "any_converged_rate": _f(d["any"].mean()),
-                              "time_to_first_median": _f(ok.t_first.median()), "time_to_first_mean": _f(ok.t_first.mean()),
-                              "best_rel_objective_mean": _f(ok.rel.mean()), "best_rel_objective_median": _f(ok.rel.median()),
-                              "at_best_rate": _f((d.rel < BEST_KNOWN_TOL).mean())}
+            out[m][str(k)] = {
+                "n_batches": int(len(d)),
+                "any_converged_rate": _f(d["any"].mean()),
+                "time_to_first_median": _f(ok.t_first.median()),
+                "time_to_first_mean": _f(ok.t_first.mean()),
+                "best_rel_objective_mean": _f(ok.rel.mean()),
+                "best_rel_objective_median": _f(ok.rel.median()),
+                "at_best_rate": _f((d.rel < BEST_KNOWN_TOL).mean()),
+            }
     return out
 
 
@@ -319,8 +383,7 @@ def table1_frame(t1: dict) -> pd.DataFrame:
 def headline(t1: dict, boot: dict) -> dict:
     """The few numbers an experiment comparison needs: per arm q25 and feasible ratio, and the two-level
     constrained - vanilla intervals (metrics/headline/<split>/<problem>.json, the stage's declared metric)."""
-    out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")}
-           for m, d in t1.items() if m in ("constrained", "vanilla")}
+    out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")} for m, d in t1.items() if m in PRIMARY}
     out["delta"] = {s: {k: b[k] for k in ("estimate", "lo", "hi")} for s, b in boot.items()}
     return out
 
@@ -333,7 +396,7 @@ def log_violation_quantiles(samples: pd.DataFrame, *, levels: int = 101, floor: 
     """
     q = np.linspace(0.0, 1.0, levels)
     cols = {"level": q}
-    for m in ordered_methods(samples.method.unique()):
+    for m in arms.ordered(samples.method.unique()):
         v = samples.violation[samples.method == m].to_numpy(float)
         v = v[np.isfinite(v)]
         cols[m] = np.log10(np.clip(np.quantile(v, q), floor, None)) if len(v) else np.full(levels, np.nan)

@@ -1,4 +1,5 @@
 """The pipeline's figures: violation ECDFs and histograms, warm-start time ECDFs, samples, ground-truth curves."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,19 +7,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .evaluate import ecdf, ordered_methods
+from . import arms
+from .evaluate import ecdf
 from .io import new_figure, save_figure
-from .problems import FEASIBLE_TOL
+from .problems import FEASIBLE_TOL, PROBLEMS
 
-PROBLEM_LABELS = {"tabletop": "Tabletop", "twocar": "Two-car"}
-METHOD_LABELS = {"constrained": "Constr. Diff.", "vanilla": "Diffusion", "uniform": "Uniform"}
-METHOD_COLORS = {"constrained": "tab:blue", "vanilla": "tab:orange", "uniform": "tab:gray"}
+
+def problem_label(name: str) -> str:
+    """A problem's heading: its class's label if registered, else the name."""
+    return PROBLEMS[name].label if name in PROBLEMS else name
 
 
 def _ecdf_axis(ax, groups: dict, *, xlabel: str, floor: float) -> None:
     for m, v in groups.items():
         x, y = ecdf(v, floor=floor)
-        ax.step(x, y, where="post", color=METHOD_COLORS.get(m), label=f"{METHOD_LABELS.get(m, m)} (n={len(x)})")
+        ax.step(x, y, where="post", color=arms.color(m), label=f"{arms.label(m)} (n={len(x)})")
     ax.set_xscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("empirical CDF")
@@ -30,7 +33,7 @@ def violation_cdf_figure(samples: pd.DataFrame, path, *, title: str = "", floor:
     """ECDF of V per method (log x, V clipped at floor), the feasibility threshold dashed."""
     fig = new_figure(figsize=(6, 4))
     ax = fig.subplots()
-    groups = {m: samples.violation[samples.method == m].to_numpy() for m in ordered_methods(samples.method.unique())}
+    groups = {m: samples.violation[samples.method == m].to_numpy() for m in arms.ordered(samples.method.unique())}
     _ecdf_axis(ax, groups, xlabel=f"constraint violation V (clipped at {floor:g})", floor=floor)
     ax.axvline(FEASIBLE_TOL, ls="--", color="k", lw=0.8)
     ax.set_title(title)
@@ -43,9 +46,15 @@ def violation_hist_figure(samples: pd.DataFrame, path, *, title: str = "", floor
     ax = fig.subplots()
     logv = np.log10(np.clip(samples.violation.to_numpy(float), floor, None))
     edges = np.linspace(np.nanmin(logv), np.nanmax(logv) + 1e-9, bins + 1)
-    for m in ordered_methods(samples.method.unique()):
-        ax.hist(logv[(samples.method == m).to_numpy()], bins=edges, histtype="step", lw=1.5,
-                color=METHOD_COLORS.get(m), label=METHOD_LABELS.get(m, m))
+    for m in arms.ordered(samples.method.unique()):
+        ax.hist(
+            logv[(samples.method == m).to_numpy()],
+            bins=edges,
+            histtype="step",
+            lw=1.5,
+            color=arms.color(m),
+            label=arms.label(m),
+        )
     ax.axvline(np.log10(FEASIBLE_TOL), ls="--", color="k", lw=0.8)
     ax.set_xlabel(f"log10 V (clipped at {floor:g})")
     ax.set_ylabel("samples")
@@ -59,7 +68,7 @@ def solve_time_cdf_figure(warm: pd.DataFrame, path, *, title: str = "") -> Path:
     fig = new_figure(figsize=(6, 4))
     ax = fig.subplots()
     ok = warm[warm.converged.astype(bool)]
-    groups = {m: ok.total_time_s[ok.method == m].to_numpy() for m in ordered_methods(warm.method.unique())}
+    groups = {m: ok.total_time_s[ok.method == m].to_numpy() for m in arms.ordered(warm.method.unique())}
     _ecdf_axis(ax, groups, xlabel="sampling + solve time of converged runs [s]", floor=1e-4)
     ax.set_title(title)
     return save_figure(fig, path)
@@ -75,7 +84,7 @@ def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed:
         the written PNG path. Tabletop samples are blue when feasible, grey otherwise; two-car samples
         use the problem's car colours, the feasible count is in each title.
     """
-    rows = [m for m in ("constrained", "vanilla") if m in set(samples.method)]
+    rows = [m for m in arms.ordered(samples.method.unique()) if m in arms.ARMS and arms.ARMS[m].trained]
     s = samples[samples.method.isin(rows) & (samples.model_seed == seed)]
     common = set.intersection(*(set(s.problem_id[s.method == m]) for m in rows)) if rows else set()
     ids = sorted(common & set(p_by_id))[:n_setups]
@@ -85,10 +94,11 @@ def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed:
         for j, pid in enumerate(ids):
             g = s[(s.method == m) & (s.problem_id == pid)]
             xs, feas = np.stack(g.x.to_numpy()), (g.violation < FEASIBLE_TOL).to_numpy()
-            kw = {"colors": ["tab:blue" if f else "0.55" for f in feas]} if problem.name == "tabletop" else {}
+            kw = {"colors": ["tab:blue" if f else "0.55" for f in feas]} if problem.draws_candidates else {}
             problem.plot(axes[i, j], p_by_id[pid], xs, **kw)
-            axes[i, j].set_title(f"{METHOD_LABELS.get(m, m)} · set-up {j + 1} (id {pid}) · "
-                                 f"{int(feas.sum())}/{len(feas)} feasible", fontsize=9)
+            axes[i, j].set_title(
+                f"{arms.label(m)} · set-up {j + 1} (id {pid}) · {int(feas.sum())}/{len(feas)} feasible", fontsize=9
+            )
     return save_figure(fig, path)
 
 
@@ -102,8 +112,6 @@ def gt_curves_figure(curves: dict, path) -> Path:
         ax.set_yscale("log")
         ax.set_xlabel("diffusion step k")
         ax.set_ylabel("ground-truth violation V")
-        ax.set_title(PROBLEM_LABELS.get(name, name))
+        ax.set_title(problem_label(name))
         ax.legend(fontsize=8)
     return save_figure(fig, path)
-
-

@@ -1,4 +1,5 @@
 """Offline data: sample instances per split, solve each from many random starts, keep the optima."""
+
 from __future__ import annotations
 
 import time
@@ -41,7 +42,7 @@ def violation_of(problem: Problem, x: np.ndarray, p: np.ndarray, batch: int = 40
     out = []
     for i in range(0, len(x), batch):
         with torch.no_grad():
-            out.append(problem.violation(torch.as_tensor(x[i: i + batch]), torch.as_tensor(p[i: i + batch])).numpy())
+            out.append(problem.violation(torch.as_tensor(x[i : i + batch]), torch.as_tensor(p[i : i + batch])).numpy())
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -61,26 +62,36 @@ def dedupe_mask(ids: np.ndarray, x: np.ndarray, keep: np.ndarray, tol: float) ->
 
 def instances_table(problem: Problem, instances: pd.DataFrame) -> pa.Table:
     """problems.parquet: problem_id, split, seed and the parameters in physical units."""
-    cols = {"problem_id": instances.problem_id.to_numpy(np.int64), "split": instances.split.tolist(),
-            "seed": instances.seed.to_numpy(np.int64)}
+    cols = {
+        "problem_id": instances.problem_id.to_numpy(np.int64),
+        "split": instances.split.tolist(),
+        "seed": instances.seed.to_numpy(np.int64),
+    }
     P = np.stack(instances.p.to_numpy()) if len(instances) else np.zeros((0, problem.param_dim))
-    if problem.name == "tabletop":
-        cols["goal"] = P[:, :2].tolist()
-    cols["obstacles"] = problem.obstacles(P).tolist()
-    return pa.table(cols)
+    return pa.table({**cols, **problem.param_columns(P)})
 
 
 def params_from_table(problem: Problem, table: pd.DataFrame) -> np.ndarray:
     """The inverse of instances_table: rows -> p [n, param_dim]."""
-    obs = np.stack([np.stack(o) for o in table.obstacles]).reshape(len(table), -1)
-    if problem.name == "tabletop":
-        return np.concatenate([np.stack(table.goal.to_numpy()), obs], 1)
-    return obs
+    return problem.params_from_columns(table)
 
 
-def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int, n_val: int, n_test: int,
-             starts: int, test_starts: int, seed: int, dedupe_tol: float, workers: int,
-             progress: bool = True, cluster: str | None = None) -> tuple[dict, pa.Table]:
+def generate(
+    problem: Problem,
+    spec: SolverSpec,
+    out_dir: Path,
+    *,
+    n_train: int,
+    n_val: int,
+    n_test: int,
+    starts: int,
+    test_starts: int,
+    seed: int,
+    dedupe_tol: float,
+    workers: int,
+    progress: bool = True,
+    cluster: str | None = None,
+) -> tuple[dict, pa.Table]:
     """Run the whole generate stage for one problem; writes its parquet files atomically.
 
     Writes out_dir/problems.parquet, solutions.parquet and attempts.parquet (every start:
@@ -93,8 +104,9 @@ def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int,
     ids, start_idx, guesses = random_starts(problem, instances, starts=starts, test_starts=test_starts, seed=seed)
     p_by_id = dict(zip(instances.problem_id, instances.p))
     params = np.stack([p_by_id[i] for i in ids])
-    results = solve_many(spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress,
-                         cluster=cluster)
+    results = solve_many(
+        spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress, cluster=cluster
+    )
 
     x = np.stack([r.x for r in results])
     success = np.array([r.success for r in results])
@@ -104,19 +116,29 @@ def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int,
     keep = success & (V < FEASIBLE_TOL) & tf_ok
     kept = dedupe_mask(ids, x, keep, dedupe_tol)
 
-    attempts = pa.table({
-        "problem_id": ids.astype(np.int64), "start_idx": start_idx.astype(np.int64),
-        "status": [r.status for r in results], "success": success,
-        "objective": np.array([r.objective for r in results]), "iterations": np.array([r.iterations for r in results], np.int64),
-        "violation": V, "kept": kept,
-    })
+    attempts = pa.table(
+        {
+            "problem_id": ids.astype(np.int64),
+            "start_idx": start_idx.astype(np.int64),
+            "status": [r.status for r in results],
+            "success": success,
+            "objective": np.array([r.objective for r in results]),
+            "iterations": np.array([r.iterations for r in results], np.int64),
+            "violation": V,
+            "kept": kept,
+        }
+    )
     sel = np.flatnonzero(kept)
-    solutions = pa.table({
-        "problem_id": ids[sel].astype(np.int64), "start_idx": start_idx[sel].astype(np.int64),
-        "x": [row.tolist() for row in x[sel]], "objective": x[sel, 0],
-        "iterations": np.array([results[i].iterations for i in sel], np.int64),
-        "status": [results[i].status for i in sel],
-    })
+    solutions = pa.table(
+        {
+            "problem_id": ids[sel].astype(np.int64),
+            "start_idx": start_idx[sel].astype(np.int64),
+            "x": [row.tolist() for row in x[sel]],
+            "objective": x[sel, 0],
+            "iterations": np.array([results[i].iterations for i in sel], np.int64),
+            "status": [results[i].status for i in sel],
+        }
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     write_parquet(instances_table(problem, instances), out_dir / "problems.parquet")
     write_parquet(solutions, out_dir / "solutions.parquet")
@@ -128,17 +150,23 @@ def generate(problem: Problem, spec: SolverSpec, out_dir: Path, *, n_train: int,
     per_inst = pd.Series(ids[sel]).value_counts()
     train_ids = [i for i, s in split_of.items() if s == "train"]
     metrics = {
-        "n_instances": int(len(instances)), "n_solves": int(len(results)),
+        "n_instances": int(len(instances)),
+        "n_solves": int(len(results)),
         "success_rate": float(success.mean()) if len(results) else 0.0,
         "kept_rate": float(keep.mean()) if len(results) else 0.0,
         "n_solutions": int(len(sel)),
         "n_train_solutions": int(sum(split_of[i] == "train" for i in ids[sel])),
         "solutions_per_instance": float(per_inst.reindex(list(split_of), fill_value=0).mean()),
         "train_instances_without_solution": int(sum(1 for i in train_ids if i not in per_inst.index)),
-        "solve_cpu_median_s": float(np.median(cpu)), "solve_cpu_p90_s": float(np.quantile(cpu, 0.9)),
-        "wall_s": wall, "solves_per_s": len(results) / wall, "workers": workers,
+        "solve_cpu_median_s": float(np.median(cpu)),
+        "solve_cpu_p90_s": float(np.quantile(cpu, 0.9)),
+        "wall_s": wall,
+        "solves_per_s": len(results) / wall,
+        "workers": workers,
     }
-    timings = pa.table({"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])})
+    timings = pa.table(
+        {"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])}
+    )
     return metrics, timings
 
 

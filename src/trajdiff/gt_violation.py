@@ -1,4 +1,5 @@
 """Ground-truth violation curves: V of training solutions forward-noised to every diffusion step."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,9 +11,18 @@ from .diffusion.schedule import DDPMSchedule
 from .problems import Normaliser, Problem
 
 
-def violation_curve(problem: Problem, norm: Normaliser, schedule: DDPMSchedule, x0: np.ndarray, p: np.ndarray, *,
-                    n_draws: int, generator: torch.Generator, steps_per_chunk: int = 10,
-                    progress: bool = True) -> pd.DataFrame:
+def violation_curve(
+    problem: Problem,
+    norm: Normaliser,
+    schedule: DDPMSchedule,
+    x0: np.ndarray,
+    p: np.ndarray,
+    *,
+    n_draws: int,
+    generator: torch.Generator,
+    steps_per_chunk: int = 10,
+    progress: bool = True,
+) -> pd.DataFrame:
     """mu_GT[t] = E_eps V(clip(q_sample(x0, t)), y) for t = 0..K-1 (the paper's Eq. for mu_vio_GT).
 
     Args:
@@ -43,9 +53,17 @@ def violation_curve(problem: Problem, norm: Normaliser, schedule: DDPMSchedule, 
         mean, sd = V.mean(1), V.std(1)
         half = 1.96 * sd / np.sqrt(V.shape[1])
         for i in range(T):
-            row = {"t": int(ts[i]), "mean": float(mean[i]), "sd": float(sd[i]),
-                   "ci_lo": float(mean[i] - half[i]), "ci_hi": float(mean[i] + half[i]),
-                   "q025": float(q[0, i]), "q25": float(q[1, i]), "median": float(q[2, i]), "q975": float(q[3, i])}
+            row = {
+                "t": int(ts[i]),
+                "mean": float(mean[i]),
+                "sd": float(sd[i]),
+                "ci_lo": float(mean[i] - half[i]),
+                "ci_hi": float(mean[i] + half[i]),
+                "q025": float(q[0, i]),
+                "q25": float(q[1, i]),
+                "median": float(q[2, i]),
+                "q975": float(q[3, i]),
+            }
             row.update({f"mean_{k}": float(v.view(T, -1)[i].mean()) for k, v in terms.items()})
             rows.append(row)
     return pd.DataFrame(rows)
@@ -59,8 +77,12 @@ def pick_points(n_total: int, n_points: int, generator: torch.Generator) -> np.n
 
 def plot_curve(ax, curve: pd.DataFrame, *, title: str = "") -> None:
     """The paper's Fig. 4: mean V per step with its 95 % band (log scale)."""
-    ax.fill_between(curve.t, curve.q025.clip(lower=1e-6), curve.q975.clip(lower=1e-6), alpha=0.25, label="2.5-97.5 % of V")
-    ax.fill_between(curve.t, curve.ci_lo.clip(lower=1e-6), curve.ci_hi.clip(lower=1e-6), alpha=0.5, label="95 % CI of mean")
+    ax.fill_between(
+        curve.t, curve.q025.clip(lower=1e-6), curve.q975.clip(lower=1e-6), alpha=0.25, label="2.5-97.5 % of V"
+    )
+    ax.fill_between(
+        curve.t, curve.ci_lo.clip(lower=1e-6), curve.ci_hi.clip(lower=1e-6), alpha=0.5, label="95 % CI of mean"
+    )
     ax.plot(curve.t, curve["mean"].clip(lower=1e-6), lw=1.5, label="mean V")
     ax.set_yscale("log")
     ax.set_xlabel("diffusion step k")
@@ -69,8 +91,17 @@ def plot_curve(ax, curve: pd.DataFrame, *, title: str = "") -> None:
     ax.legend(fontsize=7)
 
 
-def plot_corruption(fig, problem: Problem, norm: Normaliser, schedule: DDPMSchedule, x0: np.ndarray, p: np.ndarray, *,
-                    steps=(0, 10, 50, 100, 200, 350, 499), generator: torch.Generator) -> None:
+def plot_corruption(
+    fig,
+    problem: Problem,
+    norm: Normaliser,
+    schedule: DDPMSchedule,
+    x0: np.ndarray,
+    p: np.ndarray,
+    *,
+    steps=(0, 10, 50, 100, 200, 350, 499),
+    generator: torch.Generator,
+) -> None:
     """The paper's Figs. 5-6: one training trajectory at increasing noise, with its V."""
     z0 = torch.as_tensor(norm.x_to_unit(x0[None]), dtype=torch.float32).expand(len(steps), -1)
     t = torch.as_tensor(steps)

@@ -1,61 +1,64 @@
 """Atomic writers: every output goes to a temporary name first, then is renamed into place."""
+
 from __future__ import annotations
 
+import io as _io
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+@contextmanager
+def atomic_path(path: str | Path):
+    """Yield a temporary path next to `path`; on success it is renamed onto `path`, on failure removed.
 
-
-def write_parquet(table: pa.Table, path: str | Path) -> Path:
-    """Write a Parquet file atomically (deterministic bytes for the same table)."""
+    The one way this project writes a file: a reader (or a killed run) never sees a partial file.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        yield tmp
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    return path
-
-
-def write_json(obj, path: str | Path) -> Path:
-    """Write JSON atomically, keys sorted, NaN rejected."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    try:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
     """Write raw bytes (e.g. a PNG) atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    try:
+    with atomic_path(path) as tmp:
         tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return Path(path)
+
+
+def write_parquet(table: pa.Table, path: str | Path) -> Path:
+    """Write a Parquet file atomically (deterministic bytes for the same table)."""
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return Path(path)
+
+
+def write_json(obj, path: str | Path) -> Path:
+    """Write JSON atomically, keys sorted, NaN rejected."""
+    return write_bytes_atomic((json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n").encode(), path)
+
+
+def write_torch(obj, path: str | Path) -> Path:
+    """torch.save atomically. Serialised in memory first, so the bytes do not depend on the file name
+    (torch names the zip's top folder after the file it writes to)."""
+    import torch
+
+    buf = _io.BytesIO()
+    torch.save(obj, buf)
+    return write_bytes_atomic(buf.getvalue(), path)
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Save a matplotlib figure as PNG atomically (fixed metadata, so bytes are stable), then close it."""
-    import io as _io
-
     import matplotlib.pyplot as plt
 
     buf = _io.BytesIO()

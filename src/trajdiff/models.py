@@ -1,4 +1,5 @@
 """Model construction, training data tensors and the saved-model format shared by train, sample and solve."""
+
 from __future__ import annotations
 
 import hashlib
@@ -10,17 +11,23 @@ import pandas as pd
 import torch
 
 from .config import ModelParams
+from .diffusion.checkpoint import load_checkpoint
 from .diffusion.denoiser import build_denoiser
 from .diffusion.schedule import DDPMSchedule
-from .diffusion.train import load_checkpoint
 from .generate import load_split
 from .problems import Normaliser, Problem
 
 
 def build_model(problem: Problem, model: ModelParams) -> torch.nn.Module:
     """The denoiser the params describe (U-Net or residual MLP), for this problem's x and y."""
-    common = dict(x_dim=problem.x_dim, n_steps=problem.n_steps, channels=problem.n_channels,
-                  cond_dim=problem.cond_dim, cond_hidden=tuple(model.cond_hidden), null_token=model.null_token)
+    common = dict(
+        x_dim=problem.x_dim,
+        n_steps=problem.n_steps,
+        channels=problem.n_channels,
+        cond_dim=problem.cond_dim,
+        cond_hidden=tuple(model.cond_hidden),
+        null_token=model.null_token,
+    )
     if model.denoiser == "unet":
         return build_denoiser(kind="unet", base_width=model.base_width, mults=tuple(model.mults), **common)
     return build_denoiser(kind="mlp", width=model.mlp_width, n_blocks=model.mlp_blocks, **common)
@@ -40,7 +47,9 @@ def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str
 
 def load_mu_curve(gt_dir: Path) -> torch.Tensor:
     """mu_GT[t] of the gt_violation stage, [K] float32."""
-    return torch.as_tensor(pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy().copy(), dtype=torch.float32)
+    return torch.as_tensor(
+        pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy().copy(), dtype=torch.float32
+    )
 
 
 def config_hash(obj) -> str:

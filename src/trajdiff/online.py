@@ -1,12 +1,13 @@
 """Online use: a new instance arrives; sample candidates, warm-start the solver, return distinct optima."""
+
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import multiprocessing as mp
 import numpy as np
 import torch
 
@@ -42,20 +43,11 @@ class OnlineResult:
         for i, o in enumerate(self.optima):
             lines.append(f"{i:3d} {o.objective:16.4f} {o.violation:10.2e} {o.found_after_s:14.3f}")
         first = "none" if self.time_to_first_feasible_s is None else f"{self.time_to_first_feasible_s:.3f} s"
-        lines.append(f"{len(self.optima)} distinct optima from {self.n_converged}/{self.n_candidates} converged starts; "
-                     f"sampling {self.sample_s:.3f} s, first feasible after {first}, total {self.total_s:.3f} s")
+        lines.append(
+            f"{len(self.optima)} distinct optima from {self.n_converged}/{self.n_candidates} converged starts; "
+            f"sampling {self.sample_s:.3f} s, first feasible after {first}, total {self.total_s:.3f} s"
+        )
         return "\n".join(lines)
-
-
-def _fixed_points(problem: Problem, goal) -> dict[str, np.ndarray]:
-    """The points an obstacle must keep clear of: the start(s) and goal(s), by name."""
-    xy = lambda pt: f"({float(pt[0]):.1f}, {float(pt[1]):.1f})"  # noqa: E731
-    if problem.name == "tabletop":
-        from .problems.tabletop import START
-        return {f"start {xy(START)}": START, f"goal {xy(goal)}": np.asarray(goal, float)}
-    from .problems.twocar import GOALS, STARTS
-    return {**{f"car {c} start {xy(s)}": s for c, s in enumerate(STARTS)},
-            **{f"car {c} goal {xy(g)}": g for c, g in enumerate(GOALS)}}
 
 
 def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
@@ -72,26 +64,32 @@ def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
         raise ValueError("goal and obstacles must be finite numbers (got NaN or inf)")
     if (obs[:, 2] <= 0).any():
         raise ValueError("obstacle radii must be positive")
-    if problem.name == "tabletop":
-        from .problems.tabletop import TABLE
-        if goal is None or len(goal) != 2:
-            raise ValueError("tabletop needs --goal X Y")
-        if not all(TABLE[0] <= g <= TABLE[1] for g in goal):
-            raise ValueError(f"the goal ({goal[0]:g}, {goal[1]:g}) is off the table [{TABLE[0]:g}, {TABLE[1]:g}]²")
-    elif goal is not None:
-        raise ValueError(f"{problem.name} has fixed goals; drop --goal")
+    problem.check_goal(goal)
     from .problems.base import AGENT_RADIUS
+
     for i, (cx, cy, r) in enumerate(obs):
-        for name, pt in _fixed_points(problem, goal).items():
+        for name, pt in problem.fixed_points(goal).items():
             if np.hypot(cx - pt[0], cy - pt[1]) < r + AGENT_RADIUS:
                 raise ValueError(f"obstacle {i + 1} ({cx:g}, {cy:g}, r={r:g}) covers the {name}: no feasible path")
-    return np.concatenate([np.asarray(goal, float), obs.ravel()]) if problem.name == "tabletop" else obs.ravel()
+    return problem.params_from_user(goal=goal, obstacles=obs)
 
 
-def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_samples: int = 16,
-                 workers: int = 1, guidance: float = 4.0, sampler: str = "ddpm", ddim_steps: int = 50,
-                 use_ema: bool = True, seed: int = 0, dedupe_tol: float = 1e-3, threads: int = 1,
-                 precision: str = "fp32") -> OnlineResult:
+def solve_online(
+    problem: Problem,
+    p: np.ndarray,
+    *,
+    model_path: Path | None,
+    n_samples: int = 16,
+    workers: int = 1,
+    guidance: float = 4.0,
+    sampler: str = "ddpm",
+    ddim_steps: int = 50,
+    use_ema: bool = True,
+    seed: int = 0,
+    dedupe_tol: float = 1e-3,
+    threads: int = 1,
+    precision: str = "fp32",
+) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
     With workers == 1 the solves run in this process, in order (no start-up cost); with more,
@@ -105,10 +103,28 @@ def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_
         sample_s = time.perf_counter() - t0
     else:
         model, schedule, norm, config = load_trained(Path(model_path), problem, use_ema=use_ema)
-        cfg = SamplingParams(guidance={problem.name: guidance}, rescale=0.0, sampler=sampler, ddim_steps=ddim_steps, use_ema=use_ema,
-                             batch_size=max(n_samples, 1), seed=seed, precision=precision)
-        x0, _ = model_samples(problem, model, schedule, norm, p[None], n_samples=n_samples,
-                              prediction=config["model"]["prediction"], cfg=cfg, generator=gen, progress=False)
+        cfg = SamplingParams(
+            guidance={problem.name: guidance},
+            rescale=0.0,
+            sampler=sampler,
+            ddim_steps=ddim_steps,
+            use_ema=use_ema,
+            batch_size=max(n_samples, 1),
+            seed=seed,
+            precision=precision,
+        )
+        x0, _ = model_samples(
+            problem,
+            model,
+            schedule,
+            norm,
+            p[None],
+            n_samples=n_samples,
+            prediction=config["model"]["prediction"],
+            cfg=cfg,
+            generator=gen,
+            progress=False,
+        )
         sample_s = time.perf_counter() - t0
     found: list[tuple[float, object]] = []
     if workers == 1:
@@ -117,8 +133,10 @@ def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_
             r = solver.solve(p, x)
             found.append((time.perf_counter() - t0, r))
     else:
-        spec = SolverSpec(problem.name, tuple(sorted(_options(problem).items())))
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(spec,)) as pool:
+        spec = SolverSpec.for_problem(problem)
+        with ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(spec,)
+        ) as pool:
             futures = {pool.submit(_solve_chunk, [(p, x)]) for x in x0}
             while futures:
                 done, futures = wait(futures, return_when=FIRST_COMPLETED)
@@ -141,25 +159,28 @@ def solve_online(problem: Problem, p: np.ndarray, *, model_path: Path | None, n_
     return OnlineResult(optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0)
 
 
-def _options(problem: Problem) -> dict:
-    opts = {"n_steps": problem.n_steps, "radius_range": tuple(problem.radius_range)}
-    return opts
-
-
 def plot_result(problem: Problem, p: np.ndarray, result: OnlineResult, path: Path) -> Path:
     """PNG: candidates (thin grey) and the distinct optima (coloured) on the instance."""
     from .io import new_figure, save_figure
 
     fig = new_figure(figsize=(5, 5))
     ax = fig.add_subplot()
-    if problem.name == "tabletop":
+    if problem.draws_candidates:
         problem.plot(ax, p, result.candidates, colors=["0.6"], alpha=0.3)
-        problem.plot(ax, p, np.stack([o.x for o in result.optima]) if result.optima else None,
-                     colors=["tab:blue", "tab:orange", "tab:green", "tab:purple"], alpha=1.0)
+        problem.plot(
+            ax,
+            p,
+            np.stack([o.x for o in result.optima]) if result.optima else None,
+            colors=["tab:blue", "tab:orange", "tab:green", "tab:purple"],
+            alpha=1.0,
+        )
     else:
         problem.plot(ax, p, np.stack([o.x for o in result.optima]) if result.optima else None, alpha=1.0)
-    ax.set_title(f"{len(result.optima)} optima, best t_f = "
-                 f"{result.optima[0].objective:.3f}" if result.optima else "no feasible solution")
+    ax.set_title(
+        f"{len(result.optima)} optima, best t_f = {result.optima[0].objective:.3f}"
+        if result.optima
+        else "no feasible solution"
+    )
     return save_figure(fig, path)
 
 

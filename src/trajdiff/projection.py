@@ -1,4 +1,5 @@
 """Sampling-time constraint handling: terminal projection of samples onto V = 0 by a batched optimiser."""
+
 from __future__ import annotations
 
 import time
@@ -27,9 +28,19 @@ class ProjectionResult:
     wall_s: float
 
 
-def project(problem: Problem, norm: Normaliser, x: np.ndarray, p: np.ndarray, *, steps: int = 100,
-            lr: float = 0.01, stop_below: float = 0.1 * FEASIBLE_TOL, betas: tuple[float, float] = (0.9, 0.999),
-            eps: float = 1e-8, batch_size: int = 8192) -> ProjectionResult:
+def project(
+    problem: Problem,
+    norm: Normaliser,
+    x: np.ndarray,
+    p: np.ndarray,
+    *,
+    steps: int = 100,
+    lr: float = 0.01,
+    stop_below: float = 0.1 * FEASIBLE_TOL,
+    betas: tuple[float, float] = (0.9, 0.999),
+    eps: float = 1e-8,
+    batch_size: int = 8192,
+) -> ProjectionResult:
     """Minimise V in the model's normalised box with Adam, every sample on its own, all of them at once.
 
     Each sample z = x_to_unit(x) takes up to `steps` Adam steps (Kingma & Ba, 2015, Alg. 1) on V(x_from_unit(z), p),
@@ -49,13 +60,22 @@ def project(problem: Problem, norm: Normaliser, x: np.ndarray, p: np.ndarray, *,
     t0 = time.perf_counter()
     out, viol, taken = [], [], []
     for i in range(0, len(x), batch_size):
-        xb, vb, kb = _project_batch(problem, norm, torch.as_tensor(x[i: i + batch_size], dtype=torch.float64),
-                                    torch.as_tensor(p[i: i + batch_size], dtype=torch.float64), steps=steps, lr=lr,
-                                    stop_below=stop_below, betas=betas, eps=eps)
+        xb, vb, kb = _project_batch(
+            problem,
+            norm,
+            torch.as_tensor(x[i : i + batch_size], dtype=torch.float64),
+            torch.as_tensor(p[i : i + batch_size], dtype=torch.float64),
+            steps=steps,
+            lr=lr,
+            stop_below=stop_below,
+            betas=betas,
+            eps=eps,
+        )
         out.append(xb), viol.append(vb), taken.append(kb)
-    cat = (lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape))  # noqa: E731
-    return ProjectionResult(cat(out, (0, problem.x_dim)), cat(viol, (0,)), cat(taken, (0,)).astype(np.int64),
-                            time.perf_counter() - t0)
+    cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
+    return ProjectionResult(
+        cat(out, (0, problem.x_dim)), cat(viol, (0,)), cat(taken, (0,)).astype(np.int64), time.perf_counter() - t0
+    )
 
 
 def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):

@@ -1,42 +1,37 @@
 """The report's text: paper-vs-ours Tables 1-2, the paper's claims judged with two-level intervals, val numbers."""
+
 from __future__ import annotations
 
 import numpy as np
 
-from .evaluate import ci_excludes_zero, ordered_methods
-from .figures import METHOD_LABELS, PROBLEM_LABELS
+from . import arms
+from .arms import BASELINE, PRIMARY
+from .evaluate import ci_excludes_zero
+from .figures import problem_label
+from .problems import PROBLEMS
 
-# The paper's Table 1 (raw-sample violation V; feasible ratio in per mille), spec §7.
-PAPER_TABLE1 = {
-    "tabletop": {"constrained": {"mean": 4.80, "std": 5.61, "q25": 0.04, "feasible_permille": 58.3},
-                 "vanilla": {"mean": 4.73, "std": 5.73, "q25": 0.11, "feasible_permille": 8.5},
-                 "uniform": {"mean": 32.20, "std": 3.73, "q25": 29.66, "feasible_permille": 0.0}},
-    "twocar": {"constrained": {"mean": 2.72, "std": 20.30, "q25": 0.54, "feasible_permille": 0.4},
-               "vanilla": {"mean": 10.99, "std": 35.59, "q25": 1.98, "feasible_permille": 0.0},
-               "uniform": {"mean": 545.66, "std": 294.71, "q25": 353.96, "feasible_permille": 0.0}},
+
+def paper_table(problem: str, which: int) -> dict:
+    """The paper's Table 1 or 2 numbers of a problem ({method: {stat: value}}; {} if none), from its class."""
+    cls = PROBLEMS.get(problem)
+    return (getattr(cls, f"paper_table{which}", None) or {}) if cls else {}
+
+
+CLAIMS = {
+    "a": "constrained has a lower 25 %-quantile of V than vanilla",
+    "b": "constrained has a higher feasible ratio than vanilla",
+    "c": "both diffusion models warm-start faster (median time) than uniform",
+    "d": "constrained and vanilla warm-start times are similar (medians within 25 %)",
 }
-# The paper's Table 2 (seconds to a local optimum, SNOPT warm start; success rate not reported), spec §7.
-PAPER_TABLE2 = {
-    "tabletop": {"constrained": {"time_mean": 7.63, "time_std": 16.99, "time_q25": 1.06, "time_median": 1.36},
-                 "vanilla": {"time_mean": 7.51, "time_std": 17.50, "time_q25": 0.73, "time_median": 1.37},
-                 "uniform": {"time_mean": 31.65, "time_std": 24.55, "time_q25": 14.81, "time_median": 22.72}},
-    "twocar": {"constrained": {"time_mean": 19.32, "time_std": 14.70, "time_q25": 8.99, "time_median": 15.33},
-               "vanilla": {"time_mean": 18.82, "time_std": 14.33, "time_q25": 8.77, "time_median": 15.61},
-               "uniform": {"time_mean": 46.17, "time_std": 20.63, "time_q25": 29.62, "time_median": 43.54}},
-}
-CLAIMS = {"a": "constrained has a lower 25 %-quantile of V than vanilla",
-          "b": "constrained has a higher feasible ratio than vanilla",
-          "c": "both diffusion models warm-start faster (median time) than uniform",
-          "d": "constrained and vanilla warm-start times are similar (medians within 25 %)"}
-SIMILAR_TOL = 0.25   # claim (d): medians within 25 % of the smaller one
-MIN_CONVERGED = 10   # fewer converged warm starts per method than this: claims (c), (d) inconclusive
+SIMILAR_TOL = 0.25  # claim (d): medians within 25 % of the smaller one
+MIN_CONVERGED = 10  # fewer converged warm starts per method than this: claims (c), (d) inconclusive
 
 
 def num(x, digits: int = 2) -> str:
     """A table cell: '—' for missing, scientific for tiny non-zero values."""
     if x is None or not np.isfinite(x):
         return "—"
-    return f"{x:.1e}" if 0 < abs(x) < 0.5 * 10 ** -digits else f"{x:.{digits}f}"
+    return f"{x:.1e}" if 0 < abs(x) < 0.5 * 10**-digits else f"{x:.{digits}f}"
 
 
 def _pm(d: dict, mean: str, std: str) -> str:
@@ -53,12 +48,14 @@ def markdown_table1(t1: dict, problems) -> str:
     """
     rows = ["| Problem | Method | Source | Mean(±STD) | 25%-Quantile | Feasible Ratio |", "|---|---|---|---|---|---|"]
     for p in problems:
-        for m in ordered_methods(set(t1.get(p, {})) | set(PAPER_TABLE1.get(p, {}))):
-            for src, d in (("ours", t1.get(p, {}).get(m)), ("paper", PAPER_TABLE1.get(p, {}).get(m))):
+        for m in arms.ordered(set(t1.get(p, {})) | set(paper_table(p, 1))):
+            for src, d in (("ours", t1.get(p, {}).get(m)), ("paper", paper_table(p, 1).get(m))):
                 d = d or {}
                 fr = f"{num(d.get('feasible_permille'), 1)}‰" if d.get("feasible_permille") is not None else "—"
-                rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {src} | "
-                            f"{_pm(d, 'mean', 'std')} | {num(d.get('q25'))} | {fr} |")
+                rows.append(
+                    f"| {problem_label(p)} | {arms.label(m)} | {src} | "
+                    f"{_pm(d, 'mean', 'std')} | {num(d.get('q25'))} | {fr} |"
+                )
     return "\n".join(rows)
 
 
@@ -75,17 +72,27 @@ def markdown_seeds_terms(summary: dict, problems) -> str:
         entries = {m: d for m, d in summary.get(p, {}).items() if d.get("per_seed")}
         if not entries:
             continue
-        rows = [f"**{PROBLEM_LABELS.get(p, p)}**", "", "| Method | Seed | Mean(±STD) | 25%-Quantile | Median | Feasible Ratio |",
-                "|---|---|---|---|---|---|"]
-        for m in ordered_methods(entries):
+        rows = [
+            f"**{problem_label(p)}**",
+            "",
+            "| Method | Seed | Mean(±STD) | 25%-Quantile | Median | Feasible Ratio |",
+            "|---|---|---|---|---|---|",
+        ]
+        for m in arms.ordered(entries):
             for seed, d in entries[m]["per_seed"].items():
-                rows.append(f"| {METHOD_LABELS.get(m, m)} | {seed} | {_pm(d, 'mean', 'std')} | {num(d.get('q25'))} | "
-                            f"{num(d.get('median'))} | {num(d.get('feasible_permille'), 1)}‰ |")
+                rows.append(
+                    f"| {arms.label(m)} | {seed} | {_pm(d, 'mean', 'std')} | {num(d.get('q25'))} | "
+                    f"{num(d.get('median'))} | {num(d.get('feasible_permille'), 1)}‰ |"
+                )
         terms = sorted({t for d in entries.values() for t in (d.get("terms") or {})})
         if terms:
             rows += ["", "| Method | " + " | ".join(f"mean V_{t}" for t in terms) + " |", "|---|" + "---|" * len(terms)]
-            rows += [f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(num((entries[m].get("terms") or {}).get(t), 3)
-                                                                    for t in terms) + " |" for m in ordered_methods(entries)]
+            rows += [
+                f"| {arms.label(m)} | "
+                + " | ".join(num((entries[m].get("terms") or {}).get(t), 3) for t in terms)
+                + " |"
+                for m in arms.ordered(entries)
+            ]
         out.append("\n".join(rows))
     return "\n\n".join(out)
 
@@ -98,15 +105,24 @@ def markdown_table2(t2: dict, problems) -> str:
     Returns:
         a markdown table ('n/r': the paper does not report a success rate).
     """
-    rows = ["| Problem | Method | Source | Mean(±STD) [s] | 25%-Quantile [s] | Median [s] | Converged |",
-            "|---|---|---|---|---|---|---|"]
+    rows = [
+        "| Problem | Method | Source | Mean(±STD) [s] | 25%-Quantile [s] | Median [s] | Converged |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for p in problems:
-        for m in ordered_methods(set(t2.get(p, {})) | set(PAPER_TABLE2.get(p, {}))):
-            ours, paper = t2.get(p, {}).get(m) or {}, PAPER_TABLE2.get(p, {}).get(m) or {}
-            conv = f"{ours['n_converged']}/{ours['n']} ({num(100 * ours['converged_rate'], 0)} %)" if ours.get("n") else "—"
+        for m in arms.ordered(set(t2.get(p, {})) | set(paper_table(p, 2))):
+            ours, paper = t2.get(p, {}).get(m) or {}, paper_table(p, 2).get(m) or {}
+            conv = (
+                f"{ours['n_converged']}/{ours['n']} ({num(100 * ours['converged_rate'], 0)} %)"
+                if ours.get("n")
+                else "—"
+            )
             for src, d, c in (("ours", ours, conv), ("paper", paper, "n/r")):
-                rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {src} | "
-                            f"{_pm(d, 'time_mean', 'time_std')} | {num(d.get('time_q25'))} | {num(d.get('time_median'))} | {c} |")
+                rows.append(
+                    f"| {problem_label(p)} | {arms.label(m)} | {src} | "
+                    f"{_pm(d, 'time_mean', 'time_std')} | {num(d.get('time_q25'))} | "
+                    f"{num(d.get('time_median'))} | {c} |"
+                )
     return "\n".join(rows)
 
 
@@ -118,14 +134,19 @@ def markdown_table2_parts(t2: dict, problems) -> str:
     Returns:
         a markdown table; times are medians over converged runs.
     """
-    rows = ["| Problem | Method | Sampling / sample [ms] | Solve wall [s] | Iterations | Converged | "
-            "Objective / best known − 1 (mean) | At best known |", "|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| Problem | Method | Sampling / sample [ms] | Solve wall [s] | Iterations | Converged | "
+        "Objective / best known − 1 (mean) | At best known |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for p in problems:
         for m, d in t2.get(p, {}).items():
             ms = None if d.get("sample_median") is None else 1000 * d["sample_median"]
-            rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {num(ms)} | {num(d.get('solve_median'), 3)} | "
-                        f"{num(d.get('iterations_median'), 0)} | {num(100 * (d.get('converged_rate') or 0), 1)} % | "
-                        f"{num(d.get('rel_objective_mean'), 4)} | {num(100 * (d.get('best_known_rate') or 0), 1)} % |")
+            rows.append(
+                f"| {problem_label(p)} | {arms.label(m)} | {num(ms)} | {num(d.get('solve_median'), 3)} | "
+                f"{num(d.get('iterations_median'), 0)} | {num(100 * (d.get('converged_rate') or 0), 1)} % | "
+                f"{num(d.get('rel_objective_mean'), 4)} | {num(100 * (d.get('best_known_rate') or 0), 1)} % |"
+            )
     return "\n".join(rows)
 
 
@@ -137,14 +158,19 @@ def markdown_candidates(cands: dict, problems) -> str:
     Returns:
         a markdown table, one row per problem, method and k.
     """
-    rows = ["| Problem | Method | k | Any converged | Time to first converged, median [s] | "
-            "Best objective / best known − 1 (mean) | Best known reached |", "|---|---|---|---|---|---|---|"]
+    rows = [
+        "| Problem | Method | k | Any converged | Time to first converged, median [s] | "
+        "Best objective / best known − 1 (mean) | Best known reached |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for p in problems:
         for m, by_k in cands.get(p, {}).items():
             for k, d in by_k.items():
-                rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {k} | "
-                            f"{num(100 * (d.get('any_converged_rate') or 0), 1)} % | {num(d.get('time_to_first_median'), 3)} | "
-                            f"{num(d.get('best_rel_objective_mean'), 4)} | {num(100 * (d.get('at_best_rate') or 0), 1)} % |")
+                rows.append(
+                    f"| {problem_label(p)} | {arms.label(m)} | {k} | "
+                    f"{num(100 * (d.get('any_converged_rate') or 0), 1)} % | {num(d.get('time_to_first_median'), 3)} | "
+                    f"{num(d.get('best_rel_objective_mean'), 4)} | {num(100 * (d.get('at_best_rate') or 0), 1)} % |"
+                )
     return "\n".join(rows)
 
 
@@ -162,15 +188,20 @@ def markdown_val(val: dict, problems) -> str:
         t = val.get(p)
         if not t:
             continue
-        for m in ordered_methods(t["table1"]):
+        for m in arms.ordered(t["table1"]):
             d = t["table1"][m]["pooled"]
-            rows.append(f"| {PROBLEM_LABELS.get(p, p)} | {METHOD_LABELS.get(m, m)} | {_pm(d, 'mean', 'std')} | "
-                        f"{num(d.get('q25'))} | {num(d.get('feasible_permille'), 1)}‰ | {d.get('n')} |")
+            rows.append(
+                f"| {problem_label(p)} | {arms.label(m)} | {_pm(d, 'mean', 'std')} | "
+                f"{num(d.get('q25'))} | {num(d.get('feasible_permille'), 1)}‰ | {d.get('n')} |"
+            )
         for stat, unit in (("q25", ""), ("feasible_permille", "‰")):
             b = t["bootstrap"].get(stat)
             if b:
-                lines.append(f"- {PROBLEM_LABELS.get(p, p)}, {stat}: {_ci_text(b, unit)}"
-                             + _extra_text(None, t.get("seed_pairs", {}).get(stat)) + ".")
+                lines.append(
+                    f"- {problem_label(p)}, {stat}: {_ci_text(b, unit)}"
+                    + _extra_text(None, t.get("seed_pairs", {}).get(stat))
+                    + "."
+                )
     return "\n".join(rows + [""] + lines)
 
 
@@ -179,10 +210,14 @@ def _ci_text(b: dict, unit: str = "") -> str:
     if b.get("resampled", "seeds+problems") == "problems":
         over = f"given these trained models ({b['n_problems']} problems resampled)"
     else:
-        over = (f"resampling {b.get('n_seeds_a', '?')} × {b.get('n_seeds_b', '?')} model seeds and "
-                f"{b['n_problems']} problems")
-    return (f"Δ = {num(b['estimate'], 3)}{unit}, 95 % CI [{num(b['lo'], 3)}, {num(b['hi'], 3)}]{unit} {over}, "
-            f"{b['n_boot']} replicates, P({b['a']} better) = {num(b['p_a_better'])}")
+        over = (
+            f"resampling {b.get('n_seeds_a', '?')} × {b.get('n_seeds_b', '?')} model seeds and "
+            f"{b['n_problems']} problems"
+        )
+    return (
+        f"Δ = {num(b['estimate'], 3)}{unit}, 95 % CI [{num(b['lo'], 3)}, {num(b['hi'], 3)}]{unit} {over}, "
+        f"{b['n_boot']} replicates, P({b['a']} better) = {num(b['p_a_better'])}"
+    )
 
 
 def _extra_text(given: dict | None, pairs: dict | None, unit: str = "") -> str:
@@ -204,8 +239,16 @@ def _directional(b: dict | None, better_negative: bool) -> str:
     return "supported" if (b["hi"] < 0) == better_negative else "not supported"
 
 
-def claims(t1: dict, boot: dict, t2: dict, tboot: dict, *, given: dict | None = None, pairs: dict | None = None,
-           tgiven: dict | None = None) -> dict:
+def claims(
+    t1: dict,
+    boot: dict,
+    t2: dict,
+    tboot: dict,
+    *,
+    given: dict | None = None,
+    pairs: dict | None = None,
+    tgiven: dict | None = None,
+) -> dict:
     """The paper's claims (a)-(d) for one problem, each with a verdict and the numbers behind it.
 
     The verdicts use the two-level (seeds + problems) intervals; the problem-only ones and the seed-pair
@@ -219,21 +262,29 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict, *, given: dict | None = 
         {"a".."d": {"claim", "verdict" ('supported' | 'not supported' | 'inconclusive'), "text"}}.
     """
     given, pairs, tgiven = given or {}, pairs or {}, tgiven or {}
-    c, v = t1.get("constrained", {}), t1.get("vanilla", {})
+    (A, B), U = PRIMARY, BASELINE
+    c, v = t1.get(A, {}), t1.get(B, {})
     out = {}
     b = boot.get("q25")
-    out["a"] = (_directional(b, True), f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
-                + (_ci_text(b) if b else "no bootstrap") + _extra_text(given.get("q25"), pairs.get("q25")))
+    out["a"] = (
+        _directional(b, True),
+        f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
+        + (_ci_text(b) if b else "no bootstrap")
+        + _extra_text(given.get("q25"), pairs.get("q25")),
+    )
     b = boot.get("feasible_permille")
-    text = (f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ "
-            f"vs vanilla {num(v.get('feasible_permille'), 1)}‰; ")
-    text += (_ci_text(b, "‰") if b else "no bootstrap") + _extra_text(given.get("feasible_permille"),
-                                                                     pairs.get("feasible_permille"), "‰")
+    text = (
+        f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ "
+        f"vs vanilla {num(v.get('feasible_permille'), 1)}‰; "
+    )
+    text += (_ci_text(b, "‰") if b else "no bootstrap") + _extra_text(
+        given.get("feasible_permille"), pairs.get("feasible_permille"), "‰"
+    )
     if b and b.get("lo") == b.get("hi") == 0:
         text += " (no feasible samples to compare)"
     out["b"] = (_directional(b, False), text)
 
-    med = {m: (t2.get(m) or {}).get("time_median") for m in ("constrained", "vanilla", "uniform")}
+    med = {m: (t2.get(m) or {}).get("time_median") for m in (A, B, U)}
     few = [m for m in med if (t2.get(m) or {}).get("n_converged", 0) < MIN_CONVERGED]
     few_text = f" — too few converged warm starts (< {MIN_CONVERGED}) for {', '.join(few)}" if few else ""
     medians = "median total time: " + ", ".join(f"{m} {num(med[m])} s" for m in med)
@@ -242,23 +293,35 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict, *, given: dict | None = 
     elif few:
         out["c"] = ("inconclusive", medians + few_text)
     else:
-        bc, bv = tboot.get("constrained_vs_uniform"), tboot.get("vanilla_vs_uniform")
+        bc, bv = tboot.get(f"{A}_vs_{U}"), tboot.get(f"{B}_vs_{U}")
         verdicts = {_directional(bc, True), _directional(bv, True)}
-        verdict = "supported" if verdicts == {"supported"} else "not supported" if "not supported" in verdicts else "inconclusive"
-        out["c"] = (verdict, f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}"
-                    + _extra_text(tgiven.get("constrained_vs_uniform"), None, " s"))
-    if t2 and set(few) & {"constrained", "vanilla"}:
+        verdict = (
+            "supported"
+            if verdicts == {"supported"}
+            else "not supported"
+            if "not supported" in verdicts
+            else "inconclusive"
+        )
+        out["c"] = (
+            verdict,
+            f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}"
+            + _extra_text(tgiven.get(f"{A}_vs_{U}"), None, " s"),
+        )
+    if t2 and set(few) & {A, B}:
         out["d"] = ("inconclusive", medians + few_text)
     elif t2:
-        lo_med = min(med["constrained"], med["vanilla"])
-        rel = abs(med["constrained"] - med["vanilla"]) / lo_med
-        b = tboot.get("constrained_vs_vanilla")
+        lo_med = min(med[A], med[B])
+        rel = abs(med[A] - med[B]) / lo_med
+        b = tboot.get(f"{A}_vs_{B}")
         ci_rel = max(abs(b["lo"]), abs(b["hi"])) / lo_med if b and b.get("lo") is not None else float("inf")
         verdict = "not supported" if rel > SIMILAR_TOL else "supported" if ci_rel <= SIMILAR_TOL else "inconclusive"
-        text = (f"medians constrained {num(med['constrained'])} s vs vanilla {num(med['vanilla'])} s differ by "
-                f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
-                f"{num(100 * ci_rel, 1)} %" + ("" if b is None else f"; {_ci_text(b, ' s')}")
-                + _extra_text(tgiven.get("constrained_vs_vanilla"), None, " s"))
+        text = (
+            f"medians constrained {num(med[A])} s vs vanilla {num(med[B])} s differ by "
+            f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
+            f"{num(100 * ci_rel, 1)} %"
+            + ("" if b is None else f"; {_ci_text(b, ' s')}")
+            + _extra_text(tgiven.get(f"{A}_vs_{B}"), None, " s")
+        )
         out["d"] = (verdict, text)
     return {k: {"claim": CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}
 
@@ -266,12 +329,11 @@ def claims(t1: dict, boot: dict, t2: dict, tboot: dict, *, given: dict | None = 
 def markdown_claims(all_claims: dict) -> str:
     """The Claims section: an overview table, then each verdict with its numbers."""
     problems = list(all_claims)
-    lines = ["| Claim | " + " | ".join(PROBLEM_LABELS.get(p, p) for p in problems) + " |",
-             "|---|" + "---|" * len(problems)]
+    lines = ["| Claim | " + " | ".join(problem_label(p) for p in problems) + " |", "|---|" + "---|" * len(problems)]
     for k, claim in CLAIMS.items():
         lines.append(f"| ({k}) {claim} | " + " | ".join(all_claims[p][k]["verdict"] for p in problems) + " |")
     for p in problems:
-        lines += ["", f"**{PROBLEM_LABELS.get(p, p)}**", ""]
+        lines += ["", f"**{problem_label(p)}**", ""]
         lines += [f"- ({k}) *{c['claim']}* — **{c['verdict']}**. {c['text']}." for k, c in all_claims[p].items()]
     return "\n".join(lines)
 
@@ -287,38 +349,64 @@ def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict,
     """
     t1 = {p: {m: d["table1"] for m, d in summary[p].items() if d.get("table1")} for p in problems}
     t2 = {p: {m: d["table2"] for m, d in summary[p].items() if d.get("table2")} for p in problems}
-    out = [f"# trajdiff report — profile `{summary['profile']}`", "",
-           "Reproduction of *Aligning Diffusion Model with Problem Constraints for Trajectory Optimization*. "
-           "Each of our rows sits above the paper's row (spec §7).", "",
-           "## Table 1 — constraint violation of raw samples", "",
-           "Pooled over all model seeds and unseen test problems; feasible means V < 1e-3.", "",
-           markdown_table1(t1, problems), "",
-           "### Per model seed, and what the violation is made of", "",
-           "Seed-to-seed spread is as large as the effect at laptop scale (spec §5b), so each seed is shown.", "",
-           markdown_seeds_terms(summary, problems), "",
-           "## Table 2 — warm-start time to a local optimum", "",
-           f"Time = sampling time per sample + solver wall time, statistics over converged runs (ours: "
-           f"{solver or 'our solver'}; paper: SNOPT, so absolute seconds are not comparable).", "",
-           markdown_table2(t2, problems), "",
-           "### Table 2 taken apart", "",
-           "Medians over converged runs; the solves of all methods ran interleaved in one seeded random order "
-           "(`solve_order` in warmstart.parquet), so drift in the machine's load is shared by every method.", "",
-           markdown_table2_parts(t2, problems), "",
-           "### A batch of k candidates per problem, solved in parallel", "",
-           "Per problem and model seed: time to the first converged candidate (k × sampling time per sample + the "
-           "shortest converged solve) and the best objective among the k.", "",
-           markdown_candidates({p: summary.get("candidates", {}).get(p, {}) for p in problems}, problems), "",
-           "## Claims", "",
-           "A directional claim is *supported* only if the 95 % CI of the two-level paired bootstrap (model seeds "
-           "with replacement, then problems, the same problems for both methods) excludes 0; *inconclusive* when "
-           "it covers 0 or there is too little data. The problem-only interval (*given these trained models*) "
-           "and the number of seed pairs that favour constrained are quoted beside it.", "",
-           markdown_claims(all_claims), "",
-           "## How the recipe was decided: the validation numbers", "",
-           "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "
-           "numbers above are reported once, never used to choose. The README's *How the recipe was decided* "
-           "lists the sweeps behind each param; this run's val numbers:", "",
-           markdown_val(summary.get("val", {}), problems), "",
-           "## Figures", ""]
+    out = [
+        f"# trajdiff report — profile `{summary['profile']}`",
+        "",
+        "Reproduction of *Aligning Diffusion Model with Problem Constraints for Trajectory Optimization*. "
+        "Each of our rows sits above the paper's row (spec §7).",
+        "",
+        "## Table 1 — constraint violation of raw samples",
+        "",
+        "Pooled over all model seeds and unseen test problems; feasible means V < 1e-3.",
+        "",
+        markdown_table1(t1, problems),
+        "",
+        "### Per model seed, and what the violation is made of",
+        "",
+        "Seed-to-seed spread is as large as the effect at laptop scale (spec §5b), so each seed is shown.",
+        "",
+        markdown_seeds_terms(summary, problems),
+        "",
+        "## Table 2 — warm-start time to a local optimum",
+        "",
+        f"Time = sampling time per sample + solver wall time, statistics over converged runs (ours: "
+        f"{solver or 'our solver'}; paper: SNOPT, so absolute seconds are not comparable).",
+        "",
+        markdown_table2(t2, problems),
+        "",
+        "### Table 2 taken apart",
+        "",
+        "Medians over converged runs; the solves of all methods ran interleaved in one seeded random order "
+        "(`solve_order` in warmstart.parquet), so drift in the machine's load is shared by every method.",
+        "",
+        markdown_table2_parts(t2, problems),
+        "",
+        "### A batch of k candidates per problem, solved in parallel",
+        "",
+        "Per problem and model seed: time to the first converged candidate (k × sampling time per sample + the "
+        "shortest converged solve) and the best objective among the k.",
+        "",
+        markdown_candidates({p: summary.get("candidates", {}).get(p, {}) for p in problems}, problems),
+        "",
+        "## Claims",
+        "",
+        "A directional claim is *supported* only if the 95 % CI of the two-level paired bootstrap (model seeds "
+        "with replacement, then problems, the same problems for both methods) excludes 0; *inconclusive* when "
+        "it covers 0 or there is too little data. The problem-only interval (*given these trained models*) "
+        "and the number of seed pairs that favour constrained are quoted beside it.",
+        "",
+        markdown_claims(all_claims),
+        "",
+        "## How the recipe was decided: the validation numbers",
+        "",
+        "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "
+        "numbers above are reported once, never used to choose. The README's *How the recipe was decided* "
+        "lists the sweeps behind each param; this run's val numbers:",
+        "",
+        markdown_val(summary.get("val", {}), problems),
+        "",
+        "## Figures",
+        "",
+    ]
     out += [f"### {cap}\n\n![{cap}]({rel})\n" for cap, rel in figures.items()]
     return "\n".join(out)

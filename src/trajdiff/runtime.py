@@ -1,4 +1,5 @@
 """Process set-up shared by the stage scripts: params, problem construction, threads, device."""
+
 from __future__ import annotations
 
 import os
@@ -20,17 +21,20 @@ def load_params(path: str = "params.yaml") -> Params:
 
 
 def problem_from(params: Params, name: str) -> Problem:
-    """The named problem with the options of params.problem.<name>."""
+    """The named problem with the options of params.problem.<name> (its implementation imported if named there)."""
     if name not in params.problems:
         raise SystemExit(f"problem {name!r} is not in params.problems {list(params.problems)}")
-    return get_problem(name, **params.problem[name].model_dump())
+    try:
+        return get_problem(name, **params.problem[name].model_dump())
+    except ValueError as err:
+        raise SystemExit(f"problem {name!r}: {err}") from None
 
 
 def solver_spec(params: Params, name: str, *, max_iter: int | None = None) -> SolverSpec:
     """How a worker rebuilds this problem's NLP solver."""
-    opts = tuple(sorted((k, tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in params.problem[name].model_dump().items()))
-    return SolverSpec(problem=name, problem_kwargs=opts, method=params.solver.method,
-                      max_iter=max_iter or params.generate[name].max_iter)
+    return SolverSpec.for_problem(
+        problem_from(params, name), method=params.solver.method, max_iter=max_iter or params.generate[name].max_iter
+    )
 
 
 def cluster_address() -> str | None:
@@ -45,9 +49,22 @@ def set_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-def device() -> torch.device:
-    """CUDA when present, else the CPU."""
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+def device(params: Params | None = None) -> torch.device:
+    """The device params.runtime.device names (auto, or no params: CUDA when present, else the CPU).
+
+    Raises:
+        SystemExit: runtime.device is cuda and no CUDA device is present.
+    """
+    want = params.runtime.device if params is not None else "auto"
+    if want == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("runtime.device is cuda, but torch sees no CUDA device (use auto or cpu)")
+    return torch.device("cuda" if want != "cpu" and torch.cuda.is_available() else "cpu")
 
 
-__all__ = ["Params", "cluster_address", "load_params", "problem_from", "solver_spec", "set_threads", "device"]
+def set_up(params: Params) -> torch.device:
+    """A torch stage's process set-up: threads of params.runtime, then its device."""
+    set_threads(params.runtime.threads)
+    return device(params)
+
+
+__all__ = ["Params", "cluster_address", "load_params", "problem_from", "solver_spec", "set_threads", "set_up", "device"]

@@ -1,4 +1,5 @@
 """Drawing candidate solutions for unseen problems: the trained CFG DDPM and the uniform baseline."""
+
 from __future__ import annotations
 
 import time
@@ -12,9 +13,20 @@ from .diffusion.sampling import sample
 from .problems import Normaliser, Problem
 
 
-def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.ndarray, *, n_samples: int,
-                  prediction: str, cfg: SamplingParams, generator: torch.Generator,
-                  device="cpu", progress: bool = True) -> tuple[np.ndarray, float]:
+def model_samples(
+    problem: Problem,
+    model,
+    schedule,
+    norm: Normaliser,
+    p: np.ndarray,
+    *,
+    n_samples: int,
+    prediction: str,
+    cfg: SamplingParams,
+    generator: torch.Generator,
+    device="cpu",
+    progress: bool = True,
+) -> tuple[np.ndarray, float]:
     """n_samples per problem from the model, batched across problems.
 
     Args:
@@ -28,12 +40,22 @@ def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.nda
     y = y.repeat_interleave(n_samples, 0).to(device)
     out, wall = [], 0.0
     for i in range(0, len(y), cfg.batch_size):
-        yb = y[i: i + cfg.batch_size]
+        yb = y[i : i + cfg.batch_size]
         t0 = time.perf_counter()
-        xb = sample(model, schedule, yb, generator=generator, x_dim=problem.x_dim, prediction=prediction,
-                    guidance=cfg.guidance[problem.name], rescale=cfg.rescale, sampler=cfg.sampler, ddim_steps=cfg.ddim_steps,
-                    precision=cfg.precision,
-                    progress=progress)
+        xb = sample(
+            model,
+            schedule,
+            yb,
+            generator=generator,
+            x_dim=problem.x_dim,
+            prediction=prediction,
+            guidance=cfg.guidance[problem.name],
+            rescale=cfg.rescale,
+            sampler=cfg.sampler,
+            ddim_steps=cfg.ddim_steps,
+            precision=cfg.precision,
+            progress=progress,
+        )
         if xb.is_cuda:
             torch.cuda.synchronize()
         wall += time.perf_counter() - t0
@@ -42,20 +64,28 @@ def model_samples(problem: Problem, model, schedule, norm: Normaliser, p: np.nda
     return norm.x_from_unit(z).numpy(), wall / max(len(y), 1)
 
 
-def uniform_samples(problem: Problem, norm: Normaliser, n_problems: int, n_samples: int, generator: torch.Generator) -> np.ndarray:
+def uniform_samples(
+    problem: Problem, norm: Normaliser, n_problems: int, n_samples: int, generator: torch.Generator
+) -> np.ndarray:
     """The paper's uniform baseline: x uniform in the normalised box, mapped to physical units."""
     z = torch.rand(n_problems * n_samples, problem.x_dim, generator=generator, dtype=torch.float64) * 2 - 1
     return norm.x_from_unit(z).numpy()
 
 
-def samples_table(problem: Problem, x: np.ndarray, p: np.ndarray, ids: np.ndarray, *, n_samples: int,
-                  method: str, model_seed: int) -> pa.Table:
+def samples_table(
+    problem: Problem, x: np.ndarray, p: np.ndarray, ids: np.ndarray, *, n_samples: int, method: str, model_seed: int
+) -> pa.Table:
     """samples.parquet: problem_id, method, model_seed, sample_idx, x, violation and its terms."""
     pr = np.repeat(p, n_samples, 0)
     with torch.no_grad():
         terms = problem.violation_terms(torch.as_tensor(x), torch.as_tensor(pr))
-    cols = {"problem_id": np.repeat(ids, n_samples).astype(np.int64), "method": [method] * len(x),
-            "model_seed": np.full(len(x), model_seed, np.int64), "sample_idx": np.tile(np.arange(n_samples), len(ids)).astype(np.int64),
-            "x": [row.tolist() for row in x], "violation": sum(terms.values()).numpy()}
+    cols = {
+        "problem_id": np.repeat(ids, n_samples).astype(np.int64),
+        "method": [method] * len(x),
+        "model_seed": np.full(len(x), model_seed, np.int64),
+        "sample_idx": np.tile(np.arange(n_samples), len(ids)).astype(np.int64),
+        "x": [row.tolist() for row in x],
+        "violation": sum(terms.values()).numpy(),
+    }
     cols.update({f"v_{k}": v.numpy() for k, v in terms.items()})
     return pa.table(cols)

@@ -1,4 +1,5 @@
 """Parallel NLP solving: one parametric solver per worker process, results in task order."""
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -16,15 +17,26 @@ from .problems import SolveResult, get_problem
 
 @dataclass(frozen=True)
 class SolverSpec:
-    """Everything a worker needs to rebuild the solver: problem name/options and NLP options."""
+    """Everything a worker needs to rebuild the solver: problem name/options and NLP options.
+
+    `implementation` ('module:Class') lets a worker process import a problem registered outside the package.
+    """
 
     problem: str
     problem_kwargs: tuple = ()
     method: str = "ipopt"
     max_iter: int = 500
+    implementation: str | None = None
+
+    @classmethod
+    def for_problem(cls, problem, *, method: str = "ipopt", max_iter: int = 500) -> SolverSpec:
+        """The spec that rebuilds this very problem (its class and constructor options) in a worker."""
+        opts = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in problem.options().items()))
+        impl = f"{type(problem).__module__}:{type(problem).__qualname__}"
+        return cls(problem=problem.name, problem_kwargs=opts, method=method, max_iter=max_iter, implementation=impl)
 
     def build(self):
-        problem = get_problem(self.problem, **dict(self.problem_kwargs))
+        problem = get_problem(self.problem, implementation=self.implementation, **dict(self.problem_kwargs))
         key = "ipopt.max_iter" if self.method == "ipopt" else "max_iter"
         return problem.build_solver(method=self.method, options={key: self.max_iter})
 
@@ -55,13 +67,28 @@ def _solve_chunk_for(spec: SolverSpec, chunk: list[tuple[np.ndarray, np.ndarray]
 
 
 def _failed(x_dim: int, why: str) -> SolveResult:
-    return SolveResult(x=np.full(x_dim, np.nan), objective=float("nan"), status=why, success=False,
-                       iterations=-1, cpu_s=0.0, wall_s=0.0)
+    return SolveResult(
+        x=np.full(x_dim, np.nan),
+        objective=float("nan"),
+        status=why,
+        success=False,
+        iterations=-1,
+        cpu_s=0.0,
+        wall_s=0.0,
+    )
 
 
-def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, workers: int = 1,
-               chunk_size: int = 8, desc: str = "solve", progress: bool = True,
-               cluster: str | None = None) -> list[SolveResult]:
+def solve_many(
+    spec: SolverSpec,
+    params: np.ndarray,
+    guesses: np.ndarray,
+    *,
+    workers: int = 1,
+    chunk_size: int = 8,
+    desc: str = "solve",
+    progress: bool = True,
+    cluster: str | None = None,
+) -> list[SolveResult]:
     """Solve task i = (params[i], guesses[i]) for all i, in parallel processes.
 
     Args:
@@ -78,7 +105,7 @@ def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, wor
     if len(params) != len(guesses):
         raise ValueError(f"params ({len(params)}) and guesses ({len(guesses)}) differ in length")
     tasks = list(zip(params, guesses))
-    chunks = [tasks[i: i + chunk_size] for i in range(0, len(tasks), chunk_size)]
+    chunks = [tasks[i : i + chunk_size] for i in range(0, len(tasks), chunk_size)]
     bar = tqdm(total=len(tasks), desc=desc, disable=not progress, mininterval=1.0)
     results: list[list[SolveResult] | None] = [None] * len(chunks)
     if cluster:
@@ -93,8 +120,10 @@ def solve_many(spec: SolverSpec, params: np.ndarray, guesses: np.ndarray, *, wor
         # chunks that fail in that second pool too are recorded as crashed.
         pending = _run_pool(spec, chunks, list(range(len(chunks))), results, workers, bar)
         if len(pending) == len(chunks):
-            raise RuntimeError(f"no worker process of {workers} could solve anything (they died at start-up?); "
-                               "run with workers=1 to see the error")
+            raise RuntimeError(
+                f"no worker process of {workers} could solve anything (they died at start-up?); "
+                "run with workers=1 to see the error"
+            )
         if pending:
             pending = _run_pool(spec, chunks, pending, results, workers, bar)
         for i in pending:
@@ -109,8 +138,9 @@ def _run_dask(spec, chunks, address, bar) -> list[list[SolveResult]]:
     try:
         from distributed import Client, as_completed
     except ImportError as err:
-        raise RuntimeError("a cluster address was given but dask.distributed is not installed "
-                           "(pip install 'trajdiff[cluster]')") from err
+        raise RuntimeError(
+            "a cluster address was given but dask.distributed is not installed (pip install 'trajdiff[cluster]')"
+        ) from err
     with Client(address, timeout=60) as client:
         futures = client.map(_solve_chunk_for, [spec] * len(chunks), chunks, pure=False)
         sizes = {f.key: len(c) for f, c in zip(futures, chunks)}

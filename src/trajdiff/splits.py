@@ -1,4 +1,5 @@
 """The roles of the three splits: train fits, val decides, test confirms (spec §6), and their problem sets."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,9 +8,11 @@ import pandas as pd
 from .generate import SPLIT_OFFSETS, params_from_table
 from .problems import Problem
 
-ROLES = {"train": "fits the models",
-         "val": "decides: every probe, sweep and recipe choice",
-         "test": "confirms: read only by the reporting stages"}
+ROLES = {
+    "train": "fits the models",
+    "val": "decides: every probe, sweep and recipe choice",
+    "test": "confirms: read only by the reporting stages",
+}
 REPORTING_STAGES = ("sample", "evaluate", "warmstart", "report")
 EVAL_SPLITS = ("val", "test")
 
@@ -29,12 +32,15 @@ def check_split_use(split: str, *, user: str) -> None:
     if split not in EVAL_SPLITS:
         raise ValueError(f"split must be one of {list(EVAL_SPLITS)}, got {split!r}")
     if split == "test" and user not in REPORTING_STAGES:
-        raise SplitRoleError(f"{user} may not read the test problems: test {ROLES['test']} "
-                             f"({', '.join(REPORTING_STAGES)}); probes, sweeps and recipe choices use --split val")
+        raise SplitRoleError(
+            f"{user} may not read the test problems: test {ROLES['test']} "
+            f"({', '.join(REPORTING_STAGES)}); probes, sweeps and recipe choices use --split val"
+        )
 
 
-def evaluation_problems(problem: Problem, problems_df: pd.DataFrame, split: str, n: int, *, data_seed: int,
-                        user: str) -> tuple[np.ndarray, np.ndarray]:
+def evaluation_problems(
+    problem: Problem, problems_df: pd.DataFrame, split: str, n: int, *, data_seed: int, user: str
+) -> tuple[np.ndarray, np.ndarray]:
     """The unseen problems whose raw samples a stage or probe scores: (ids [n], p [n, P]).
 
     test: the first n test instances of the data (they have best-known optima for Table 2).

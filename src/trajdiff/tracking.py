@@ -1,4 +1,5 @@
 """MLflow tracking: the only module that imports mlflow. One parent run per pipeline, one child per stage."""
+
 from __future__ import annotations
 
 import contextlib
@@ -8,8 +9,8 @@ import os
 import socket
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from .config import PROJECT_ROOT
 
@@ -24,8 +25,12 @@ def tracking_uri(root: Path | None = None) -> str:
 
 # An unreachable tracking server must fail a stage in seconds, not after MLflow's default ~4 minutes of
 # retries: few retries, short back-off and timeout (the user's own settings win).
-HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
-                 "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "6"}
+HTTP_DEFAULTS = {
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "0",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "6",
+}
 
 
 class TrackingError(RuntimeError):
@@ -34,7 +39,9 @@ class TrackingError(RuntimeError):
 
 def git_commit(root: Path | None = None) -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path.cwd(), capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root or Path.cwd(), capture_output=True, text=True, timeout=10
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -43,8 +50,13 @@ def git_commit(root: Path | None = None) -> str:
 def git_dirty(root: Path | None = None) -> str:
     """'true' when tracked files differ from the commit, 'false' when not, 'unknown' outside git."""
     try:
-        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root or Path.cwd(),
-                             capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root or Path.cwd(),
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return "unknown" if out.returncode else str(bool(out.stdout.strip())).lower()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -84,20 +96,27 @@ class StageRun:
         from mlflow.entities import Metric
 
         ts = int(time.time() * 1000)
-        items = [Metric(k, float(v), ts, step or 0) for k, v in flatten(metrics).items()
-                 if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+        items = [
+            Metric(k, float(v), ts, step or 0)
+            for k, v in flatten(metrics).items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ]
         for i in range(0, len(items), _BATCH):
-            self.client.log_batch(self.run_id, metrics=items[i: i + _BATCH])
+            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
 
     def log_series(self, rows: list[dict], step_key: str = "step") -> None:
         """Log a list of {'step': s, name: value, ...} rows as metric histories, in batches."""
         from mlflow.entities import Metric
 
         ts = int(time.time() * 1000)
-        items = [Metric(k, float(v), ts, int(r[step_key])) for r in rows for k, v in r.items()
-                 if k != step_key and isinstance(v, (int, float)) and math.isfinite(v)]
+        items = [
+            Metric(k, float(v), ts, int(r[step_key]))
+            for r in rows
+            for k, v in r.items()
+            if k != step_key and isinstance(v, (int, float)) and math.isfinite(v)
+        ]
         for i in range(0, len(items), _BATCH):
-            self.client.log_batch(self.run_id, metrics=items[i: i + _BATCH])
+            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         path = Path(path)
@@ -138,8 +157,10 @@ def _experiment_id(client) -> str:
     try:
         exp = client.get_experiment_by_name(EXPERIMENT)
     except Exception as err:
-        raise TrackingError(f"MLflow tracking store {uri} is unreachable ({type(err).__name__}); check "
-                            f"MLFLOW_TRACKING_URI (unset it to use the project's sqlite store)") from None
+        raise TrackingError(
+            f"MLflow tracking store {uri} is unreachable ({type(err).__name__}); check "
+            f"MLFLOW_TRACKING_URI (unset it to use the project's sqlite store)"
+        ) from None
     own_store = not os.environ.get("MLFLOW_TRACKING_URI")
     if exp is None:
         try:
@@ -148,9 +169,11 @@ def _experiment_id(client) -> str:
             return client.get_experiment_by_name(EXPERIMENT).experiment_id
     where = _local_path(exp.artifact_location)
     if own_store and where is not None and not where.resolve().is_relative_to(PROJECT_ROOT.resolve()):
-        raise TrackingError(f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
-                            f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
-                            f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside")
+        raise TrackingError(
+            f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
+            f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
+            f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside"
+        )
     return exp.experiment_id
 
 
@@ -187,19 +210,35 @@ def fail_stale_runs(client, exp_id: str, tags: dict, new_run: str) -> list[str]:
 
 
 def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
-    found = client.search_runs([exp_id], filter_string=f"tags.pipeline_id = '{pid}' and tags.kind = 'pipeline'", max_results=1)
+    found = client.search_runs(
+        [exp_id], filter_string=f"tags.pipeline_id = '{pid}' and tags.kind = 'pipeline'", max_results=1
+    )
     if found:
         return found[0].info.run_id
-    tags = {"pipeline_id": pid, "kind": "pipeline", "profile": profile, "git_commit": git_commit(),
-            "mlflow.source.git.commit": git_commit(), "mlflow.runName": f"pipeline {pid}"}
+    tags = {
+        "pipeline_id": pid,
+        "kind": "pipeline",
+        "profile": profile,
+        "git_commit": git_commit(),
+        "mlflow.source.git.commit": git_commit(),
+        "mlflow.runName": f"pipeline {pid}",
+    }
     if os.environ.get("DVC_EXP_NAME"):
         tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
     return client.create_run(exp_id, tags=tags).info.run_id
 
 
 @contextlib.contextmanager
-def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", variant: str = "",
-              seed: int | str = "", name: str | None = None) -> Iterator[StageRun]:
+def stage_run(
+    stage: str,
+    *,
+    profile: str,
+    params: dict,
+    problem: str = "",
+    variant: str = "",
+    seed: int | str = "",
+    name: str | None = None,
+) -> Iterator[StageRun]:
     """A child run for one stage execution under the pipeline's parent run.
 
     Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
@@ -216,10 +255,22 @@ def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", vari
     pid = pipeline_id()
     parent = _parent_run(client, exp_id, pid, profile)
     commit = git_commit()
-    tags = {"mlflow.parentRunId": parent, "stage": stage, "problem": problem, "variant": variant,
-            "seed": str(seed), "git_commit": commit, "mlflow.source.git.commit": commit, "git_dirty": git_dirty(),
-            "profile": profile, "pipeline_id": pid, "kind": "stage", "host": socket.gethostname(), "pid": str(os.getpid()),
-            "mlflow.runName": name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")}
+    tags = {
+        "mlflow.parentRunId": parent,
+        "stage": stage,
+        "problem": problem,
+        "variant": variant,
+        "seed": str(seed),
+        "git_commit": commit,
+        "mlflow.source.git.commit": commit,
+        "git_dirty": git_dirty(),
+        "profile": profile,
+        "pipeline_id": pid,
+        "kind": "stage",
+        "host": socket.gethostname(),
+        "pid": str(os.getpid()),
+        "mlflow.runName": name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != ""),
+    }
     if os.environ.get("DVC_EXP_NAME"):
         tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
     run_id = client.create_run(exp_id, tags=tags).info.run_id
@@ -228,7 +279,7 @@ def stage_run(stage: str, *, profile: str, params: dict, problem: str = "", vari
 
     flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]
     for i in range(0, len(flat), 90):
-        client.log_batch(run_id, params=flat[i: i + 90])
+        client.log_batch(run_id, params=flat[i : i + 90])
     try:
         yield StageRun(client, run_id)
     except BaseException:
@@ -264,7 +315,7 @@ def _sampler_model_class():
         """
 
         def load_context(self, context):
-            from .diffusion.train import load_checkpoint
+            from .diffusion.checkpoint import load_checkpoint
             from .models import load_trained
             from .problems import get_problem
 
@@ -284,12 +335,28 @@ def _sampler_model_class():
             params = {"n_samples": 10, "seed": 0, "guidance": 4.0, **(params or {})}
             p = np.asarray(model_input[[f"p{i}" for i in range(self.problem.param_dim)]], dtype=float)
             n = int(params["n_samples"])
-            cfg = SamplingParams(guidance={self.problem.name: float(params["guidance"])}, rescale=0.0, sampler="ddpm",
-                                 ddim_steps=50, use_ema=True, batch_size=max(len(p) * n, 1), seed=int(params["seed"]),
-                                 precision="fp32")
-            x, _ = model_samples(self.problem, self.model, self.schedule, self.norm, p, n_samples=n,
-                                 prediction=self.config["model"]["prediction"], cfg=cfg,
-                                 generator=torch.Generator().manual_seed(int(params["seed"])), progress=False)
+            cfg = SamplingParams(
+                guidance={self.problem.name: float(params["guidance"])},
+                rescale=0.0,
+                sampler="ddpm",
+                ddim_steps=50,
+                use_ema=True,
+                batch_size=max(len(p) * n, 1),
+                seed=int(params["seed"]),
+                precision="fp32",
+            )
+            x, _ = model_samples(
+                self.problem,
+                self.model,
+                self.schedule,
+                self.norm,
+                p,
+                n_samples=n,
+                prediction=self.config["model"]["prediction"],
+                cfg=cfg,
+                generator=torch.Generator().manual_seed(int(params["seed"])),
+                progress=False,
+            )
             out = pd.DataFrame(x, columns=[f"x{i}" for i in range(x.shape[1])])
             out.insert(0, "sample_idx", np.tile(np.arange(n), len(p)))
             out.insert(0, "row", np.repeat(np.arange(len(p)), n))
@@ -322,16 +389,28 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
         sampler = _sampler_model_class()()
         out_example = pd.DataFrame({"row": [0], "sample_idx": [0], "x0": [0.0]})
         signature = infer_signature(example, out_example, params={"n_samples": 10, "seed": 0, "guidance": 4.0})
-        info = mlflow.pyfunc.log_model(name="pyfunc", python_model=sampler, artifacts={PYFUNC_ARTIFACT: str(model_file)},
-                                       signature=signature, input_example=example, pip_requirements=["trajdiff"],
-                                       registered_model_name=name, await_registration_for=0)
+        info = mlflow.pyfunc.log_model(
+            name="pyfunc",
+            python_model=sampler,
+            artifacts={PYFUNC_ARTIFACT: str(model_file)},
+            signature=signature,
+            input_example=example,
+            pip_requirements=["trajdiff"],
+            registered_model_name=name,
+            await_registration_for=0,
+        )
     client = run.client
     version = info.registered_model_version
     client.set_registered_model_alias(name, alias, version)
     for k, v in tags.items():
         client.set_model_version_tag(name, version, k, str(v))
-    return {"name": name, "version": int(version), "alias": alias, "model_uri": f"models:/{name}@{alias}",
-            "run_id": run.run_id}
+    return {
+        "name": name,
+        "version": int(version),
+        "alias": alias,
+        "model_uri": f"models:/{name}@{alias}",
+        "run_id": run.run_id,
+    }
 
 
 def download_registered_weights(uri: str, dst: Path) -> Path:

@@ -1,4 +1,5 @@
 """Warm-starting the NLP solver from sampled candidates (the paper's Table 2)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,9 +33,18 @@ def best_known(attempts: pd.DataFrame) -> pd.Series:
     return ok.groupby("problem_id").objective.min()
 
 
-def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problems: pd.DataFrame,
-               sample_time: dict[tuple[str, int], float], reference: pd.Series, *, workers: int,
-               progress: bool = True, cluster: str | None = None) -> pa.Table:
+def warm_start(
+    problem: Problem,
+    spec: SolverSpec,
+    starts: pd.DataFrame,
+    problems: pd.DataFrame,
+    sample_time: dict[tuple[str, int], float],
+    reference: pd.Series,
+    *,
+    workers: int,
+    progress: bool = True,
+    cluster: str | None = None,
+) -> pa.Table:
     """Solve every start; time = sampling time per sample + solver wall time (measured in the worker).
 
     Args:
@@ -60,12 +70,23 @@ def warm_start(problem: Problem, spec: SolverSpec, starts: pd.DataFrame, problem
     best = np.fmin(ref, pd.Series(obj).groupby(starts.problem_id.to_numpy()).transform("min").to_numpy())
     t_sample = np.array([sample_time.get((m, int(s)), 0.0) for m, s in zip(starts.method, starts.model_seed)])
     wall = np.array([r.wall_s for r in res])
-    return pa.table({
-        "problem_id": starts.problem_id.to_numpy(np.int64), "method": starts.method.tolist(),
-        "model_seed": starts.model_seed.to_numpy(np.int64), "sample_idx": starts.sample_idx.to_numpy(np.int64),
-        "solve_order": starts.solve_order.to_numpy(np.int64),
-        "converged": converged, "status": [r.status for r in res], "iterations": np.array([r.iterations for r in res], np.int64),
-        "solve_cpu_s": np.array([r.cpu_s for r in res]), "solve_wall_s": wall, "sample_time_s": t_sample,
-        "total_time_s": t_sample + wall, "objective": obj, "violation": V, "best_known": best,
-        "rel_objective": obj / best - 1.0,
-    })
+    return pa.table(
+        {
+            "problem_id": starts.problem_id.to_numpy(np.int64),
+            "method": starts.method.tolist(),
+            "model_seed": starts.model_seed.to_numpy(np.int64),
+            "sample_idx": starts.sample_idx.to_numpy(np.int64),
+            "solve_order": starts.solve_order.to_numpy(np.int64),
+            "converged": converged,
+            "status": [r.status for r in res],
+            "iterations": np.array([r.iterations for r in res], np.int64),
+            "solve_cpu_s": np.array([r.cpu_s for r in res]),
+            "solve_wall_s": wall,
+            "sample_time_s": t_sample,
+            "total_time_s": t_sample + wall,
+            "objective": obj,
+            "violation": V,
+            "best_known": best,
+            "rel_objective": obj / best - 1.0,
+        }
+    )

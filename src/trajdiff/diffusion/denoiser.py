@@ -1,4 +1,5 @@
 """Conditional denoisers (1-D conv U-Net and residual MLP) with FiLM conditioning and CFG null token, plus EMA."""
+
 import math
 
 import torch
@@ -29,7 +30,9 @@ class SinusoidalPosEmb(nn.Module):
 
 def time_mlp(freq_dim, time_dim):
     """Sinusoidal step embedding followed by an MLP (lucidrains): [B] -> [B, time_dim]."""
-    return nn.Sequential(SinusoidalPosEmb(freq_dim), nn.Linear(freq_dim, time_dim), nn.GELU(), nn.Linear(time_dim, time_dim))
+    return nn.Sequential(
+        SinusoidalPosEmb(freq_dim), nn.Linear(freq_dim, time_dim), nn.GELU(), nn.Linear(time_dim, time_dim)
+    )
 
 
 class CondEmbed(nn.Module):
@@ -62,6 +65,7 @@ class CondEmbed(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- 1-D U-Net
+
 
 class Block(nn.Module):
     """conv(k=3) -> GroupNorm -> FiLM x (1 + scale) + shift -> SiLU."""
@@ -111,8 +115,19 @@ class UNet1D(nn.Module):
         null_token: "learned" or "zeros" CFG null condition.  groups: GroupNorm groups.
     """
 
-    def __init__(self, *, n_steps, channels, cond_dim, base_width=128, mults=(4, 4, 8), cond_hidden=(256, 512),
-                 time_dim=None, null_token="learned", groups=8):
+    def __init__(
+        self,
+        *,
+        n_steps,
+        channels,
+        cond_dim,
+        base_width=128,
+        mults=(4, 4, 8),
+        cond_hidden=(256, 512),
+        time_dim=None,
+        null_token="learned",
+        groups=8,
+    ):
         super().__init__()
         self.n_steps, self.channels = n_steps, channels
         mult = 2 ** (len(mults) - 1)
@@ -134,8 +149,11 @@ class UNet1D(nn.Module):
         self.mid1, self.mid2 = res(dims[-1], dims[-1]), res(dims[-1], dims[-1])
         for i, (d_in, d_out) in enumerate(reversed(in_out)):
             last = i == len(in_out) - 1
-            up = nn.Conv1d(d_out, d_in, 3, padding=1) if last else \
-                nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv1d(d_out, d_in, 3, padding=1))
+            up = (
+                nn.Conv1d(d_out, d_in, 3, padding=1)
+                if last
+                else nn.Sequential(nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv1d(d_out, d_in, 3, padding=1))
+            )
             self.ups.append(nn.ModuleList([res(d_out + d_in, d_out), res(d_out + d_in, d_out), up]))
         self.final_res = res(2 * base_width, base_width)
         self.final_conv = nn.Conv1d(base_width, channels + 1, 1)
@@ -154,8 +172,10 @@ class UNet1D(nn.Module):
         emb = torch.cat([self.time_mlp(t), self.cond(y, drop_cond)], -1)
         r, skips = h, []
         for b1, b2, down in self.downs:
-            h = b1(h, emb); skips.append(h)
-            h = b2(h, emb); skips.append(h)
+            h = b1(h, emb)
+            skips.append(h)
+            h = b2(h, emb)
+            skips.append(h)
             h = down(h)
         h = self.mid2(self.mid1(h, emb), emb)
         for b1, b2, up in self.ups:
@@ -167,6 +187,7 @@ class UNet1D(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------- residual MLP
+
 
 class MLPBlock(nn.Module):
     """Pre-norm residual MLP block: LayerNorm -> FiLM -> SiLU -> Linear -> SiLU -> Linear, added to the input."""
@@ -195,8 +216,9 @@ class ResMLP(nn.Module):
         null_token: "learned" or "zeros" CFG null condition.
     """
 
-    def __init__(self, *, dim, cond_dim, width=384, n_blocks=4, cond_hidden=(256, 512), time_dim=None,
-                 null_token="learned"):
+    def __init__(
+        self, *, dim, cond_dim, width=384, n_blocks=4, cond_hidden=(256, 512), time_dim=None, null_token="learned"
+    ):
         super().__init__()
         time_dim = time_dim or width
         self.time_mlp = time_mlp(min(128, time_dim), time_dim)

@@ -1,4 +1,7 @@
 """The paper's hybrid loss L = L_diff + lambda * mean_b[ V(x~_{k-1}, y) / mu_GT ] (vanilla DDPM loss when V is None)."""
+
+from dataclasses import dataclass, fields
+
 import torch
 import torch.nn.functional as F
 
@@ -29,25 +32,105 @@ def cfg_combine(out_c, out_u, scale, rescale=0.0):
     return guided
 
 
-def hybrid_loss(model, schedule, x0, y, *, generator, prediction="eps", p_uncond=0.1, violation_fn=None, lam=0.1,
-                mu_curve=None, mu_mode="curve", mu_draws=8, mu_floor=1e-3, mu_lag=1, vio_variance="beta",
-                guided=False, guide_scale=6.0, guide_rescale=0.7):
+@dataclass(frozen=True)
+class ViolationTermOptions:
+    """Options of the constraint-aligned term (config.ViolationTermParams holds the same keys, plus mu_lag here).
+
+    lam: lambda of the hybrid loss.  mu_mode: "curve" (mu_GT[t] of the gt_violation stage) or "per_sample"
+    (mu_draws fresh forward samples of each row's x0).  mu_floor: mu is floored here.  mu_lag: compare x~_{t-1}
+    with ground truth at step t - mu_lag (1: the paper's and the authors' indexing).  vio_variance: "beta" or
+    "posterior" for the one-step reverse sample.  guided, guide_scale, guide_rescale: the authors' variant.
+    """
+
+    lam: float = 0.1
+    mu_mode: str = "curve"
+    mu_draws: int = 8
+    mu_floor: float = 1e-3
+    mu_lag: int = 1
+    vio_variance: str = "beta"
+    guided: bool = False
+    guide_scale: float = 6.0
+    guide_rescale: float = 0.7
+
+    def __post_init__(self):
+        if self.mu_mode not in MU_MODES:
+            raise ValueError(f"unknown mu_mode {self.mu_mode!r}; expected one of {MU_MODES}")
+        if self.vio_variance not in ("beta", "posterior"):
+            raise ValueError(f"unknown vio_variance {self.vio_variance!r}; expected 'beta' or 'posterior'")
+
+    @classmethod
+    def of(cls, **options) -> "ViolationTermOptions":
+        """From keyword options, naming any unknown one (ValueError)."""
+        allowed = [f.name for f in fields(cls)]
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise ValueError(f"unknown violation-term options {unknown}; allowed: {allowed}")
+        return cls(**options)
+
+
+def _checked_curve(mu_curve, K, like):
+    if mu_curve is None:
+        raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
+    mu_curve = torch.as_tensor(mu_curve, dtype=like.dtype, device=like.device)
+    if mu_curve.shape != (K,):
+        raise ValueError(f"mu_curve must have shape ({K},), got {tuple(mu_curve.shape)}")
+    return mu_curve
+
+
+def one_step_violation(model, schedule, x_t, t, y, out, z, violation_fn, opts, prediction):
+    """V of the one-step reverse sample x~_{t-1} of the rows given (paper Eq. reverse sample), clipped to [-1, 1].
+
+    Paper: reuse the conditional prediction `out` of the L_diff pass, variance opts.vio_variance. guided=True is
+    the authors' variant: two extra passes (conditional and null), (s + 1) out_c - s out_u CFG-rescaled, then the
+    posterior variance and clipped x0 as in their p_sample.
+    Returns:
+        V [n], differentiable through the network.
+    """
+    if opts.guided:
+        n, dev = len(t), x_t.device
+        drop = torch.cat([torch.zeros(n, dtype=torch.bool, device=dev), torch.ones(n, dtype=torch.bool, device=dev)])
+        both = model(torch.cat([x_t, x_t]), torch.cat([t, t]), torch.cat([y, y]), drop)
+        out = cfg_combine(both[:n], both[n:], opts.guide_scale, opts.guide_rescale)
+        variance, clip_x0 = "posterior", True
+    else:
+        variance, clip_x0 = opts.vio_variance, False
+    eps = schedule.predict_eps(x_t, t, out, prediction)
+    # x~_{t-1} = 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps) + sigma_t z, clipped to the data box
+    x_prev = schedule.reverse_step(x_t, t, eps, z, variance=variance, clip_x0=clip_x0).clamp(-1.0, 1.0)
+    return violation_fn(x_prev, y)
+
+
+def mu_from_curve(mu_curve, t_mu):
+    """mu_GT of each row: the ground-truth curve at its step t_mu [n]."""
+    return mu_curve[t_mu]
+
+
+@torch.no_grad()
+def mu_per_sample(schedule, x0, t_mu, noise, y, violation_fn):
+    """mu_GT of each row: mean V over M forward samples q(x_{t_mu} | x0) of its own x0, clipped to [-1, 1].
+
+    Args:
+        x0: [n, D]; t_mu: [n]; noise: [n, M, D] standard normal draws; y: [n, d_y].
+    Returns:
+        [n] (no gradient).
+    """
+    n, M, D = noise.shape
+    x_gt = schedule.q_sample(x0.repeat_interleave(M, 0), t_mu.repeat_interleave(M), noise.reshape(n * M, D))
+    return violation_fn(x_gt.clamp(-1.0, 1.0), y.repeat_interleave(M, 0)).view(n, M).mean(1)
+
+
+def hybrid_loss(
+    model, schedule, x0, y, *, generator, prediction="eps", p_uncond=0.1, violation_fn=None, mu_curve=None, **term
+):
     """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term.
 
-    Randomness (in this order: t ~ U{0..K-1} per row, eps, drop mask ~ Bernoulli(p_uncond), z, mu-draws) comes only
-    from `generator`, with fixed shapes, so one generator seed gives one loss.
+    Randomness (in this order: t ~ U{0..K-1} per row, eps, drop mask ~ Bernoulli(p_uncond), z, mu-draws) comes
+    only from `generator`, with fixed shapes, so one generator seed gives one loss.
 
     L_diff = mean ||model(x_t, t, y or null) - target||^2, target = eps or v (paper Eq. diffusion model loss).
-    L_vio (only if violation_fn): over the rows whose condition was kept, one reverse step (paper Eq. reverse sample)
-    from x_t with the conditional prediction of the same forward pass (converted to eps), fresh z, clipped to
-    [-1, 1]: x~_{t-1}; V = violation_fn(x~_{t-1}, y) with gradients through the network. mu_GT per row:
-    mu_mode="curve": mu_curve[max(t - mu_lag, 0)];  mu_mode="per_sample": mean V over mu_draws fresh forward samples
-    of x0 at step max(t - mu_lag, 0), clipped to [-1, 1] (no grad). mu_lag=1 (default) is the paper's and the authors'
-    indexing (x~_{t-1} is compared with ground truth noised to step t-1); mu_lag=0 uses step t. mu is floored at
-    mu_floor. Hybrid loss (paper Eq. hybrid loss): L = L_diff + lam * mean(V / mu).
-    guided=True is the authors' variant: two extra passes (conditional and null) on the kept rows, guided
-    (s + 1) out_c - s out_u with s=guide_scale, CFG-rescaled by guide_rescale, then the reverse step with the
-    posterior variance and clipped x0 as in their p_sample.
+    L_vio (only if violation_fn): over the rows whose condition was kept, V of the one-step reverse sample
+    x~_{t-1} (one_step_violation), divided by mu_GT at step max(t - mu_lag, 0) (mu_from_curve or mu_per_sample),
+    floored at mu_floor. Hybrid loss (paper Eq. hybrid loss): L = L_diff + lam * mean(V / mu).
 
     Args:
         model: denoiser, model(x [B, D], t [B], y [B, d_y], drop_cond [B] bool) -> [B, D].
@@ -56,22 +139,16 @@ def hybrid_loss(model, schedule, x0, y, *, generator, prediction="eps", p_uncond
         generator: torch.Generator (any device; draws are moved to x0's device).
         violation_fn: (x_norm [n, D], y [n, d_y]) -> V [n], differentiable; None gives the vanilla loss.
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
+        **term: ViolationTermOptions (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
     Returns:
         dict of scalar tensors: loss, l_diff, l_vio (mean raw V over kept rows), ratio_mean (mean V / mu),
         floor_frac (fraction of kept rows where the floor binds); the last three are zeros when vanilla.
     """
     _check_prediction(prediction)
-    if mu_mode not in MU_MODES:
-        raise ValueError(f"unknown mu_mode {mu_mode!r}; expected one of {MU_MODES}")
-    if vio_variance not in ("beta", "posterior"):
-        raise ValueError(f"unknown vio_variance {vio_variance!r}; expected 'beta' or 'posterior'")
+    opts = ViolationTermOptions.of(**term)
     K, (B, D), dev = schedule.n_steps, x0.shape, x0.device
-    if violation_fn is not None and mu_mode == "curve":
-        if mu_curve is None:
-            raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
-        mu_curve = torch.as_tensor(mu_curve, dtype=x0.dtype, device=dev)
-        if mu_curve.shape != (K,):
-            raise ValueError(f"mu_curve must have shape ({K},), got {tuple(mu_curve.shape)}")
+    if violation_fn is not None and opts.mu_mode == "curve":
+        mu_curve = _checked_curve(mu_curve, K, x0)
 
     t = torch.randint(0, K, (B,), generator=generator, device=generator.device).to(dev)
     noise = _randn((B, D), generator, dev)
@@ -82,38 +159,91 @@ def hybrid_loss(model, schedule, x0, y, *, generator, prediction="eps", p_uncond
     out = model(x_t, t, y, drop)
     l_diff = F.mse_loss(out, schedule.target(x0, noise, t, prediction))
     zero = l_diff.new_zeros(())
+    vanilla = dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
     if violation_fn is None:
-        return dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
+        return vanilla
 
     z = _randn((B, D), generator, dev)
-    mu_noise = _randn((B, mu_draws, D), generator, dev) if mu_mode == "per_sample" else None
+    mu_noise = _randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None
     keep = ~drop
     if not bool(keep.any()):
-        return dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
-    xk, tk, yk = x_t[keep], t[keep], y[keep]
-    if guided:  # authors' variant: guided eps = (s + 1) eps_c - s eps_u, rescaled, posterior variance
-        n = len(tk)
-        both = model(torch.cat([xk, xk]), torch.cat([tk, tk]), torch.cat([yk, yk]),
-                     torch.cat([torch.zeros(n, dtype=torch.bool, device=dev), torch.ones(n, dtype=torch.bool, device=dev)]))
-        out_k = cfg_combine(both[:n], both[n:], guide_scale, guide_rescale)
-        variance, clip_x0 = "posterior", True
-    else:  # paper: reuse the conditional prediction of the L_diff pass
-        out_k, variance, clip_x0 = out[keep], vio_variance, False
-    eps_k = schedule.predict_eps(xk, tk, out_k, prediction)
-    # x~_{t-1} = 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps) + sigma_t z, clipped to the data box
-    x_prev = schedule.reverse_step(xk, tk, eps_k, z[keep], variance=variance, clip_x0=clip_x0).clamp(-1.0, 1.0)
-    v = violation_fn(x_prev, yk)
-
-    t_mu = (tk - mu_lag).clamp_min(0)
-    if mu_mode == "curve":
-        mu = mu_curve[t_mu]
-    else:  # per-sample mu_GT = E_eps V(x_{t-1}(x0, eps), y), one batch of n * mu_draws
-        with torch.no_grad():
-            n, M = len(tk), mu_draws
-            x_gt = schedule.q_sample(x0[keep].repeat_interleave(M, 0), t_mu.repeat_interleave(M), mu_noise[keep].reshape(n * M, D))
-            mu = violation_fn(x_gt.clamp(-1.0, 1.0), yk.repeat_interleave(M, 0)).view(n, M).mean(1)
-    floored = mu < mu_floor
-    ratio = v / mu.clamp_min(mu_floor)
+        return vanilla
+    v = one_step_violation(
+        model, schedule, x_t[keep], t[keep], y[keep], out[keep], z[keep], violation_fn, opts, prediction
+    )
+    t_mu = (t[keep] - opts.mu_lag).clamp_min(0)
+    if opts.mu_mode == "curve":
+        mu = mu_from_curve(mu_curve, t_mu)
+    else:
+        mu = mu_per_sample(schedule, x0[keep], t_mu, mu_noise[keep], y[keep], violation_fn)
+    ratio = v / mu.clamp_min(opts.mu_floor)
     ratio_mean = ratio.mean()
-    return dict(loss=l_diff + lam * ratio_mean, l_diff=l_diff, l_vio=v.mean(), ratio_mean=ratio_mean,
-                floor_frac=floored.to(x0.dtype).mean())
+    return dict(
+        loss=l_diff + opts.lam * ratio_mean,
+        l_diff=l_diff,
+        l_vio=v.mean(),
+        ratio_mean=ratio_mean,
+        floor_frac=(mu < opts.mu_floor).to(x0.dtype).mean(),
+    )
+
+
+class HybridLoss:
+    """hybrid_loss with its options fixed once: built from typed params, called on each batch.
+
+    A violation term is on when `violation_fn` is given; its options are checked here, at construction, so a
+    wrong option fails before the first training step.
+
+    Args:
+        schedule: DDPMSchedule.  prediction: "eps" or "v".  p_uncond: condition-dropout probability.
+        violation_fn, mu_curve: as in hybrid_loss (None: the vanilla DDPM loss).
+        **term: ViolationTermOptions of the violation term.
+    """
+
+    def __init__(
+        self, schedule, *, prediction: str = "eps", p_uncond: float = 0.1, violation_fn=None, mu_curve=None, **term
+    ):
+        _check_prediction(prediction)
+        if term and violation_fn is None:
+            raise ValueError(f"violation-term options {sorted(term)} given without a violation_fn")
+        opts = ViolationTermOptions.of(**term)
+        if violation_fn is not None and opts.mu_mode == "curve" and mu_curve is None:
+            raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
+        self.schedule, self.violation_fn, self.mu_curve = schedule, violation_fn, mu_curve
+        self.options = dict(prediction=prediction, p_uncond=p_uncond, **term)
+
+    @classmethod
+    def from_params(cls, schedule, *, prediction: str, p_uncond: float, term=None, violation_fn=None, mu_curve=None):
+        """From config params: term = config.ViolationTermParams of the arm, or None for the plain loss."""
+        if term is None:
+            return cls(schedule, prediction=prediction, p_uncond=p_uncond)
+        return cls(
+            schedule,
+            prediction=prediction,
+            p_uncond=p_uncond,
+            violation_fn=violation_fn,
+            mu_curve=mu_curve,
+            **term.model_dump(),
+        )
+
+    @property
+    def constrained(self) -> bool:
+        return self.violation_fn is not None
+
+    def to(self, device) -> "HybridLoss":
+        """Move the mu_GT curve (if any) to `device`; returns self."""
+        if self.mu_curve is not None:
+            self.mu_curve = torch.as_tensor(self.mu_curve, dtype=torch.float32).to(device)
+        return self
+
+    def __call__(self, model, x0, y, *, generator) -> dict:
+        """hybrid_loss(model, schedule, x0, y, ...) with the fixed options: dict of scalar tensors."""
+        return hybrid_loss(
+            model,
+            self.schedule,
+            x0,
+            y,
+            generator=generator,
+            violation_fn=self.violation_fn,
+            mu_curve=self.mu_curve,
+            **self.options,
+        )

@@ -1,4 +1,5 @@
 """Mixed precision: run the denoiser under torch.autocast (bf16 or fp16) and hand fp32 outputs back."""
+
 import contextlib
 
 import torch
@@ -12,8 +13,9 @@ def check_precision(precision: str, device) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
     if precision == "fp16" and torch.device(device).type != "cuda":
-        raise ValueError("precision 'fp16' needs a CUDA device (it trains with a gradient scaler); "
-                         "use 'bf16' on the CPU or 'fp32'")
+        raise ValueError(
+            "precision 'fp16' needs a CUDA device (it trains with a gradient scaler); use 'bf16' on the CPU or 'fp32'"
+        )
 
 
 class AutocastModel:

@@ -1,4 +1,5 @@
 """Classifier-free-guided sampling: K-step ancestral DDPM (the paper) or deterministic DDIM."""
+
 import torch
 
 from .losses import _randn, cfg_combine
@@ -21,7 +22,9 @@ def guided_output(model, x, t, y, *, guidance, rescale=0.0):
     B = x.shape[0]
     if guidance == 0:
         return model(x, t, y, torch.zeros(B, dtype=torch.bool, device=x.device))
-    drop = torch.cat([torch.zeros(B, dtype=torch.bool, device=x.device), torch.ones(B, dtype=torch.bool, device=x.device)])
+    drop = torch.cat(
+        [torch.zeros(B, dtype=torch.bool, device=x.device), torch.ones(B, dtype=torch.bool, device=x.device)]
+    )
     out = model(torch.cat([x, x]), torch.cat([t, t]), torch.cat([y, y]), drop)
     return cfg_combine(out[:B], out[B:], guidance, rescale)
 
@@ -29,6 +32,7 @@ def guided_output(model, x, t, y, *, guidance, rescale=0.0):
 def _progress(iterable, progress, total):
     if progress is True:
         from tqdm.auto import tqdm
+
         return tqdm(iterable, total=total, desc="sampling", leave=False)
     if callable(progress):
         return ((progress(i, total), item)[1] for i, item in enumerate(iterable))
@@ -36,8 +40,23 @@ def _progress(iterable, progress, total):
 
 
 @torch.no_grad()
-def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4.0, rescale=0.0, sampler="ddpm",
-           ddim_steps=50, clip_x0=True, variance="beta", progress=False, precision="fp32"):
+def sample(
+    model,
+    schedule,
+    y,
+    *,
+    generator,
+    x_dim,
+    prediction="eps",
+    guidance=4.0,
+    rescale=0.0,
+    sampler="ddpm",
+    ddim_steps=50,
+    clip_x0=True,
+    variance="beta",
+    progress=False,
+    precision="fp32",
+):
     """Draw one sample per condition row.
 
     ddpm: from x_{K-1} ~ N(0, I), for t = K-1 .. 0 apply the paper's reverse step with the guided noise
@@ -67,7 +86,9 @@ def sample(model, schedule, y, *, generator, x_dim, prediction="eps", guidance=4
     if sampler == "ddpm":
         for step in _progress(reversed(range(K)), progress, K):
             t = torch.full((B,), step, dtype=torch.long, device=dev)
-            eps = schedule.predict_eps(x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction)
+            eps = schedule.predict_eps(
+                x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction
+            )
             noise = _randn((B, x_dim), generator, dev) if step > 0 else None
             x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0)
         return x.clamp(-1.0, 1.0)

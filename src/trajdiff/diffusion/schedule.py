@@ -1,4 +1,5 @@
 """DDPM cosine noise schedule: forward sample, x0/eps/v conversions and the reverse step."""
+
 import math
 
 import torch
@@ -41,9 +42,15 @@ class DDPMSchedule:
         abar_prev = torch.cat([abar.new_ones(1), abar[:-1]])
         post_var = betas * (1.0 - abar_prev) / (1.0 - abar)
         tensors = dict(
-            betas=betas, alphas=alphas, alpha_bars=abar, alpha_bars_prev=abar_prev,
-            sqrt_alphas=alphas.sqrt(), sqrt_alpha_bars=abar.sqrt(), sqrt_one_minus_alpha_bars=(1 - abar).sqrt(),
-            sqrt_recip_alpha_bars=(1 / abar).sqrt(), sqrt_recipm1_alpha_bars=(1 / abar - 1).sqrt(),
+            betas=betas,
+            alphas=alphas,
+            alpha_bars=abar,
+            alpha_bars_prev=abar_prev,
+            sqrt_alphas=alphas.sqrt(),
+            sqrt_alpha_bars=abar.sqrt(),
+            sqrt_one_minus_alpha_bars=(1 - abar).sqrt(),
+            sqrt_recip_alpha_bars=(1 / abar).sqrt(),
+            sqrt_recipm1_alpha_bars=(1 / abar - 1).sqrt(),
             posterior_variance=post_var,
             posterior_mean_coef1=betas * abar_prev.sqrt() / (1 - abar),
             posterior_mean_coef2=(1 - abar_prev) * alphas.sqrt() / (1 - abar),
@@ -97,8 +104,13 @@ class DDPMSchedule:
         """
         _check_prediction(prediction)
         if prediction == "eps":
-            return self._at(self.sqrt_recip_alpha_bars, t, x_t) * x_t - self._at(self.sqrt_recipm1_alpha_bars, t, x_t) * model_out
-        return self._at(self.sqrt_alpha_bars, t, x_t) * x_t - self._at(self.sqrt_one_minus_alpha_bars, t, x_t) * model_out
+            return (
+                self._at(self.sqrt_recip_alpha_bars, t, x_t) * x_t
+                - self._at(self.sqrt_recipm1_alpha_bars, t, x_t) * model_out
+            )
+        return (
+            self._at(self.sqrt_alpha_bars, t, x_t) * x_t - self._at(self.sqrt_one_minus_alpha_bars, t, x_t) * model_out
+        )
 
     def predict_eps(self, x_t, t, model_out, prediction="eps"):
         """Noise estimate from the model output. v: eps = sqrt(1 - abar) x_t + sqrt(abar) v.
@@ -109,11 +121,15 @@ class DDPMSchedule:
         _check_prediction(prediction)
         if prediction == "eps":
             return model_out
-        return self._at(self.sqrt_one_minus_alpha_bars, t, x_t) * x_t + self._at(self.sqrt_alpha_bars, t, x_t) * model_out
+        return (
+            self._at(self.sqrt_one_minus_alpha_bars, t, x_t) * x_t + self._at(self.sqrt_alpha_bars, t, x_t) * model_out
+        )
 
     def eps_from_x0(self, x_t, t, x0):
         """Noise implied by a (possibly clipped) clean estimate: eps = (x_t / sqrt(abar) - x0) / sqrt(1/abar - 1)."""
-        return (self._at(self.sqrt_recip_alpha_bars, t, x_t) * x_t - x0) / self._at(self.sqrt_recipm1_alpha_bars, t, x_t)
+        return (self._at(self.sqrt_recip_alpha_bars, t, x_t) * x_t - x0) / self._at(
+            self.sqrt_recipm1_alpha_bars, t, x_t
+        )
 
     def posterior_mean(self, x0_hat, x_t, t):
         """Mean of q(x_{t-1} | x_t, x0): coef1_t x0_hat + coef2_t x_t (at t = 0 this is x0_hat).

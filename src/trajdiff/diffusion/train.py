@@ -1,69 +1,22 @@
-"""Training loop for the denoiser: Adam, grad clipping, EMA, validation, atomic resumable checkpoints."""
+"""Training of the denoiser: a Trainer (Adam, grad clipping, EMA, validation, atomic bit-identical resume)."""
+
+from __future__ import annotations
+
 import copy
 import math
 import os
-import pickle
 import time
-import warnings
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import torch
 
+from .checkpoint import load_checkpoint, save_checkpoint
 from .denoiser import EMA
-from .losses import hybrid_loss
+from .losses import HybridLoss
 from .precision import AutocastModel, grad_scaler
 
 LOG_KEYS = ("loss", "l_diff", "l_vio", "ratio_mean", "floor_frac")
 VAL_SEED = 1234  # fixed generator seed of the validation loss
-
-
-def save_checkpoint(path, state):
-    """torch.save to a temporary file next to `path`, then os.replace: a reader never sees a partial file."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-class UnsafeModelFileError(ValueError):
-    """A checkpoint or model file holds more than dicts, lists, numbers and tensors (it could run code)."""
-
-
-def load_checkpoint(path, *, map_location="cpu"):
-    """Load a checkpoint or model file with torch's weights-only unpickler.
-
-    Our files hold only dicts, lists, strings, numbers and tensors, so nothing in them may execute code
-    when loaded; a file that needs more (a crafted pickle, say) is refused, naming the file.
-    Raises:
-        UnsafeModelFileError: the file is not a weights-only torch file.
-    """
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise UnsafeModelFileError(f"{path}: refused to load: not a weights-only torch file ({err})") from None
-
-
-def discard_stale_checkpoint(path, config_hash: str) -> bool:
-    """Keep `path` for resuming only if it loads and was written for `config_hash`; else delete it with a warning.
-
-    Also removes the `<name>.tmp<pid>` files a kill during torch.save leaves behind.
-    Returns:
-        True when the checkpoint is kept (the run resumes from it).
-    """
-    path = Path(path)
-    for tmp in path.parent.glob(f"{path.name}.tmp*"):
-        tmp.unlink(missing_ok=True)
-    if not path.exists():
-        return False
-    try:
-        found = load_checkpoint(path).get("extra_state", {}).get("config_hash")
-    except Exception as err:  # corrupt, truncated or unsafe: never block training on it
-        warnings.warn(f"discarding unreadable checkpoint {path}: {err}", stacklevel=2)
-        path.unlink()
-        return False
-    if found != config_hash:
-        path.unlink()  # written for another configuration: start afresh
-        return False
-    return True
 
 
 def epoch_permutation(n, seed, epoch):
@@ -72,16 +25,14 @@ def epoch_permutation(n, seed, epoch):
 
 
 @torch.no_grad()
-def evaluate(model, schedule, x, y, *, batch_size, violation_fn=None, mu_curve=None, loss_kwargs=None,
-             precision="fp32"):
+def validation_losses(model, loss: HybridLoss, x, y, *, batch_size, precision="fp32"):
     """Validation losses with a fixed generator (same t, eps, mask and z every call): dict of floats."""
     gen, tot, n = torch.Generator().manual_seed(VAL_SEED), dict.fromkeys(LOG_KEYS, 0.0), len(x)
     was_training = model.training
     model.eval()
     net = AutocastModel(model, precision, x.device)
     for i in range(0, n, batch_size):
-        out = hybrid_loss(net, schedule, x[i:i + batch_size], y[i:i + batch_size], generator=gen,
-                          violation_fn=violation_fn, mu_curve=mu_curve, **(loss_kwargs or {}))
+        out = loss(net, x[i : i + batch_size], y[i : i + batch_size], generator=gen)
         w = min(batch_size, n - i) / n
         for k in LOG_KEYS:
             tot[k] += w * out[k].item()
@@ -108,156 +59,267 @@ def lr_at(step, total, *, lr, schedule="constant", warmup_steps=0, lr_min_ratio=
     return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
-def train_denoiser(model, schedule, *, x_train, y_train, x_val=None, y_val=None, violation_fn=None, mu_curve=None,
-                   loss_kwargs=None, epochs, batch_size, lr=8e-5, lr_schedule="constant", warmup_steps=0,
-                   lr_min_ratio=0.0, grad_clip=1.0, ema_decay=0.995, seed, precision="fp32",
-                   checkpoint_path=None, checkpoint_every=None, log_every=50, on_log=None, extra_state=None,
-                   device="cpu", progress=True, max_steps=None, val_every=1, checkpoint_epochs=1):
-    """Train `model` with hybrid_loss (vanilla when violation_fn is None); resumable and deterministic.
+@dataclass
+class TrainData:
+    """Normalised training (and optional validation) tensors: x [n, D] in [-1, 1], y [n, d_y] in [0, 1]."""
+
+    x_train: torch.Tensor
+    y_train: torch.Tensor
+    x_val: torch.Tensor | None = None
+    y_val: torch.Tensor | None = None
+
+    @property
+    def has_val(self) -> bool:
+        return self.x_val is not None and len(self.x_val) > 0
+
+    def to(self, device) -> TrainData:
+        move = lambda t: None if t is None else t.to(device)  # noqa: E731
+        return TrainData(move(self.x_train), move(self.y_train), move(self.x_val), move(self.y_val))
+
+
+@dataclass
+class TrainState:
+    """The Trainer's counters and logs (checkpointed as a plain dict)."""
+
+    seed: int
+    batch_size: int
+    n_train: int
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+    wall: float = 0.0
+    history: list = field(default_factory=list)  # one dict of window means per log_every steps
+    val_history: list = field(default_factory=list)  # one dict (raw and EMA losses) per validation
+    acc: dict = field(default_factory=lambda: dict.fromkeys(LOG_KEYS + ("grad_norm",), 0.0))
+    acc_n: int = 0
+
+
+class Trainer:
+    """Trains a denoiser with a HybridLoss; resumable and deterministic.
 
     Each epoch visits floor(n / batch_size) batches (one batch of n if n < batch_size) in the order
     epoch_permutation(n, seed, epoch); all loss randomness comes from one torch.Generator seeded with `seed`,
     whose state is checkpointed, so a run resumed from a checkpoint ends with bit-identical weights.
-    Adam (lr, following lr_at with lr_schedule / warmup_steps / lr_min_ratio), gradient-norm clipping
-    (grad_clip, None = off), EMA update every step. Every `log_every` steps
-    on_log(step, averages) is called with the window means of LOG_KEYS (+ grad_norm). After every epoch the
-    validation losses (fixed generator) of the raw and the EMA weights are recorded and a checkpoint written.
+    Adam (lr following lr_at), gradient-norm clipping (grad_clip, None = off), an EMA update every step.
 
     Args:
-        model: denoiser; trained in place (its final weights are the raw, not the EMA, weights).
-        schedule: DDPMSchedule.  x_train, y_train: [n, D], [n, d_y] normalised.  x_val, y_val: optional.
-        violation_fn, mu_curve, loss_kwargs: passed to hybrid_loss (loss_kwargs: prediction, p_uncond, lam, ...).
-        checkpoint_path: resume from it if it exists; written atomically each epoch, every `checkpoint_every`
-            steps, and when stopped by `max_steps`. Holds model, EMA, optimizer, generator, counters, history and
-            `extra_state` (the caller's normalisation/config dict).
-        max_steps: stop (checkpoint, return with completed=False) once this many total steps are done.
-        val_every, checkpoint_epochs: validate / checkpoint after every this many epochs (and after the last).
-        progress: tqdm bar with the loss.
-        precision: "fp32", "bf16" (autocast, CPU or CUDA) or "fp16" (autocast + gradient scaler, CUDA only);
-            only the network's forward runs in low precision (see AutocastModel).
-    Returns:
-        dict: steps, epochs, completed, final (last window means), val ({"raw": .., "ema": ..} of the last
-        epoch), wall_time_s, optimizer_lr (the lr of the last step), history (list of logged dicts), val_history (one dict per epoch), ema (the EMA object).
-    Raises:
-        FloatingPointError: non-finite loss or gradient norm (the step number in the message); no checkpoint of
-            the broken state is written.
+        model: the denoiser, trained in place (its final weights are the raw, not the EMA, weights).
+        schedule: DDPMSchedule.  loss: HybridLoss.  data: TrainData.
+        params: config.TrainParams (epochs, batch_size, lr, lr_schedule, warmup_steps, lr_min_ratio, grad_clip,
+            precision, ema_decay, log_every, val_every, checkpoint_every_epochs); any object with those fields.
+        seed: the generator seed of batches and loss draws.  device: where the tensors live.
+        checkpoint_path: resume from it if it exists; written atomically every `checkpoint_every_epochs` epochs,
+            every `checkpoint_every_steps` steps (None: off), after the last epoch and when stopped by max_steps.
+            Holds model, EMA, optimizer, generator, scaler, TrainState and `extra_state` (the caller's dict).
     """
-    loss_kwargs = dict(loss_kwargs or {})
-    model.to(device)
-    schedule.to(device)
-    x_train, y_train = x_train.to(device), y_train.to(device)
-    has_val = x_val is not None and len(x_val) > 0
-    if has_val:
-        x_val, y_val = x_val.to(device), y_val.to(device)
-    if mu_curve is not None:
-        mu_curve = torch.as_tensor(mu_curve, dtype=x_train.dtype).to(device)
-    net = AutocastModel(model, precision, device)
-    scaler = grad_scaler(precision, device)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    ema = EMA(model, decay=ema_decay)
-    gen = torch.Generator().manual_seed(seed)
-    n = len(x_train)
-    per_epoch, bs = max(1, n // batch_size), min(batch_size, n)
-    st = dict(step=0, epoch=0, batch=0, history=[], val_history=[], acc=dict.fromkeys(LOG_KEYS + ("grad_norm",), 0.0),
-              acc_n=0, wall=0.0, seed=seed, batch_size=batch_size, n_train=n)
 
-    if checkpoint_path is not None and os.path.exists(checkpoint_path):
-        ck = load_checkpoint(checkpoint_path, map_location=device)
+    def __init__(
+        self,
+        model,
+        schedule,
+        loss: HybridLoss,
+        data: TrainData,
+        params,
+        *,
+        seed: int,
+        device="cpu",
+        checkpoint_path=None,
+        checkpoint_every_steps: int | None = None,
+        extra_state: dict | None = None,
+    ):
+        self.model, self.schedule, self.p, self.device = model.to(device), schedule.to(device), params, device
+        self.loss, self.data = loss.to(device), data.to(device)
+        self.net = AutocastModel(model, params.precision, device)
+        self.scaler = grad_scaler(params.precision, device)
+        self.opt = torch.optim.Adam(model.parameters(), lr=params.lr)
+        self.ema = EMA(model, decay=params.ema_decay)
+        self.gen = torch.Generator().manual_seed(seed)
+        n = len(data.x_train)
+        self.per_epoch, self.bs = max(1, n // params.batch_size), min(params.batch_size, n)
+        self.total_steps = params.epochs * self.per_epoch
+        self.state = TrainState(seed=seed, batch_size=params.batch_size, n_train=n)
+        self.checkpoint_path, self.checkpoint_every_steps = checkpoint_path, checkpoint_every_steps
+        self.extra_state = extra_state
+        self._ema_model = None
+        if checkpoint_path is not None and os.path.exists(checkpoint_path):
+            self.load(checkpoint_path)
+
+    # ---- one optimiser step ---------------------------------------------------------------------
+    def step(self, idx: torch.Tensor) -> list[float]:
+        """One Adam step on the rows idx; returns [LOG_KEYS..., grad_norm] as floats (one device sync).
+
+        Raises:
+            FloatingPointError: non-finite loss or gradient norm (the step number in the message).
+        """
+        st, opt = self.state, self.opt
+        out = self.loss(self.net, self.data.x_train[idx], self.data.y_train[idx], generator=self.gen)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(
+                st.step,
+                self.total_steps,
+                lr=self.p.lr,
+                schedule=self.p.lr_schedule,
+                warmup_steps=self.p.warmup_steps,
+                lr_min_ratio=self.p.lr_min_ratio,
+            )
+        opt.zero_grad(set_to_none=True)
+        self.scaler.scale(out["loss"]).backward()
+        self.scaler.unscale_(opt)
+        clip = self.p.grad_clip if self.p.grad_clip else math.inf
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip)
+        vals = torch.stack([out[k].detach() for k in LOG_KEYS] + [gnorm.detach()]).tolist()
+        # fp16: an overflowing gradient is the scaler's business (it skips the step and backs off)
+        if not all(math.isfinite(v) for v in (vals[:-1] if self.scaler.is_enabled() else vals)):
+            raise FloatingPointError(
+                f"non-finite loss or gradient at step {st.step + 1}: {dict(zip(LOG_KEYS + ('grad_norm',), vals))}"
+            )
+        self.scaler.step(opt)
+        self.scaler.update()
+        self.ema.update(self.model)
+        st.step += 1
+        st.batch += 1
+        for k, v in zip(st.acc, vals):
+            st.acc[k] += v
+        st.acc_n += 1
+        return vals
+
+    def _log_window(self) -> dict:
+        st = self.state
+        avg = {k: v / st.acc_n for k, v in st.acc.items()}
+        st.history.append({"step": st.step, "epoch": st.epoch, **avg})
+        st.acc, st.acc_n = dict.fromkeys(st.acc, 0.0), 0
+        return avg
+
+    # ---- validation, state --------------------------------------------------------------------------
+    def ema_model(self):
+        """A copy of the model holding the EMA weights."""
+        self._ema_model = self._ema_model or copy.deepcopy(self.model)
+        self.ema.copy_to(self._ema_model)
+        return self._ema_model
+
+    def validate(self) -> dict:
+        """Validation losses (fixed generator) of the raw and the EMA weights: {"raw": .., "ema": ..}."""
+        kw = dict(batch_size=self.p.batch_size, precision=self.p.precision)
+        d = self.data
+        return {
+            "raw": validation_losses(self.model, self.loss, d.x_val, d.y_val, **kw),
+            "ema": validation_losses(self.ema_model(), self.loss, d.x_val, d.y_val, **kw),
+        }
+
+    def state_dicts(self) -> tuple[dict, dict]:
+        """(final raw weights, EMA weights) as model state dicts."""
+        return self.model.state_dict(), self.ema_model().state_dict()
+
+    def save(self, path) -> None:
+        st = self.state
+        save_checkpoint(
+            path,
+            dict(
+                model=self.model.state_dict(),
+                ema=self.ema.state_dict(),
+                optimizer=self.opt.state_dict(),
+                generator=self.gen.get_state(),
+                scaler=self.scaler.state_dict() if self.scaler.is_enabled() else None,
+                state=vars(st).copy(),
+                extra_state=self.extra_state,
+            ),
+        )
+
+    def load(self, path) -> None:
+        """Resume from a checkpoint of this run (same seed, batch size and data size, else ValueError)."""
+        ck = load_checkpoint(path, map_location=self.device)
         for k in ("seed", "batch_size", "n_train"):
-            if ck["state"][k] != st[k]:
-                raise ValueError(f"checkpoint {checkpoint_path} has {k}={ck['state'][k]}, this run {st[k]}")
-        model.load_state_dict(ck["model"])
-        ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["generator"])
+            if ck["state"][k] != getattr(self.state, k):
+                raise ValueError(f"checkpoint {path} has {k}={ck['state'][k]}, this run {getattr(self.state, k)}")
+        self.model.load_state_dict(ck["model"])
+        self.ema.load_state_dict(ck["ema"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.gen.set_state(ck["generator"])
         if ck.get("scaler"):
-            scaler.load_state_dict(ck["scaler"])
-        st = ck["state"]
+            self.scaler.load_state_dict(ck["scaler"])
+        self.state = TrainState(**ck["state"])
 
-    def checkpoint():
-        if checkpoint_path is not None:
-            save_checkpoint(checkpoint_path, dict(model=model.state_dict(), ema=ema.state_dict(),
-                                                  optimizer=opt.state_dict(), generator=gen.get_state(),
-                                                  scaler=scaler.state_dict() if scaler.is_enabled() else None,
-                                                  state=st, extra_state=extra_state))
+    def _checkpoint(self, t_start: float, wall0: float) -> None:
+        self.state.wall = wall0 + time.time() - t_start
+        if self.checkpoint_path is not None:
+            self.save(self.checkpoint_path)
 
-    ema_model = None
-    t_start, wall0 = time.time(), st["wall"]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=epochs * per_epoch, initial=st["step"], desc="train", leave=False)
-    completed = True
-    model.train()
-    try:
-        while st["epoch"] < epochs:
-            perm = epoch_permutation(n, seed, st["epoch"]).to(device)
-            while st["batch"] < per_epoch:
-                if max_steps is not None and st["step"] >= max_steps:
-                    completed = False
-                    break
-                idx = perm[st["batch"] * bs:(st["batch"] + 1) * bs]
-                out = hybrid_loss(net, schedule, x_train[idx], y_train[idx], generator=gen,
-                                  violation_fn=violation_fn, mu_curve=mu_curve, **loss_kwargs)
-                for group in opt.param_groups:
-                    group["lr"] = lr_at(st["step"], epochs * per_epoch, lr=lr, schedule=lr_schedule,
-                                        warmup_steps=warmup_steps, lr_min_ratio=lr_min_ratio)
-                opt.zero_grad(set_to_none=True)
-                scaler.scale(out["loss"]).backward()
-                scaler.unscale_(opt)
-                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip if grad_clip else math.inf)
-                vals = torch.stack([out[k].detach() for k in LOG_KEYS] + [gnorm.detach()]).tolist()  # one sync
-                # fp16: an overflowing gradient is the scaler's business (it skips the step and backs off)
-                if not all(math.isfinite(v) for v in (vals[:-1] if scaler.is_enabled() else vals)):
-                    raise FloatingPointError(f"non-finite loss or gradient at step {st['step'] + 1}: "
-                                             f"{dict(zip(LOG_KEYS + ('grad_norm',), vals))}")
-                scaler.step(opt)
-                scaler.update()
-                ema.update(model)
-                st["step"] += 1
-                st["batch"] += 1
-                for k, v in zip(st["acc"], vals):
-                    st["acc"][k] += v
-                st["acc_n"] += 1
-                if bar is not None:
-                    bar.update(1)
-                if log_every and st["step"] % log_every == 0:
-                    avg = {k: v / st["acc_n"] for k, v in st["acc"].items()}
-                    st["history"].append({"step": st["step"], "epoch": st["epoch"], **avg})
-                    st["acc"], st["acc_n"] = dict.fromkeys(st["acc"], 0.0), 0
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{avg['loss']:.4f}", l_diff=f"{avg['l_diff']:.4f}")
-                    if on_log is not None:
-                        on_log(st["step"], avg)
-                if checkpoint_every and st["step"] % checkpoint_every == 0:
-                    st["wall"] = wall0 + time.time() - t_start
-                    checkpoint()
+    # ---- the loop -------------------------------------------------------------------------------------------
+    def fit(self, *, max_steps: int | None = None, on_log=None, progress: bool = True) -> dict:
+        """Train to `epochs` (or stop after `max_steps` total steps, checkpointed, completed=False).
+
+        Every `log_every` steps on_log(step, averages) gets the window means of LOG_KEYS (+ grad_norm); after
+        every `val_every` epochs (and the last) the raw and EMA validation losses are recorded.
+        Returns:
+            dict: steps, epochs, completed, final (last window means), val (last validation), wall_time_s,
+            optimizer_lr (of the last step), history, val_history.
+        """
+        st, p = self.state, self.p
+        t_start, wall0 = time.time(), st.wall
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=st.step, desc="train", leave=False)
+        completed = True
+        self.model.train()
+        try:
+            while st.epoch < p.epochs and completed:
+                completed = self._run_epoch(max_steps, on_log, bar, t_start, wall0)
+                if completed:
+                    self._end_epoch(t_start, wall0)
             if not completed:
-                break
-            st["epoch"] += 1
-            st["batch"] = 0
-            last = st["epoch"] == epochs
-            if has_val and (last or st["epoch"] % val_every == 0):
-                ema_model = ema_model or copy.deepcopy(model)
-                ema.copy_to(ema_model)
-                kw = dict(batch_size=batch_size, violation_fn=violation_fn, mu_curve=mu_curve, loss_kwargs=loss_kwargs,
-                          precision=precision)
-                st["val_history"].append({"epoch": st["epoch"], "step": st["step"],
-                                          "raw": evaluate(model, schedule, x_val, y_val, **kw),
-                                          "ema": evaluate(ema_model, schedule, x_val, y_val, **kw)})
-            st["wall"] = wall0 + time.time() - t_start
-            if last or st["epoch"] % checkpoint_epochs == 0:
-                checkpoint()
-        if not completed:
-            st["wall"] = wall0 + time.time() - t_start
-            checkpoint()
-    finally:
-        if bar is not None:
-            bar.close()
+                self._checkpoint(t_start, wall0)
+        finally:
+            if bar is not None:
+                bar.close()
+        return self._summary(completed, wall0 + time.time() - t_start)
 
-    final = ({k: v / st["acc_n"] for k, v in st["acc"].items()} if st["acc_n"]
-             else {k: v for k, v in st["history"][-1].items() if k not in ("step", "epoch")} if st["history"] else {})
-    return dict(steps=st["step"], epochs=st["epoch"], completed=completed, final=final,
-                val=({k: st["val_history"][-1][k] for k in ("raw", "ema")} if st["val_history"] else None),
-                wall_time_s=wall0 + time.time() - t_start, optimizer_lr=opt.param_groups[0]["lr"], history=list(st["history"]),
-                val_history=list(st["val_history"]), ema=ema)
+    def _run_epoch(self, max_steps, on_log, bar, t_start, wall0) -> bool:
+        st, p = self.state, self.p
+        perm = epoch_permutation(st.n_train, st.seed, st.epoch).to(self.device)
+        while st.batch < self.per_epoch:
+            if max_steps is not None and st.step >= max_steps:
+                return False
+            self.step(perm[st.batch * self.bs : (st.batch + 1) * self.bs])
+            if bar is not None:
+                bar.update(1)
+            if p.log_every and st.step % p.log_every == 0:
+                avg = self._log_window()
+                if bar is not None:
+                    bar.set_postfix(loss=f"{avg['loss']:.4f}", l_diff=f"{avg['l_diff']:.4f}")
+                if on_log is not None:
+                    on_log(st.step, avg)
+            if self.checkpoint_every_steps and st.step % self.checkpoint_every_steps == 0:
+                self._checkpoint(t_start, wall0)
+        return True
+
+    def _end_epoch(self, t_start, wall0) -> None:
+        st, p = self.state, self.p
+        st.epoch += 1
+        st.batch = 0
+        last = st.epoch == p.epochs
+        if self.data.has_val and (last or st.epoch % p.val_every == 0):
+            st.val_history.append({"epoch": st.epoch, "step": st.step, **self.validate()})
+        if last or st.epoch % p.checkpoint_every_epochs == 0:
+            self._checkpoint(t_start, wall0)
+        else:
+            st.wall = wall0 + time.time() - t_start
+
+    def _summary(self, completed: bool, wall: float) -> dict:
+        st = self.state
+        if st.acc_n:
+            final = {k: v / st.acc_n for k, v in st.acc.items()}
+        else:
+            final = {k: v for k, v in st.history[-1].items() if k not in ("step", "epoch")} if st.history else {}
+        return dict(
+            steps=st.step,
+            epochs=st.epoch,
+            completed=completed,
+            final=final,
+            val=({k: st.val_history[-1][k] for k in ("raw", "ema")} if st.val_history else None),
+            wall_time_s=wall,
+            optimizer_lr=self.opt.param_groups[0]["lr"],
+            history=list(st.history),
+            val_history=list(st.val_history),
+        )

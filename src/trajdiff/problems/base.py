@@ -1,4 +1,5 @@
 """The interface every benchmark problem implements, plus the shared normaliser."""
+
 from __future__ import annotations
 
 import abc
@@ -13,6 +14,11 @@ HINGE_TOL = 1e-3
 FEASIBLE_TOL = 1e-3
 AGENT_RADIUS = 0.2
 GOAL_RADIUS = 0.2
+
+
+def point_label(pt) -> str:
+    """'(x, y)' with one decimal: how error messages name a start or goal."""
+    return f"({float(pt[0]):.1f}, {float(pt[1]):.1f})"
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,7 @@ class Normaliser:
         return {k: getattr(self, k).tolist() for k in ("x_lo", "x_hi", "y_lo", "y_hi")}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Normaliser":
+    def from_dict(cls, d: dict[str, Any]) -> Normaliser:
         return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ("x_lo", "x_hi", "y_lo", "y_hi")})
 
 
@@ -85,13 +91,24 @@ class Problem(abc.ABC):
     """
 
     name: str
+    label: str  # the report's heading, e.g. "Two-car"
     n_steps: int
     n_channels: int
+    n_obstacles: int
     param_dim: int
     cond_dim: int
     tf_nlp_bounds: tuple[float, float]
     tf_filter: float
     tf_guess: tuple[float, float]
+    has_goal: bool = False  # p carries a goal the user gives (`trajdiff solve --goal X Y`)
+    draws_candidates: bool = True  # plot() can draw many trajectories legibly on one instance
+    # The paper's reported numbers (Tables 1 and 2), {method: {stat: value}}, printed beside ours; {} if none.
+    paper_table1: dict = {}
+    paper_table2: dict = {}
+
+    def options(self) -> dict:
+        """The constructor's keyword options, as params.problem.<name> holds them."""
+        return {"n_steps": self.n_steps, "radius_range": tuple(self.radius_range)}
 
     @property
     def x_dim(self) -> int:
@@ -112,7 +129,11 @@ class Problem(abc.ABC):
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
         seeds = np.arange(seed, seed + n, dtype=np.int64)
-        params = np.stack([self.sample_instance(np.random.default_rng(int(s))) for s in seeds]) if n else np.zeros((0, self.param_dim))
+        params = (
+            np.stack([self.sample_instance(np.random.default_rng(int(s))) for s in seeds])
+            if n
+            else np.zeros((0, self.param_dim))
+        )
         return seeds, params
 
     @abc.abstractmethod
@@ -148,6 +169,32 @@ class Problem(abc.ABC):
         x[:, 0] = rng.uniform(*self.tf_guess, size=n)
         return x
 
+    # ---- serialisation and user input ---------------------------------------------------
+    def param_columns(self, p: np.ndarray) -> dict[str, list]:
+        """problems.parquet columns of parameters p [n, param_dim]: the goal (if any), then the obstacles."""
+        cols = {"goal": np.asarray(p)[:, :2].tolist()} if self.has_goal else {}
+        cols["obstacles"] = self.obstacles(p).tolist()
+        return cols
+
+    def params_from_columns(self, table) -> np.ndarray:
+        """The inverse of param_columns: a frame with those columns -> p [n, param_dim]."""
+        obs = np.stack([np.stack(o) for o in table.obstacles]).reshape(len(table), -1)
+        return np.concatenate([np.stack(table.goal.to_numpy()), obs], 1) if self.has_goal else obs
+
+    def fixed_points(self, goal=None) -> dict[str, np.ndarray]:
+        """The named points no obstacle may cover (starts and goals); `goal` where the user gives one."""
+        return {}
+
+    def check_goal(self, goal) -> None:
+        """Raise ValueError if a user-given goal is not allowed (problems with a goal override this)."""
+        if goal is not None:
+            raise ValueError(f"{self.name} has fixed goals; drop --goal")
+
+    def params_from_user(self, *, goal=None, obstacles) -> np.ndarray:
+        """The parameter vector p of an instance given in physical units: (goal, obstacles flattened)."""
+        obs = np.asarray(obstacles, float).ravel()
+        return np.concatenate([np.asarray(goal, float), obs]) if self.has_goal else obs
+
     # ---- torch violation -------------------------------------------------------------
     @abc.abstractmethod
     def rollout(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -163,8 +210,10 @@ class Problem(abc.ABC):
 
     def model_violation(self, norm: Normaliser):
         """V as the diffusion model sees it: (x in [-1, 1] [B, D], y in [0, 1] [B, d_y]) -> V [B]."""
+
         def violation_fn(x_unit: torch.Tensor, y_unit: torch.Tensor) -> torch.Tensor:
             return self.violation(norm.x_from_unit(x_unit), self.params_from_condition(norm.y_from_unit(y_unit)))
+
         return violation_fn
 
     # ---- CasADi ------------------------------------------------------------------------
@@ -173,8 +222,14 @@ class Problem(abc.ABC):
         """casadi.Function (x [D], p [P]) -> (V, term_1, ...), built from the NLP's pieces."""
 
     @abc.abstractmethod
+    def lifted_nlp(self):
+        """The NLP in lifted form (nlp.LiftedNLP): decision variables x first, then lifted states."""
+
     def build_solver(self, *, method: str = "ipopt", options: dict | None = None):
-        """A parametric solver object with .solve(p, x0) -> SolveResult."""
+        """A parametric solver (nlp.ParametricSolver) with .solve(p, x0) -> SolveResult."""
+        from .nlp import ParametricSolver
+
+        return ParametricSolver(self.lifted_nlp(), method=method, options=options)
 
     # ---- plotting --------------------------------------------------------------------
     @abc.abstractmethod

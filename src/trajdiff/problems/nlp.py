@@ -1,9 +1,10 @@
 """A parametric NLP in lifted form, wrapped once per process and solved from any guess."""
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -82,10 +83,23 @@ class ParametricSolver:
             iters = int(stats.get("iter_count", -1))
             obj = float(sol["f"])
         except Exception as exc:  # a failed solve is recorded, never fatal
-            w, status, success, iters, obj = np.full(nlp.w.numel(), np.nan), f"exception: {exc}", False, -1, float("nan")
+            w, status, success, iters, obj = (
+                np.full(nlp.w.numel(), np.nan),
+                f"exception: {exc}",
+                False,
+                -1,
+                float("nan"),
+            )
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-        return SolveResult(x=w[: nlp.x_dim].copy(), objective=obj, status=status, success=success,
-                           iterations=iters, cpu_s=cpu, wall_s=wall)
+        return SolveResult(
+            x=w[: nlp.x_dim].copy(),
+            objective=obj,
+            status=status,
+            success=success,
+            iterations=iters,
+            cpu_s=cpu,
+            wall_s=wall,
+        )
 
 
 def hinge(value):

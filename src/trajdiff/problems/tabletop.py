@@ -1,18 +1,21 @@
 """Tabletop manipulation: a planar end effector p' = u reaches a table corner past 4 discs."""
+
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 import torch
 
-from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem
-from .nlp import LiftedNLP, ParametricSolver, hinge
+from . import register_problem
+from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from .nlp import LiftedNLP, hinge
 
 START = np.array([5.0, 5.0])
 CORNERS = np.array([[1.0, 1.0], [1.0, 9.0], [9.0, 1.0], [9.0, 9.0]])
 TABLE = (0.0, 10.0)
 
 
+@register_problem
 class Tabletop(Problem):
     """Spec §2. Parameters p = (goal_x, goal_y, o1_x, o1_y, o1_r, ..., o4_x, o4_y, o4_r).
 
@@ -20,6 +23,8 @@ class Tabletop(Problem):
     """
 
     name = "tabletop"
+    label = "Tabletop"
+    has_goal = True
     n_channels = 2
     n_obstacles = 4
     param_dim = 2 + 3 * 4
@@ -27,9 +32,28 @@ class Tabletop(Problem):
     tf_nlp_bounds = (1.0, 10.0)
     tf_filter = 5.4
     tf_guess = (4.0, 5.4)
+    # The paper's Table 1 (raw-sample violation V; feasible ratio in per mille) and Table 2 (seconds to a local
+    # optimum, SNOPT warm start; success rate not reported), spec §7.
+    paper_table1 = {
+        "constrained": {"mean": 4.80, "std": 5.61, "q25": 0.04, "feasible_permille": 58.3},
+        "vanilla": {"mean": 4.73, "std": 5.73, "q25": 0.11, "feasible_permille": 8.5},
+        "uniform": {"mean": 32.20, "std": 3.73, "q25": 29.66, "feasible_permille": 0.0},
+    }
+    paper_table2 = {
+        "constrained": {"time_mean": 7.63, "time_std": 16.99, "time_q25": 1.06, "time_median": 1.36},
+        "vanilla": {"time_mean": 7.51, "time_std": 17.50, "time_q25": 0.73, "time_median": 1.37},
+        "uniform": {"time_mean": 31.65, "time_std": 24.55, "time_q25": 14.81, "time_median": 22.72},
+    }
 
-    def __init__(self, *, n_steps: int = 80, radius_range: tuple[float, float] = (0.3, 1.0),
-                 clearance_margin: float = 0.8, min_gap: float = 0.2, max_tries: int = 100_000):
+    def __init__(
+        self,
+        *,
+        n_steps: int = 80,
+        radius_range: tuple[float, float] = (0.3, 1.0),
+        clearance_margin: float = 0.8,
+        min_gap: float = 0.2,
+        max_tries: int = 100_000,
+    ):
         if n_steps < 2:
             raise ValueError(f"tabletop n_steps must be >= 2, got {n_steps}")
         if not 0 < radius_range[0] <= radius_range[1]:
@@ -154,7 +178,9 @@ class Tabletop(Problem):
             for s in states:
                 obs_term += hinge((AGENT_RADIUS + r) ** 2 - ((s[0] - ox) ** 2 + (s[1] - oy) ** 2) - HINGE_TOL)
         x = ca.vertcat(tf, ca.vec(U))
-        return ca.Function("V_tabletop", [x, p], [goal_term + obs_term, goal_term, obs_term], ["x", "p"], ["V", "goal", "obstacle"])
+        return ca.Function(
+            "V_tabletop", [x, p], [goal_term + obs_term, goal_term, obs_term], ["x", "p"], ["V", "goal", "obstacle"]
+        )
 
     def lifted_nlp(self) -> LiftedNLP:
         """min t_f s.t. lifted Euler dynamics, p_N = goal, clearance to every disc."""
@@ -190,11 +216,34 @@ class Tabletop(Problem):
             pos = START + np.cumsum(u * x0[0] / N, axis=0)
             return np.concatenate([x0, pos.ravel()])
 
-        return LiftedNLP(w=w, p=p, f=tf, g=ca.vertcat(*g), lbg=np.array(lbg), ubg=np.array(ubg),
-                         lbw=lbw, ubw=ubw, x_dim=self.x_dim, init_w=init_w)
+        return LiftedNLP(
+            w=w,
+            p=p,
+            f=tf,
+            g=ca.vertcat(*g),
+            lbg=np.array(lbg),
+            ubg=np.array(ubg),
+            lbw=lbw,
+            ubw=ubw,
+            x_dim=self.x_dim,
+            init_w=init_w,
+        )
 
-    def build_solver(self, *, method: str = "ipopt", options: dict | None = None) -> ParametricSolver:
-        return ParametricSolver(self.lifted_nlp(), method=method, options=options)
+    # ===================================================================================
+    # User input
+    # ===================================================================================
+    def fixed_points(self, goal=None):
+        xy = point_label
+        points = {f"start {xy(START)}": START}
+        if goal is not None:
+            points[f"goal {xy(goal)}"] = np.asarray(goal, float)
+        return points
+
+    def check_goal(self, goal):
+        if goal is None or len(goal) != 2:
+            raise ValueError("tabletop needs --goal X Y")
+        if not all(TABLE[0] <= g <= TABLE[1] for g in goal):
+            raise ValueError(f"the goal ({goal[0]:g}, {goal[1]:g}) is off the table [{TABLE[0]:g}, {TABLE[1]:g}]²")
 
     # ===================================================================================
     # Plot

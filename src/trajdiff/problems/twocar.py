@@ -1,12 +1,14 @@
 """Two-car reach-avoid: two unicycles swap corners past 2 discs without touching each other."""
+
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 import torch
 
-from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem
-from .nlp import LiftedNLP, ParametricSolver, hinge
+from . import register_problem
+from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from .nlp import LiftedNLP, hinge
 
 # Car c starts at rest with heading 0 at STARTS[c] and must reach GOALS[c] [C].
 STARTS = np.array([[0.0, 10.0], [10.0, 10.0]])
@@ -15,6 +17,7 @@ MAX_SPEED = 2.0
 CAR_CAR_DIST = 2 * AGENT_RADIUS
 
 
+@register_problem
 class TwoCar(Problem):
     """Spec §3. Parameters p = (o1_x, o1_y, o1_r, o2_x, o2_y, o2_r).
 
@@ -23,6 +26,8 @@ class TwoCar(Problem):
     """
 
     name = "twocar"
+    label = "Two-car"
+    draws_candidates = False  # two cars per candidate: draw the optima only
     n_channels = 4
     n_obstacles = 2
     param_dim = 6
@@ -30,10 +35,28 @@ class TwoCar(Problem):
     tf_nlp_bounds = (1.0, 20.0)
     tf_filter = 12.0
     tf_guess = (7.0, 12.0)
+    # The paper's Tables 1 and 2 (see Tabletop), spec §7.
+    paper_table1 = {
+        "constrained": {"mean": 2.72, "std": 20.30, "q25": 0.54, "feasible_permille": 0.4},
+        "vanilla": {"mean": 10.99, "std": 35.59, "q25": 1.98, "feasible_permille": 0.0},
+        "uniform": {"mean": 545.66, "std": 294.71, "q25": 353.96, "feasible_permille": 0.0},
+    }
+    paper_table2 = {
+        "constrained": {"time_mean": 19.32, "time_std": 14.70, "time_q25": 8.99, "time_median": 15.33},
+        "vanilla": {"time_mean": 18.82, "time_std": 14.33, "time_q25": 8.77, "time_median": 15.61},
+        "uniform": {"time_mean": 46.17, "time_std": 20.63, "time_q25": 29.62, "time_median": 43.54},
+    }
 
-    def __init__(self, *, n_steps: int = 40, radius_range: tuple[float, float] = (0.5, 1.5),
-                 centre_range: tuple[float, float] = (2.0, 8.0), clearance_margin: float = 0.8,
-                 min_gap: float = 0.2, max_tries: int = 100_000):
+    def __init__(
+        self,
+        *,
+        n_steps: int = 40,
+        radius_range: tuple[float, float] = (0.5, 1.5),
+        centre_range: tuple[float, float] = (2.0, 8.0),
+        clearance_margin: float = 0.8,
+        min_gap: float = 0.2,
+        max_tries: int = 100_000,
+    ):
         if n_steps < 2:
             raise ValueError(f"twocar n_steps must be >= 2, got {n_steps}")
         if not 0 < radius_range[0] <= radius_range[1]:
@@ -172,7 +195,7 @@ class TwoCar(Problem):
         for c in range(2):
             s, states = self._start(c), [self._start(c)]
             for n in range(N):
-                s = step(s, U[2 * c: 2 * c + 2, n], dt)
+                s = step(s, U[2 * c : 2 * c + 2, n], dt)
                 states.append(s)
             traj.append(states)
         goal_term = sum(hinge(ca.sumsqr(traj[c][-1][:2] - GOALS[c]) - GOAL_RADIUS**2 - HINGE_TOL) for c in range(2))
@@ -187,8 +210,13 @@ class TwoCar(Problem):
             speed_term += hinge(s1[2] ** 2 - MAX_SPEED**2 - HINGE_TOL) + hinge(s2[2] ** 2 - MAX_SPEED**2 - HINGE_TOL)
         x = ca.vertcat(tf, ca.vec(U))
         total = goal_term + obs_term + cc_term + speed_term
-        return ca.Function("V_twocar", [x, p], [total, goal_term, obs_term, cc_term, speed_term],
-                           ["x", "p"], ["V", "goal", "obstacle", "car_car", "speed"])
+        return ca.Function(
+            "V_twocar",
+            [x, p],
+            [total, goal_term, obs_term, cc_term, speed_term],
+            ["x", "p"],
+            ["V", "goal", "obstacle", "car_car", "speed"],
+        )
 
     def lifted_nlp(self) -> LiftedNLP:
         """min t_f s.t. lifted RK4 dynamics, p_N = goal per car, clearances, |v| <= 2."""
@@ -207,12 +235,12 @@ class TwoCar(Problem):
         for c in range(2):
             prev = self._start(c)
             for n in range(N):
-                cur = S[4 * c: 4 * c + 4, n]
-                add(cur - step(prev, U[2 * c: 2 * c + 2, n], dt), 0.0, 0.0)
+                cur = S[4 * c : 4 * c + 4, n]
+                add(cur - step(prev, U[2 * c : 2 * c + 2, n], dt), 0.0, 0.0)
                 prev = cur
         # --- goal: each car's terminal position equals its goal (the paper's h) ----------
         for c in range(2):
-            add(S[4 * c: 4 * c + 2, N - 1] - GOALS[c], 0.0, 0.0)
+            add(S[4 * c : 4 * c + 2, N - 1] - GOALS[c], 0.0, 0.0)
         # --- obstacles: sqrt(|p - o_j|^2 + 1e-8) - (r_a + r_j) >= 0 per car, n = 1..N ----
         for j in range(2):
             ox, oy, r = p[3 * j], p[3 * j + 1], p[3 * j + 2]
@@ -232,11 +260,28 @@ class TwoCar(Problem):
             st = self.rollout(torch.as_tensor(x0[None]), torch.as_tensor(p0[None]))[0, 1:].numpy()  # [N, 2, 4]
             return np.concatenate([x0, st.reshape(N, 8).ravel()])
 
-        return LiftedNLP(w=w, p=p, f=tf, g=ca.vertcat(*g), lbg=np.array(lbg), ubg=np.array(ubg),
-                         lbw=lbw, ubw=ubw, x_dim=self.x_dim, init_w=init_w)
+        return LiftedNLP(
+            w=w,
+            p=p,
+            f=tf,
+            g=ca.vertcat(*g),
+            lbg=np.array(lbg),
+            ubg=np.array(ubg),
+            lbw=lbw,
+            ubw=ubw,
+            x_dim=self.x_dim,
+            init_w=init_w,
+        )
 
-    def build_solver(self, *, method: str = "ipopt", options: dict | None = None) -> ParametricSolver:
-        return ParametricSolver(self.lifted_nlp(), method=method, options=options)
+    # ===================================================================================
+    # User input
+    # ===================================================================================
+    def fixed_points(self, goal=None):
+        xy = point_label
+        return {
+            **{f"car {c} start {xy(s)}": s for c, s in enumerate(STARTS)},
+            **{f"car {c} goal {xy(g)}": g for c, g in enumerate(GOALS)},
+        }
 
     # ===================================================================================
     # Plot

@@ -1,0 +1,82 @@
+"""The arms of Tables 1 and 2: what produces an arm's candidates (a trained model or uniform draws), in one registry."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One arm: where its candidates come from and how it is drawn and compared.
+
+    Attributes:
+        name: the arm's key in params, file names (samples/<split>/<problem>/<name>-<seed>.parquet) and tables.
+        label: its name in the report and figures.  color: its matplotlib colour.
+        source: "model" (a denoiser trained per seed by the train stage) or "uniform" (random guesses).
+        violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
+            (loss.ViolationTerm); an arm without it trains with the plain diffusion loss and loss.<name> = {}.
+        compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
+    """
+
+    name: str
+    label: str
+    color: str
+    source: Literal["model", "uniform"]
+    violation_term: bool = False
+    compare_with: tuple[str, ...] = field(default=())
+
+    @property
+    def trained(self) -> bool:
+        return self.source == "model"
+
+
+ARMS: dict[str, Arm] = {}
+
+
+def register_arm(arm: Arm) -> Arm:
+    """Add an arm to the registry (its position sets its place in every table); returns it."""
+    if arm.name in ARMS and ARMS[arm.name] != arm:
+        raise ValueError(f"arm {arm.name!r} is already registered as {ARMS[arm.name]}")
+    if not arm.name.replace("_", "").replace("+", "").isalnum():
+        raise ValueError(f"an arm name is letters, digits, '_' and '+', got {arm.name!r}")
+    ARMS[arm.name] = arm
+    return arm
+
+
+def get_arm(name: str) -> Arm:
+    if name not in ARMS:
+        raise ValueError(f"unknown arm {name!r}; registered: {list(ARMS)}")
+    return ARMS[name]
+
+
+def ordered(names) -> list[str]:
+    """Arm names in registry order, unknown names after, sorted."""
+    present = set(names)
+    return [a for a in ARMS if a in present] + sorted(present - set(ARMS))
+
+
+def comparisons(names) -> list[tuple[str, str]]:
+    """The (a, b) pairs to compare among the present arms, each a against its compare_with, registry order."""
+    present = set(names)
+    return [(a, b) for a in ordered(present) if a in ARMS for b in ARMS[a].compare_with if b in present]
+
+
+def label(name: str) -> str:
+    return ARMS[name].label if name in ARMS else name
+
+
+def color(name: str) -> str | None:
+    return ARMS[name].color if name in ARMS else None
+
+
+# ---- the registered arms (the paper's three) -------------------------------------------------------
+register_arm(
+    Arm("constrained", "Constr. Diff.", "tab:blue", "model", violation_term=True, compare_with=("uniform", "vanilla"))
+)
+register_arm(Arm("vanilla", "Diffusion", "tab:orange", "model", compare_with=("uniform",)))
+register_arm(Arm("uniform", "Uniform", "tab:gray", "uniform"))
+
+# The paper's central comparison: claims (a), (b), (d) and the headline metric.
+PRIMARY = ("constrained", "vanilla")
+BASELINE = "uniform"
