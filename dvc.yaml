@@ -159,6 +159,62 @@ stages:
       - metrics/sample/${item.split}/${item.problem}/uniform.json:
           cache: false
 
+  project:                    # the sampling-time arms <arm>_proj: terminal projection of each raw sample
+    matrix:
+      problem: ${problems}
+      variant: ${variants}
+      seed: ${seeds}
+      split: [val, test]
+    cmd: >-
+      python stages/project.py --problem ${item.problem} --arm ${item.variant} --seed ${item.seed}
+      --split ${item.split}
+    deps:
+      - stages/project.py
+      - src/trajdiff/projection.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json
+      - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json
+    params:
+      - projection
+      - sample_sizes.${item.problem}
+      - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
+    outs:
+      - samples/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.json:
+          cache: false
+
+  project_uniform:
+    matrix:
+      problem: ${problems}
+      split: [val, test]
+    cmd: python stages/project.py --problem ${item.problem} --arm uniform --split ${item.split}
+    deps:
+      - stages/project.py
+      - src/trajdiff/projection.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json
+      - samples/${item.split}/${item.problem}/uniform.parquet
+      - metrics/sample/${item.split}/${item.problem}/uniform.json
+    params:
+      - projection
+      - sample_sizes.${item.problem}
+      - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
+    outs:
+      - samples/${item.split}/${item.problem}/uniform_proj.parquet
+      - metrics/sample/${item.split}/${item.problem}/uniform_proj.json:
+          cache: false
+
   warmstart:                  # Table 2: test problems, all methods' solves interleaved
     foreach: ${problems}
     do:
@@ -197,6 +253,8 @@ stages:
       - src/trajdiff/figures.py
       - src/trajdiff/splits.py
       - samples/${item.split}/${item.problem}
+      - data/${item.problem}/attempts.parquet      # best known objective of each solved problem
+      - src/trajdiff/warmstart.py                  # best_known
     params:
       - evaluate
       - seeds
@@ -219,11 +277,13 @@ stages:
       - stages/report.py
       - src/trajdiff/arms.py
       - src/trajdiff/report.py
+      - src/trajdiff/report_sampling.py
       - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py
       - tables
       - gt
       - samples/test
+      - metrics/sample/test        # the projection's cost and moves per sample
       - data
     params:
       - problems
@@ -232,6 +292,7 @@ stages:
       - profile
       - evaluate
       - solver.method
+      - projection
     outs:
       - reports/report.md
       - reports/figures
@@ -249,8 +310,8 @@ plots:
       template: linear
       x: level
       y:
-        tables/val/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
-        tables/val/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
-        tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
-        tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform]
+        tables/val/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
+        tables/val/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
+        tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
+        tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
   - reports/figures

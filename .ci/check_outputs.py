@@ -25,7 +25,7 @@ def main() -> int:
     summary = json.loads(Path("reports/summary.json").read_text())
     errors = []
     for problem in params["problems"]:
-        for method in ("constrained", "vanilla", "uniform"):
+        for method in ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"):
             for table, keys in (
                 ("table1", ("mean", "std", "q25", "median", "feasible_permille")),
                 ("table2", ("converged_rate",)),
@@ -48,7 +48,7 @@ def main() -> int:
         for r in runs
     }
     stages = {s for s, *_ in seen}
-    expected_stages = {"generate", "gt_violation", "train", "sample", "warmstart", "evaluate", "report"}
+    expected_stages = {"generate", "gt_violation", "train", "sample", "project", "warmstart", "evaluate", "report"}
     errors += [f"no MLflow run for stage {s}" for s in sorted(expected_stages - stages)]
     n_train = sum(1 for s in seen if s[0] == "train")
     expected_train = len(params["problems"]) * 2 * len(params["seeds"])

@@ -65,6 +65,11 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   seed: 0
   precision: fp32
 
+projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
+  steps: 300                  # chosen on val (3 seeds): constrained_proj 951 permille tabletop, 1000 two-car
+  lr: 0.03
+  batch_size: 8192
+
 sample_sizes:                 # Table 1 on test; the same statistics on val problems decide recipes
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

@@ -3,21 +3,27 @@
 import argparse
 from pathlib import Path
 
-from trajdiff.arms import ordered
+import pandas as pd
+
+from trajdiff.arms import present
 from trajdiff.evaluate import (
     headline,
     load_samples,
     log_violation_quantiles,
+    objective_stats,
     paired_bootstrap,
+    refined_comparisons,
     seed_pair_wins,
     table1,
     table1_frame,
+    with_rel_objective,
 )
 from trajdiff.figures import violation_cdf_figure, violation_hist_figure
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.runtime import load_params
 from trajdiff.splits import EVAL_SPLITS, check_split_use
 from trajdiff.tracking import stage_run
+from trajdiff.warmstart import best_known
 
 STATS = ("q25", "feasible_permille")
 
@@ -32,7 +38,11 @@ def main() -> None:
     if args.problem not in params.problems:
         raise SystemExit(f"problem {args.problem!r} is not in params.problems {list(params.problems)}")
     cfg, out = params.evaluate, Path("tables") / args.split / args.problem
-    samples = load_samples(Path("samples") / args.split / args.problem, params.seeds, methods=ordered(params.variants))
+    samples = load_samples(
+        Path("samples") / args.split / args.problem, params.seeds, methods=present(params.variants), with_x=True
+    )
+    best = best_known(pd.read_parquet(Path("data") / args.problem / "attempts.parquet"))
+    samples = with_rel_objective(samples, best).drop(columns="x")
     stage_params = {"evaluate": cfg.model_dump(), "seeds": list(params.seeds), "split": args.split}
     with stage_run("evaluate", profile=params.profile, params=stage_params, problem=args.problem) as run:
         run.set_tags({"split": args.split})
@@ -43,12 +53,16 @@ def main() -> None:
             for s in STATS
         }
         pairs = {s: seed_pair_wins(samples, stat=s) for s in STATS}
+        refined = refined_comparisons(samples, n_boot=cfg.bootstrap, seed=cfg.seed)
+        objective = objective_stats(samples)
         write_json(
             {
                 "table1": t1,
                 "bootstrap": boot,
                 "bootstrap_given_models": given,
                 "seed_pairs": pairs,
+                "refined": refined,
+                "objective": objective,
                 "split": args.split,
                 "profile": params.profile,
             },
@@ -67,6 +81,8 @@ def main() -> None:
                 "bootstrap": boot,
                 "bootstrap_given_models": given,
                 "seed_pair_wins": {s: pairs[s]["wins"] for s in STATS},
+                "refined": refined,
+                "objective": objective,
             }
         )
         for f in (

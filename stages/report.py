@@ -6,12 +6,13 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.arms import ordered
+from trajdiff.arms import ARMS, REFINED_PRIMARY, ordered, present, sample_files
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.report import claims, render_markdown
+from trajdiff.report_sampling import markdown_sampling, sampling_claims
 from trajdiff.runtime import load_params, problem_from
 from trajdiff.tracking import stage_run
 
@@ -51,19 +52,33 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     probs = pd.read_parquet(Path("data") / name / "problems.parquet")
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     figs = {}
-    shown = load_samples(samples_dir, [seed], methods=variants, uniform=False, with_x=True)
+    shown = load_samples(samples_dir, [seed], methods=variants, with_x=True)
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
         problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed
     )
+    both = [a for a in (ARMS[REFINED_PRIMARY[0]].base, REFINED_PRIMARY[0]) if a in present(params.variants)]
+    if len(both) == 2:
+        figs[f"{label}: raw vs projected samples of the constrained model (seed {seed})"] = samples_figure(
+            problem,
+            load_samples(samples_dir, [seed], methods=both, with_x=True),
+            p_by_id,
+            figdir / f"{name}_projected_samples.png",
+            seed=seed,
+            rows=both,
+        )
     figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
-        load_samples(samples_dir, params.seeds, methods=variants), figdir / f"{name}_violation_cdf.png", title=label
+        load_samples(samples_dir, params.seeds, methods=present(params.variants)),
+        figdir / f"{name}_violation_cdf.png",
+        title=label,
     )
     if warm is not None:
         figs[f"{label}: CDF of the warm-start time (converged runs)"] = solve_time_cdf_figure(
             warm, figdir / f"{name}_solve_time_cdf.png", title=label
         )
+    sampling = sampling_summary(params, name, t1)
     return {
         "entry": entry,
+        "sampling": sampling,
         "verdicts": verdicts,
         "figures": figs,
         "val": val,
@@ -71,6 +86,28 @@ def problem_report(params, name: str, figdir: Path) -> dict:
         "bootstrap_given_models": {**t1["bootstrap_given_models"], "time_median": tgiven},
         "seed_pairs": t1["seed_pairs"],
         "candidates": candidate_batches(warm, ev.candidates_k) if warm is not None else {},
+    }
+
+
+def sampling_summary(params, name: str, t1: dict) -> dict:
+    """The sampling-time arms of one problem: Table 1 rows, objective of feasible samples, cost, claims (e)-(g)."""
+    timing = Path("metrics/sample") / "test" / name
+    cost = {}
+    for arm in [a for a in present(params.variants) if ARMS[a].source == "refine"]:
+        stems = sample_files([arm], params.seeds)
+        recs = [json.loads((timing / f"{s}.json").read_text()) for s in stems if (timing / f"{s}.json").exists()]
+        keys = ("projection_time_per_sample_s", "projection_cost_ratio", "tf_rel_change_mean", "control_rms_change")
+        cost[arm] = {
+            k: (sum(r[k] for r in recs) / len(recs) if recs and all(r.get(k) is not None for r in recs) else None)
+            for k in keys
+        }
+    pooled = {m: d["pooled"] for m, d in t1["table1"].items()}
+    return {
+        "table1": pooled,
+        "objective": t1.get("objective", {}),
+        "cost": cost,
+        "refined": t1.get("refined", {}),
+        "claims": sampling_claims(pooled, t1.get("refined", {}), cost),
     }
 
 
@@ -105,7 +142,7 @@ def main() -> None:
     params = load_params()
     problems = list(params.problems)
     out, figdir = Path("reports"), Path("reports") / "figures"
-    keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val")
+    keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val", "sampling")
     summary = {"profile": params.profile, "claims": {}, **{k: {} for k in keys}}
     figures = {}
     stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
@@ -127,10 +164,29 @@ def main() -> None:
             )
         write_json(summary, out / "summary.json")
         rel = {cap: Path(path).relative_to(out).as_posix() for cap, path in figures.items()}
-        md = render_markdown(summary, summary["claims"], problems=problems, figures=rel, solver=params.solver.method)
+        extra = "\n".join(
+            [
+                "## Beyond the paper: constraint handling at sampling time",
+                "",
+                f"Each raw sample moved by terminal projection (Adam on V in the normalised box, "
+                f"{params.projection.steps} steps at most, lr {params.projection.lr}; `trajdiff.projection`), before "
+                "any NLP solve: the arms *+ proj.* (a 2 × 2 design of training-time term × projection, plus "
+                "projection of uniform guesses, the optimiser alone). The t_f gap is t_f / best known − 1 over the "
+                "feasible samples; the extra cost is the projection's wall time per sample, beside the sampling's. "
+                "Their warm starts are in Table 2. Verdicts use the two-level paired bootstrap.",
+                "",
+                markdown_sampling(summary, problems),
+            ]
+        )
+        md = render_markdown(
+            summary, summary["claims"], problems=problems, figures=rel, solver=params.solver.method, extra=extra
+        )
         write_bytes_atomic(md.encode(), out / "report.md")
         run.log_metrics(headline(summary, problems))
         run.set_tags({f"claim.{p}.{k}": c["verdict"] for p in problems for k, c in summary["claims"][p].items()})
+        run.set_tags(
+            {f"claim.{p}.{k}": c["verdict"] for p in problems for k, c in summary["sampling"][p]["claims"].items()}
+        )
         for f in [out / "report.md", out / "summary.json", *figures.values()]:
             run.log_artifact(f, "report" if Path(f).parent == out else "report/figures")
 

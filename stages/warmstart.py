@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.arms import BASELINE, ordered
+from trajdiff.arms import present, sample_files
 from trajdiff.io import write_json, write_parquet
 from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
 from trajdiff.tracking import stage_run
@@ -23,14 +23,19 @@ def main() -> None:
     problem, wp = problem_from(params, args.problem), params.warmstart[args.problem]
     data, samples_dir = Path("data") / args.problem, Path("samples") / SPLIT / args.problem
     timing_dir = Path("metrics/sample") / SPLIT / args.problem
-    variants = ordered(params.variants)
-    files = [f"{v}-{s}" for v in variants for s in params.seeds] + [BASELINE]
-    samples = pd.concat([pd.read_parquet(samples_dir / f"{f}.parquet") for f in files], ignore_index=True)
+    files = sample_files(present(params.variants), params.seeds)
+    extra = ["raw_violation", "projection_steps"]  # the refine arms' own columns
+    samples = pd.concat(
+        [pd.read_parquet(samples_dir / f"{f}.parquet").drop(columns=extra, errors="ignore") for f in files],
+        ignore_index=True,
+    )
     starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples, order_seed=wp.order_seed)
-    sample_time = {}
-    for v in variants:
-        for s in params.seeds:
-            sample_time[(v, s)] = json.loads((timing_dir / f"{v}-{s}.json").read_text())["sample_time_per_sample_s"]
+    sample_time = {}  # (arm, seed) -> seconds per candidate: sampling, plus the projection of a refine arm
+    for f in files:
+        arm, _, seed = f.partition("-")
+        per_sample = json.loads((timing_dir / f"{f}.json").read_text())["sample_time_per_sample_s"]
+        for s in [int(seed)] if seed else params.seeds:
+            sample_time[(arm, s)] = per_sample
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
     with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
         table = warm_start(

@@ -133,3 +133,24 @@ def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
 )
 def test_values_that_used_to_pass_silently_are_errors(path, value, needle):
     test_bad_params_name_the_key_and_what_is_allowed(path, value, needle)
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda r: r.update(variants=["vanilla", "ablation"]), "variants: 'ablation' is not a registered trained arm"),
+        (lambda r: r.update(variants=["uniform"]), "variants: 'uniform' is not a registered trained arm"),
+        (lambda r: r["loss"].pop("constrained"), "loss.constrained is missing"),
+        (lambda r: r["loss"].update(vanilla={"lam": 0.1}), "loss.vanilla.lam: Extra inputs are not permitted"),
+        (lambda r: r["loss"].update(ablation={}), "loss.ablation: not a registered trained arm"),
+        (lambda r: r["runtime"].update(device="tpu"), "runtime.device: Input should be 'auto', 'cpu' or 'cuda'"),
+        (lambda r: r["projection"].update(steps=-1), "projection.steps: Input should be greater than or equal to 0"),
+        (lambda r: r["problem"]["tabletop"].update(implementation="not a path"), "problem.tabletop.implementation"),
+    ],
+)
+def test_arm_and_runtime_sections_are_checked(edit, needle):
+    raw = render_profile("smoke")
+    edit(raw)
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)

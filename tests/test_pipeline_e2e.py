@@ -19,6 +19,9 @@ STAGES = (
     "sample@tabletop-constrained-0-test",
     "sample_uniform@tabletop-val",
     "sample_uniform@tabletop-test",
+    "project@tabletop-constrained-0-val",
+    "project@tabletop-vanilla-0-test",
+    "project_uniform@tabletop-test",
     "evaluate@tabletop-val",
     "evaluate@tabletop-test",
     "warmstart@tabletop",
@@ -32,11 +35,15 @@ def test_dvc_repro_runs_every_stage(project):
         assert f"Running stage '{stage}'" in project["log"]
     proj = project["dir"]
     summary = json.loads((proj / "reports/summary.json").read_text())
-    for method in ("constrained", "vanilla", "uniform"):
+    for method in ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"):
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
         assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1  # val: its own count
     assert summary["val"]["tabletop"]["split"] == "val"
+    refined = summary["tabletop"]["constrained_proj"]
+    assert refined["table2"]["n"] > 0  # the sampling-time arms are warm-started too
+    assert refined["table1"]["mean"] <= summary["tabletop"]["constrained"]["table1"]["mean"]  # projection lowers V
+    assert set(summary["sampling"]["tabletop"]["claims"]) == set("efg")
     md = (proj / "reports/report.md").read_text()
     assert "Claims" in md and "How the recipe was decided" in md
     again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])
@@ -62,6 +69,7 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
         "train",
         "register",
         "sample",
+        "project",
         "evaluate",
         "warmstart",
         "report",

@@ -1,7 +1,7 @@
 """A problem defined outside trajdiff (tests/plugins/double_integrator.py) runs through the real pipeline.
 
 It is registered only by params (problem.dint.implementation), with no edit of src/ or stages/:
-dvc repro of its val evaluation runs generate -> gt_violation -> train (both arms) -> sample -> evaluate.
+dvc repro of its val evaluation runs generate -> gt_violation -> train (both arms) -> sample -> project -> evaluate.
 """
 
 from __future__ import annotations
@@ -89,10 +89,12 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
         "train@dint-constrained-0",
         "sample@dint-constrained-0-val",
         "sample_uniform@dint-val",
+        "project@dint-constrained-0-val",
+        "project_uniform@dint-val",
         "evaluate@dint-val",
     ):
         assert f"Running stage '{stage}'" in log
     t1 = json.loads((proj / "tables/val/dint/table1.json").read_text())["table1"]
-    assert set(t1) == {"constrained", "vanilla", "uniform"}
+    assert set(t1) == {"constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"}
     assert all(d["pooled"]["n"] == 4 * 2 and math.isfinite(d["pooled"]["mean"]) for d in t1.values())
     assert (proj / "models/dint/constrained-0.pt").exists()

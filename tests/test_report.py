@@ -15,7 +15,7 @@ import yaml
 
 from trajdiff.config import render_profile
 from trajdiff.generate import instances_table, params_from_table, split_instances
-from trajdiff.io import write_parquet
+from trajdiff.io import write_json, write_parquet
 from trajdiff.problems import get_problem
 from trajdiff.report import claims, markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
 from trajdiff.sampler import samples_table
@@ -156,6 +156,9 @@ def test_per_seed_and_term_tables():
     assert "Uniform" not in md and "Two-car" not in md  # nothing to show: no rows
 
 
+ALL_ARMS = ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj")
+
+
 def _fake_project(root: Path, params: dict) -> None:
     """Schema-correct data, samples, warm starts and GT curves for every problem of params."""
     rng = np.random.default_rng(0)
@@ -167,10 +170,17 @@ def _fake_project(root: Path, params: dict) -> None:
         test = pd.read_parquet(root / "data" / name / "problems.parquet").query("split == 'test'")
         ids, p = test.problem_id.to_numpy(), params_from_table(problem, test)
         n = sp["n_samples"]
-        for (method, scale, p0), split in itertools.product(
-            (("constrained", 0.05, 0.4), ("vanilla", 1.0, 0.05), ("uniform", 30.0, 0.0)), ("val", "test")
-        ):
-            for seed in [0] if method == "uniform" else params["seeds"]:
+        arms_v = (
+            ("constrained", 0.05, 0.4),
+            ("vanilla", 1.0, 0.05),
+            ("uniform", 30.0, 0.0),
+            ("constrained_proj", 1e-4, 0.9),
+            ("vanilla_proj", 1e-3, 0.8),
+            ("uniform_proj", 1e-2, 0.5),
+        )
+        for (method, scale, p0), split in itertools.product(arms_v, ("val", "test")):
+            seeded = method not in ("uniform", "uniform_proj")
+            for seed in params["seeds"] if seeded else [0]:
                 x = problem.random_guesses(rng, len(ids) * n)
                 table = samples_table(problem, x, p, ids, n_samples=n, method=method, model_seed=seed)
                 # real x and schema; V replaced by draws whose level depends on the method (some exactly 0)
@@ -179,8 +189,19 @@ def _fake_project(root: Path, params: dict) -> None:
                 for j, c in enumerate(terms):
                     table = table.set_column(table.column_names.index(c), c, pa.array(v[:, j]))
                 table = table.set_column(table.column_names.index("violation"), "violation", pa.array(v.sum(1)))
-                fname = "uniform" if method == "uniform" else f"{method}-{seed}"
+                fname = f"{method}-{seed}" if seeded else method
                 write_parquet(table, root / "samples" / split / name / f"{fname}.parquet")
+                cost = {
+                    "sample_time_per_sample_s": 0.01,
+                    "projection_time_per_sample_s": 0.002,
+                    "projection_cost_ratio": 0.2,
+                    "tf_rel_change_mean": 0.02,
+                    "control_rms_change": 0.1,
+                }
+                write_json(cost, root / "metrics" / "sample" / split / name / f"{fname}.json")
+        every = pd.read_parquet(root / "data" / name / "problems.parquet").problem_id.to_numpy()
+        attempts = pd.DataFrame({"problem_id": every, "success": True, "violation": 0.0, "objective": 3.0})
+        write_parquet(pa.Table.from_pandas(attempts, preserve_index=False), root / "data" / name / "attempts.parquet")
         rows = []
         for method, t0 in (("constrained", 1.0), ("vanilla", 1.05), ("uniform", 20.0)):
             m = len(params["seeds"]) * wp["n_problems"] * wp["n_samples"]
@@ -256,20 +277,31 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         _run_stage(monkeypatch, "evaluate.py", "--problem", name, "--split", split)
         out = tmp_path / "tables" / split / name
         t1 = json.loads((out / "table1.json").read_text())
-        assert set(t1["table1"]) == {"constrained", "vanilla", "uniform"}  # write_json sorts keys
+        assert set(t1["table1"]) == set(ALL_ARMS)
+        assert set(t1["refined"]) == {
+            "constrained_proj_vs_uniform_proj",
+            "constrained_proj_vs_vanilla_proj",
+            "constrained_proj_vs_constrained",
+            "vanilla_proj_vs_uniform_proj",
+            "vanilla_proj_vs_vanilla",
+            "uniform_proj_vs_uniform",
+        }
+        assert t1["refined"]["constrained_proj_vs_constrained"]["feasible_permille"]["estimate"] > 0
+        assert t1["objective"]["constrained_proj"]["n_feasible_scored"] > 0
         assert set(t1["bootstrap"]) == set(t1["bootstrap_given_models"]) == {"q25", "feasible_permille"}
         assert t1["bootstrap"]["q25"]["resampled"] == "seeds+problems" and t1["split"] == split
         assert t1["bootstrap_given_models"]["q25"]["resampled"] == "problems"
         assert t1["seed_pairs"]["q25"]["pairs"] == len(params["seeds"]) ** 2
         csv = pd.read_csv(out / "table1.csv")
-        assert csv.method.tolist() == ["constrained", "vanilla", "uniform"] and T1_KEYS <= set(csv.columns)
+        assert csv.method.tolist() == list(ALL_ARMS) and T1_KEYS <= set(csv.columns)
         assert (out / "violation_cdf.png").stat().st_size > 0
         assert (out / "violation_hist.png").stat().st_size > 0
         head = json.loads((tmp_path / "metrics/headline" / split / f"{name}.json").read_text())
-        assert set(head) == {"constrained", "vanilla", "delta"} and set(head["delta"]) == {"q25", "feasible_permille"}
+        assert set(head) == {"constrained", "vanilla", "delta", "refined_feasible_permille"}
+        assert set(head["delta"]) == {"q25", "feasible_permille"}
         assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
         q = pd.read_csv(out / "violation_log10_quantiles.csv")
-        assert list(q.columns) == ["level", "constrained", "vanilla", "uniform"] and q.level.iloc[-1] == 1.0
+        assert list(q.columns) == ["level", *ALL_ARMS] and q.level.iloc[-1] == 1.0
         assert (q.drop(columns="level").diff().iloc[1:] >= 0).all().all()  # quantiles rise with the level
     _run_stage(monkeypatch, "report.py")
 
@@ -277,12 +309,22 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
     problems = list(params["problems"])
     assert (
         set(summary)
-        == {"profile", "bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val", "claims", *problems}
+        == {
+            "profile",
+            "bootstrap",
+            "bootstrap_given_models",
+            "seed_pairs",
+            "candidates",
+            "val",
+            "claims",
+            "sampling",
+            *problems,
+        }
         and summary["profile"] == "smoke"
     )
     for name in problems:
-        assert set(summary[name]) == {"constrained", "vanilla", "uniform"}
-        for d in summary[name].values():
+        assert set(summary[name]) == set(ALL_ARMS)
+        for d in [summary[name][m] for m in ("constrained", "vanilla", "uniform")]:  # the arms with warm starts
             assert (
                 set(d) == {"table1", "table2", "per_seed", "terms"}
                 and set(d["table1"]) == T1_KEYS
@@ -298,9 +340,13 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert set(b) == set(summary["bootstrap_given_models"][name]) == {"q25", "feasible_permille", "time_median"}
         assert set(b["time_median"]) == {"constrained_vs_uniform", "vanilla_vs_uniform", "constrained_vs_vanilla"}
         assert set(summary["claims"][name]) == set("abcd")
+        assert set(summary["sampling"][name]["claims"]) == set("efg")
+        assert summary["sampling"][name]["claims"]["e"]["verdict"] in ("supported", "not supported")
+        assert summary["sampling"][name]["cost"]["constrained_proj"]["projection_cost_ratio"] == pytest.approx(0.2)
         assert summary["claims"][name]["c"]["verdict"] == "supported"  # uniform is 20x slower
         assert summary[name]["constrained"]["table1"]["q25"] < summary[name]["vanilla"]["table1"]["q25"]
-        for key, v in _finite_leaves({"t": summary[name], "b": b}):
+        warmed = {m: summary[name][m] for m in ("constrained", "vanilla", "uniform")}
+        for key, v in _finite_leaves({"t": warmed, "b": b}):
             if not isinstance(v, str):
                 assert isinstance(v, (int, float)) and math.isfinite(v), key
     md = (tmp_path / "reports" / "report.md").read_text()
@@ -319,10 +365,12 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         "How the recipe was decided",
         "given these trained models",
         "seed pairs favouring constrained",
+        "## Beyond the paper: constraint handling at sampling time",
+        "| Tabletop | Constr. Diff. + proj. |",
+        "(f) *constrained_proj beats uniform_proj",
     ):
         assert text in md
-    figs = [f"{n}_{kind}.png" for n in problems for kind in ("samples", "violation_cdf", "solve_time_cdf")] + [
-        "gt_curves.png"
-    ]
+    kinds = ("samples", "projected_samples", "violation_cdf", "solve_time_cdf")
+    figs = [f"{n}_{kind}.png" for n in problems for kind in kinds] + ["gt_curves.png"]
     for f in figs:
         assert (tmp_path / "reports" / "figures" / f).stat().st_size > 0 and f"](figures/{f})" in md

@@ -55,6 +55,8 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         "register",
         "sample",
         "sample_uniform",
+        "project",
+        "project_uniform",
         "evaluate",
         "warmstart",
         "report",

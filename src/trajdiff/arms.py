@@ -13,22 +13,30 @@ class Arm:
     Attributes:
         name: the arm's key in params, file names (samples/<split>/<problem>/<name>-<seed>.parquet) and tables.
         label: its name in the report and figures.  color: its matplotlib colour.
-        source: "model" (a denoiser trained per seed by the train stage) or "uniform" (random guesses).
+        source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses) or
+            "refine" (the samples of arm `base`, moved by a sampling-time method: the project stage).
         violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
             (loss.ViolationTerm); an arm without it trains with the plain diffusion loss and loss.<name> = {}.
         compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
+        base: the arm a "refine" arm starts from.
     """
 
     name: str
     label: str
     color: str
-    source: Literal["model", "uniform"]
+    source: Literal["model", "uniform", "refine"]
     violation_term: bool = False
     compare_with: tuple[str, ...] = field(default=())
+    base: str | None = None
 
     @property
     def trained(self) -> bool:
         return self.source == "model"
+
+    @property
+    def seeded(self) -> bool:
+        """One sample file per model seed (<name>-<seed>.parquet), else one file (<name>.parquet)."""
+        return self.trained or (self.source == "refine" and self.base in ARMS and ARMS[self.base].seeded)
 
 
 ARMS: dict[str, Arm] = {}
@@ -62,6 +70,27 @@ def comparisons(names) -> list[tuple[str, str]]:
     return [(a, b) for a in ordered(present) if a in ARMS for b in ARMS[a].compare_with if b in present]
 
 
+def refined(base: str) -> Arm:
+    """The refine arm of `base` (registered as <base>_proj; derived with a plain label if not registered)."""
+    name = f"{base}_proj"
+    if name not in ARMS:
+        register_arm(Arm(name, f"{label(base)} + proj.", None, "refine", base=base, compare_with=(base,)))
+    return ARMS[name]
+
+
+def present(variants) -> list[str]:
+    """The arms a run has: its trained variants, the baseline, and the refine arm of each, in registry order."""
+    raw = [*variants, BASELINE]
+    return ordered(raw + [refined(a).name for a in raw])
+
+
+def sample_files(names, seeds) -> list[str]:
+    """File stems under samples/<split>/<problem>/ of these arms: <arm>-<seed> for seeded arms, else <arm>."""
+    return [f"{a}-{s}" for a in ordered(names) if get_arm(a).seeded for s in seeds] + [
+        a for a in ordered(names) if not get_arm(a).seeded
+    ]
+
+
 def label(name: str) -> str:
     return ARMS[name].label if name in ARMS else name
 
@@ -76,7 +105,34 @@ register_arm(
 )
 register_arm(Arm("vanilla", "Diffusion", "tab:orange", "model", compare_with=("uniform",)))
 register_arm(Arm("uniform", "Uniform", "tab:gray", "uniform"))
+# Sampling-time constraint handling (terminal projection, trajdiff.projection) on each of the three: a 2 x 2
+# design (training-time term x sampling-time method) plus the "optimiser alone" baseline uniform_proj.
+register_arm(
+    Arm(
+        "constrained_proj",
+        "Constr. Diff. + proj.",
+        "tab:cyan",
+        "refine",
+        base="constrained",
+        compare_with=("uniform_proj", "vanilla_proj", "constrained"),
+    )
+)
+register_arm(
+    Arm(
+        "vanilla_proj",
+        "Diffusion + proj.",
+        "tab:brown",
+        "refine",
+        base="vanilla",
+        compare_with=("uniform_proj", "vanilla"),
+    )
+)
+register_arm(Arm("uniform_proj", "Uniform + proj.", "0.35", "refine", base="uniform", compare_with=("uniform",)))
 
 # The paper's central comparison: claims (a), (b), (d) and the headline metric.
 PRIMARY = ("constrained", "vanilla")
 BASELINE = "uniform"
+# Beyond the paper (claims e-g): the training-time term with sampling-time projection, against projection alone
+# and against projection of the plain model's samples.
+REFINED_PRIMARY = ("constrained_proj", "vanilla_proj")
+REFINED_BASELINE = "uniform_proj"

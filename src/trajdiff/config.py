@@ -148,6 +148,14 @@ class SamplingParams(_Strict):
     precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
 
 
+class ProjectionParams(_Strict):
+    """Sampling-time terminal projection (the *_proj arms): Adam on V in the normalised box, per sample."""
+
+    steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
+    lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised box [-1, 1]")
+    batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
+
+
 class EvaluateParams(_Strict):
     bootstrap: int = Field(ge=10, description="replicates of each paired bootstrap")
     seed: int = Field(ge=0)
@@ -174,6 +182,7 @@ class Params(_Strict):
     train: TrainParams
     loss: dict[str, Any] = Field(description="per trained arm: ViolationTermParams, or {} (NoLossOptions)")
     sampling: SamplingParams
+    projection: ProjectionParams
     sample_sizes: dict[ProblemName, SampleSizeParams]
     evaluate: EvaluateParams
     warmstart: dict[ProblemName, WarmstartParams]

@@ -47,19 +47,19 @@ def violation_stats(v: np.ndarray) -> dict:
     }
 
 
-def load_samples(
-    sample_dir: str | Path, seeds, *, methods=PRIMARY, uniform: bool = True, with_x: bool = False
-) -> pd.DataFrame:
-    """All sample rows of one problem: <method>-<seed>.parquet per method and seed, plus uniform.parquet.
+def load_samples(sample_dir: str | Path, seeds, *, methods=(*PRIMARY, BASELINE), with_x: bool = False) -> pd.DataFrame:
+    """All sample rows of one problem and split: <arm>-<seed>.parquet per seeded arm and seed, <arm>.parquet else.
 
     Args:
-        sample_dir: samples/<problem>; seeds: the model seeds; methods: the model variants;
-        uniform: also read uniform.parquet; with_x: keep the (large) x column.
+        sample_dir: samples/<split>/<problem>; seeds: the model seeds; methods: the arms (trajdiff.arms);
+        with_x: keep the (large) x column.
     Returns:
-        the concatenated rows (method as plain str).
+        the concatenated rows (method as plain str), arms in registry order.
+    Raises:
+        FileNotFoundError: naming every missing file.
     """
     d = Path(sample_dir)
-    paths = [d / f"{m}-{s}.parquet" for m in methods for s in seeds] + ([d / f"{BASELINE}.parquet"] if uniform else [])
+    paths = [d / f"{stem}.parquet" for stem in arms.sample_files(methods, seeds)]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise FileNotFoundError(f"missing sample files: {missing}")
@@ -385,6 +385,9 @@ def headline(t1: dict, boot: dict) -> dict:
     constrained - vanilla intervals (metrics/headline/<split>/<problem>.json, the stage's declared metric)."""
     out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")} for m, d in t1.items() if m in PRIMARY}
     out["delta"] = {s: {k: b[k] for k in ("estimate", "lo", "hi")} for s, b in boot.items()}
+    refine = {m: d["pooled"]["feasible_permille"] for m, d in t1.items() if arms.get_arm(m).source == "refine"}
+    if refine:  # the sampling-time arms: their feasible ratio only (dvc exp show stays readable)
+        out["refined_feasible_permille"] = refine
     return out
 
 
@@ -408,3 +411,58 @@ def ecdf(v: np.ndarray, *, floor: float = 1e-6) -> tuple[np.ndarray, np.ndarray]
     v = np.asarray(v, float)
     v = np.sort(np.clip(v[np.isfinite(v)], floor, None))
     return v, np.arange(1, len(v) + 1) / max(len(v), 1)
+
+
+def with_rel_objective(samples: pd.DataFrame, best: pd.Series) -> pd.DataFrame:
+    """Add rel_objective = t_f / best known - 1 to the feasible rows of problems with a best known (NaN else).
+
+    Args:
+        samples: rows with x (t_f first), violation, problem_id; best: best known objective per problem_id.
+    """
+    tf = np.array([x[0] for x in samples.x]) if len(samples) else np.zeros(0)
+    ref = samples.problem_id.map(best).to_numpy(float)
+    rel = np.where(samples.violation.to_numpy() < FEASIBLE_TOL, tf / ref - 1.0, np.nan)
+    return samples.assign(rel_objective=rel)
+
+
+def objective_stats(samples: pd.DataFrame) -> dict:
+    """Per arm: how good its feasible samples are before any NLP solve (rel_objective of with_rel_objective).
+
+    Returns:
+        {arm: {n_feasible_scored (feasible samples of problems with a best known), rel_objective_mean,
+        rel_objective_median, within_1pct_permille (share of those within 1 % of the best known)}}.
+    """
+    out = {}
+    for m in arms.ordered(samples.method.unique()):
+        r = samples.rel_objective[samples.method == m].to_numpy(float)
+        r = r[np.isfinite(r)]
+        out[m] = {
+            "n_feasible_scored": int(len(r)),
+            "rel_objective_mean": _f(r.mean()) if len(r) else None,
+            "rel_objective_median": _f(np.median(r)) if len(r) else None,
+            "within_1pct_permille": _f((r < 0.01).mean() * 1000) if len(r) else None,
+        }
+    return out
+
+
+def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dict:
+    """Two-level paired bootstraps of each sampling-time (refine) arm against the arms it is compared with.
+
+    Stats: feasible_permille and q25 of V over all samples; median rel_objective over the feasible samples
+    (problems where both arms have one), lower is better.
+    Returns:
+        {"<a>_vs_<b>": {"feasible_permille": ..., "q25": ..., "rel_objective_median": ...}}.
+    """
+    present = set(samples.method)
+    feasible = samples[np.isfinite(samples.rel_objective)] if "rel_objective" in samples else samples.iloc[:0]
+    out = {}
+    for a, b in arms.comparisons(present):
+        if arms.get_arm(a).source != "refine":
+            continue
+        kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
+        out[f"{a}_vs_{b}"] = {
+            "feasible_permille": paired_bootstrap(samples, stat="feasible_permille", **kw),
+            "q25": paired_bootstrap(samples, stat="q25", **kw),
+            "rel_objective_median": paired_bootstrap(feasible, stat="median", value="rel_objective", **kw),
+        }
+    return out

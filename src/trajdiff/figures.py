@@ -74,7 +74,9 @@ def solve_time_cdf_figure(warm: pd.DataFrame, path, *, title: str = "") -> Path:
     return save_figure(fig, path)
 
 
-def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed: int = 0, n_setups: int = 3) -> Path:
+def samples_figure(
+    problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed: int = 0, n_setups: int = 3, rows=None
+) -> Path:
     """The paper's Figs. 7-8: rows constrained / vanilla, columns the first test set-ups, all samples of one seed.
 
     Args:
@@ -84,7 +86,9 @@ def samples_figure(problem, samples: pd.DataFrame, p_by_id: dict, path, *, seed:
         the written PNG path. Tabletop samples are blue when feasible, grey otherwise; two-car samples
         use the problem's car colours, the feasible count is in each title.
     """
-    rows = [m for m in arms.ordered(samples.method.unique()) if m in arms.ARMS and arms.ARMS[m].trained]
+    if rows is None:  # the trained arms
+        rows = [m for m in arms.ordered(samples.method.unique()) if m in arms.ARMS and arms.ARMS[m].trained]
+    rows = [m for m in rows if m in set(samples.method)]
     s = samples[samples.method.isin(rows) & (samples.model_seed == seed)]
     common = set.intersection(*(set(s.problem_id[s.method == m]) for m in rows)) if rows else set()
     ids = sorted(common & set(p_by_id))[:n_setups]

@@ -338,12 +338,15 @@ def markdown_claims(all_claims: dict) -> str:
     return "\n".join(lines)
 
 
-def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict, solver: str = "") -> str:
+def render_markdown(
+    summary: dict, all_claims: dict, *, problems, figures: dict, solver: str = "", extra: str = ""
+) -> str:
     """reports/report.md from the summary, the claims and the figure paths (relative to reports/).
 
     Args:
         summary: {problem: {method: {"table1", "table2"}}, "profile", ...}; all_claims: {problem: claims(...)};
-        problems: the order; figures: {caption: relative path}; solver: the NLP solver used for Table 2.
+        problems: the order; figures: {caption: relative path}; solver: the NLP solver used for Table 2;
+        extra: markdown sections placed after the claims (the sampling-time arms).
     Returns:
         the markdown text.
     """
@@ -397,6 +400,7 @@ def render_markdown(summary: dict, all_claims: dict, *, problems, figures: dict,
         "",
         markdown_claims(all_claims),
         "",
+        *([extra, ""] if extra else []),
         "## How the recipe was decided: the validation numbers",
         "",
         "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "

@@ -1,0 +1,94 @@
+"""The report's section beyond the paper: the sampling-time (projection) arms, their table and claims (e)-(g)."""
+
+from __future__ import annotations
+
+from . import arms
+from .arms import REFINED_BASELINE, REFINED_PRIMARY
+from .figures import problem_label
+from .report import _ci_text, _directional, num
+
+TARGET_FEASIBLE_PERMILLE = 950.0  # issue #11: constrained_proj raw feasible ratio on test
+MAX_COST_RATIO = 0.5  # issue #11: the projection at most half the unguided sampling time per sample
+SAMPLING_CLAIMS = {
+    "e": f"constrained_proj: >= {TARGET_FEASIBLE_PERMILLE:.0f} permille feasible samples before any solve, "
+    f"the projection costing <= {MAX_COST_RATIO}x the sampling per sample",
+    "f": "constrained_proj beats uniform_proj (the optimiser alone): a higher feasible ratio and a lower median "
+    "objective of its feasible samples",
+    "g": "the training-time term still matters once projection is on: constrained_proj beats vanilla_proj "
+    "on the feasible ratio",
+}
+
+
+def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
+    """Verdicts (e)-(g) for one problem from the two-level bootstraps of evaluate.refined_comparisons.
+
+    Args:
+        t1: {arm: pooled Table 1 stats}; refined: {"<a>_vs_<b>": {stat: bootstrap}}; cost: {arm: {
+        "projection_cost_ratio": mean over seeds of projection time / sampling time per sample, ...}}.
+    Returns:
+        {"e".."g": {"claim", "verdict", "text"}}.
+    """
+    (a, b), u = REFINED_PRIMARY, REFINED_BASELINE
+    out = {}
+    feas, ratio = (t1.get(a) or {}).get("feasible_permille"), (cost.get(a) or {}).get("projection_cost_ratio")
+    if feas is None or ratio is None:
+        out["e"] = ("inconclusive", "no constrained_proj samples or no timing")
+    else:
+        ok = feas >= TARGET_FEASIBLE_PERMILLE and ratio <= MAX_COST_RATIO
+        out["e"] = (
+            "supported" if ok else "not supported",
+            f"feasible {num(feas, 1)}‰ (target ≥ {TARGET_FEASIBLE_PERMILLE:.0f}‰); projection "
+            f"{num(ratio, 3)}× the sampling time per sample (limit {MAX_COST_RATIO}×)",
+        )
+    fu = refined.get(f"{a}_vs_{u}", {})
+    vf, vo = _directional(fu.get("feasible_permille"), False), _directional(fu.get("rel_objective_median"), True)
+    verdict = (
+        "supported" if vf == vo == "supported" else "not supported" if "not supported" in (vf, vo) else "inconclusive"
+    )
+    text = "; ".join(
+        f"{what}: {_ci_text(bt, unit) if bt and bt.get('estimate') is not None else 'no data'}"
+        for what, bt, unit in (
+            ("feasible ratio", fu.get("feasible_permille"), "‰"),
+            ("median t_f / best known − 1 of feasible samples", fu.get("rel_objective_median"), ""),
+        )
+    )
+    out["f"] = (verdict, text)
+    fv = refined.get(f"{a}_vs_{b}", {})
+    out["g"] = (
+        _directional(fv.get("feasible_permille"), False),
+        "; ".join(
+            f"{what}: {_ci_text(bt, unit) if bt and bt.get('estimate') is not None else 'no data'}"
+            for what, bt, unit in (
+                ("feasible ratio", fv.get("feasible_permille"), "‰"),
+                ("q25 of V", fv.get("q25"), ""),
+                ("median objective gap", fv.get("rel_objective_median"), ""),
+            )
+        ),
+    )
+    return {k: {"claim": SAMPLING_CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}
+
+
+def markdown_sampling(summary: dict, problems) -> str:
+    """The sampling-time arms per problem: V, feasibility, objective of feasible samples, cost and how far they moved,
+    then the verdicts (e)-(g)."""
+    rows = [
+        "| Problem | Arm | Mean V | 25%-Quantile | Feasible | Median t_f gap (feasible) | Extra cost / sample "
+        "| ×sampling | mean abs. Δt_f / t_f | RMS Δu (box) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    lines = []
+    for p in problems:
+        s = summary.get("sampling", {}).get(p) or {}
+        for m in arms.ordered(s.get("table1", {})):
+            t, o, c = s["table1"][m], (s.get("objective") or {}).get(m) or {}, (s.get("cost") or {}).get(m) or {}
+            ms = c.get("projection_time_per_sample_s")
+            rows.append(
+                f"| {problem_label(p)} | {arms.label(m)} | {num(t.get('mean'), 3)} | {num(t.get('q25'), 3)} | "
+                f"{num(t.get('feasible_permille'), 1)}‰ | {num(o.get('rel_objective_median'), 4)} | "
+                f"{'—' if ms is None else f'{1000 * ms:.1f} ms'} | {num(c.get('projection_cost_ratio'), 3)} | "
+                f"{num(c.get('tf_rel_change_mean'), 3)} | {num(c.get('control_rms_change'), 3)} |"
+            )
+        if s.get("claims"):
+            lines += ["", f"**{problem_label(p)}**", ""]
+            lines += [f"- ({k}) *{c['claim']}* — **{c['verdict']}**. {c['text']}." for k, c in s["claims"].items()]
+    return "\n".join(rows + lines)

@@ -1,0 +1,47 @@
+"""The arm registry: order, comparisons, file names, the derived refine arm, bad registrations."""
+
+import pytest
+
+from trajdiff import arms
+from trajdiff.arms import Arm, register_arm
+
+
+def test_present_arms_in_registry_order_with_their_refine_arms():
+    assert arms.present(["vanilla", "constrained"]) == [
+        "constrained",
+        "vanilla",
+        "uniform",
+        "constrained_proj",
+        "vanilla_proj",
+        "uniform_proj",
+    ]
+    assert arms.sample_files(["uniform_proj", "vanilla", "constrained_proj"], [0, 2]) == [
+        "vanilla-0",
+        "vanilla-2",
+        "constrained_proj-0",
+        "constrained_proj-2",
+        "uniform_proj",
+    ]
+
+
+def test_comparisons_follow_compare_with_among_present_arms_only():
+    assert arms.comparisons(["constrained", "vanilla", "uniform"]) == [
+        ("constrained", "uniform"),
+        ("constrained", "vanilla"),
+        ("vanilla", "uniform"),
+    ]
+    assert ("constrained_proj", "uniform_proj") in arms.comparisons(arms.present(["vanilla", "constrained"]))
+    assert arms.comparisons(["constrained"]) == []
+
+
+def test_registration_rules(monkeypatch):
+    monkeypatch.setattr(arms, "ARMS", dict(arms.ARMS))
+    with pytest.raises(ValueError, match="already registered"):
+        register_arm(Arm("vanilla", "Other", "red", "model"))
+    with pytest.raises(ValueError, match="letters, digits"):
+        register_arm(Arm("bad name", "x", "red", "model"))
+    with pytest.raises(ValueError, match="unknown arm 'nope'"):
+        arms.get_arm("nope")
+    register_arm(Arm("ablation", "Ablation", "red", "model", violation_term=True))
+    derived = arms.refined("ablation")
+    assert derived.name == "ablation_proj" and derived.seeded and derived.label == "Ablation + proj."
