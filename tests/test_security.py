@@ -64,3 +64,23 @@ def test_corrupt_or_stale_checkpoint_is_discarded_not_blocking(tmp_path):
     save_checkpoint(ck, {"extra_state": {"config_hash": "h1"}})
     assert discard_stale_checkpoint(ck, "h1") is True and ck.exists()
     assert discard_stale_checkpoint(ck, "h2") is False and not ck.exists()
+
+
+def test_a_model_of_another_problem_or_size_is_refused_by_name(tmp_path):
+    from trajdiff.models import IncompatibleModelError, check_model_file
+
+    tabletop = get_problem("tabletop")
+    lo = [0.0] * tabletop.x_dim
+    good = {
+        "config": {"problem": "tabletop", "problem_options": {"n_steps": 80, "radius_range": [0.3, 1.0]}},
+        "normaliser": {"x_lo": lo, "y_lo": [0.0] * tabletop.cond_dim},
+        "model": {},
+        "ema": {},
+    }
+    check_model_file(good, tabletop, "m.pt")
+    with pytest.raises(IncompatibleModelError, match="m.pt: trained for problem 'tabletop', not 'twocar'"):
+        check_model_file(good, get_problem("twocar"), "m.pt")
+    with pytest.raises(IncompatibleModelError, match="trained with problem options"):
+        check_model_file(good, get_problem("tabletop", n_steps=40), "m.pt")
+    with pytest.raises(IncompatibleModelError, match="lacks \\['ema'\\]"):
+        check_model_file({k: v for k, v in good.items() if k != "ema"}, tabletop, "m.pt")

@@ -56,9 +56,44 @@ def config_hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+class IncompatibleModelError(ValueError):
+    """A model file that does not fit the problem it is asked to sample (another problem, size or format)."""
+
+
+def check_model_file(state: dict, problem: Problem, path) -> None:
+    """Refuse, naming the file and the mismatch, a model file written for another problem or problem size.
+
+    Raises:
+        IncompatibleModelError: keys missing, another problem name, other problem options (n_steps, ...), or
+            a normaliser whose dimension is not this problem's x / condition dimension.
+    """
+    missing = [k for k in ("config", "normaliser", "model", "ema") if k not in state]
+    if missing:
+        raise IncompatibleModelError(f"{path}: not a train-stage model file (lacks {missing})")
+    config, norm = state["config"], state["normaliser"]
+    if config.get("problem") != problem.name:
+        raise IncompatibleModelError(f"{path}: trained for problem {config.get('problem')!r}, not {problem.name!r}")
+    saved = {k: v for k, v in (config.get("problem_options") or {}).items() if k != "implementation"}
+    ours = {k: v for k, v in problem.options().items() if k in saved}
+    if {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in saved.items()} != {
+        k: tuple(v) if isinstance(v, list | tuple) else v for k, v in ours.items()
+    }:
+        raise IncompatibleModelError(f"{path}: trained with problem options {saved}, this problem has {ours}")
+    if len(norm["x_lo"]) != problem.x_dim or len(norm["y_lo"]) != problem.cond_dim:
+        raise IncompatibleModelError(
+            f"{path}: x / condition dimensions {len(norm['x_lo'])} / {len(norm['y_lo'])}, "
+            f"this problem has {problem.x_dim} / {problem.cond_dim}"
+        )
+
+
 def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
-    """(model in eval mode, schedule, normaliser, saved config) from a train-stage model file."""
+    """(model in eval mode, schedule, normaliser, saved config) from a train-stage model file.
+
+    Raises:
+        UnsafeModelFileError: not a weights-only file.  IncompatibleModelError: written for another problem.
+    """
     state = load_checkpoint(path, map_location=device)
+    check_model_file(state, problem, path)
     model = build_model(problem, ModelParams(**state["config"]["model"]))
     model.load_state_dict(state["ema"] if use_ema else state["model"])
     model.to(device).eval()
