@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -122,3 +123,27 @@ def test_bad_params_stop_the_stage_with_the_key_named(tmp_path):
     assert "generate.tabletop.n_train" in out.stderr and "greater than or equal to 1" in out.stderr
     assert "Traceback" not in out.stderr  # the message only
     assert not (proj / "data").exists()
+
+
+def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
+    from trajdiff.generate import DataError, load_split
+
+    src = small_data["tabletop"]
+    problem = get_problem("tabletop")
+    with pytest.raises(DataError, match="not found"):
+        load_split(problem, tmp_path / "nothing", "train")
+    with pytest.raises(DataError, match="x_dim 81"):
+        load_split(get_problem("tabletop", n_steps=40), src, "train")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(src / "problems.parquet", bad / "problems.parquet")
+    sols = pd.read_parquet(src / "solutions.parquet")
+    probs = pd.read_parquet(src / "problems.parquet")
+    row = sols.index[sols.problem_id.isin(probs.problem_id[probs.split == "train"])][0]
+    sols.at[row, "x"] = [float("nan")] * problem.x_dim
+    sols.to_parquet(bad / "solutions.parquet")
+    with pytest.raises(DataError, match="non-finite"):
+        load_split(problem, bad, "train")
+    sols.drop(columns="x").to_parquet(bad / "solutions.parquet")
+    with pytest.raises(DataError, match="lacks columns \\['x'\\]"):
+        load_split(problem, bad, "train")

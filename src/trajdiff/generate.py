@@ -170,15 +170,45 @@ def generate(
     return metrics, timings
 
 
+class DataError(ValueError):
+    """A data file that does not hold what the generate stage writes (columns, dimensions, finite numbers)."""
+
+
+def _read_checked(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    if not path.exists():
+        raise DataError(f"{path} not found (run the generate stage: dvc repro generate)")
+    df = pd.read_parquet(path)
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise DataError(f"{path}: lacks columns {missing}")
+    return df
+
+
 def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Solutions of one split: (x [M, D] physical, p [M, P], problem_id [M])."""
-    probs = pd.read_parquet(data_dir / "problems.parquet")
-    sols = pd.read_parquet(data_dir / "solutions.parquet")
+    """Solutions of one split: (x [M, D] physical, p [M, P], problem_id [M]).
+
+    Raises:
+        DataError: a missing file or column, a solution of another dimension than problem.x_dim, a non-finite
+            number, or a solution of a problem_id that problems.parquet does not have.
+    """
+    data_dir = Path(data_dir)
+    probs = _read_checked(data_dir / "problems.parquet", ("problem_id", "split", "obstacles"))
+    sols = _read_checked(data_dir / "solutions.parquet", ("problem_id", "x"))
+    unknown = np.setdiff1d(sols.problem_id.unique(), probs.problem_id.unique())
+    if len(unknown):
+        raise DataError(f"{data_dir}/solutions.parquet: problem_ids {unknown[:5].tolist()} not in problems.parquet")
     probs = probs[probs.split == split]
     sols = sols[sols.problem_id.isin(probs.problem_id)]
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     x = np.stack(sols.x.to_numpy()) if len(sols) else np.zeros((0, problem.x_dim))
     p = np.stack([p_by_id[i] for i in sols.problem_id]) if len(sols) else np.zeros((0, problem.param_dim))
+    if x.shape[1] != problem.x_dim or p.shape[1] != problem.param_dim:
+        raise DataError(
+            f"{data_dir}: solutions of dimension {x.shape[1]} / parameters {p.shape[1]}, but "
+            f"{problem.name} with these options has x_dim {problem.x_dim} / param_dim {problem.param_dim}"
+        )
+    if not (np.isfinite(x).all() and np.isfinite(p).all()):
+        raise DataError(f"{data_dir}: non-finite numbers in the {split} solutions or their parameters")
     return x, p, sols.problem_id.to_numpy()
 
 
