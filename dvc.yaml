@@ -171,6 +171,7 @@ stages:
     deps:
       - stages/project.py
       - src/trajdiff/projection.py
+      - src/trajdiff/models.py            # load_normaliser
       - src/trajdiff/sampler.py
       - src/trajdiff/splits.py
       - src/trajdiff/problems
@@ -197,6 +198,7 @@ stages:
     deps:
       - stages/project.py
       - src/trajdiff/projection.py
+      - src/trajdiff/models.py            # load_normaliser
       - src/trajdiff/sampler.py
       - src/trajdiff/splits.py
       - src/trajdiff/problems
