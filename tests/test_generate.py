@@ -97,6 +97,8 @@ def test_interrupted_generate_leaves_no_partial_output(tmp_path):
             stderr=err,
             stdout=subprocess.DEVNULL,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            # a shell without job control starts background jobs with SIGINT ignored; the stage must see it
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
         deadline = time.time() + 120
         while time.time() < deadline and "generate tabletop" not in log.read_text():
