@@ -34,7 +34,7 @@ def main() -> None:
     out_stem = f"{out_arm.name}-{args.seed}" if base.seeded else out_arm.name
     data, samples_dir = Path("data") / args.problem, Path("samples") / args.split / args.problem
     timing_dir = Path("metrics/sample") / args.split / args.problem
-    n_problems = sp.n_val_problems if args.split == "val" else sp.n_test_problems
+    n_problems, _ = sp.for_split(args.split)
     ids, p_all = evaluation_problems(
         problem,
         pd.read_parquet(data / "problems.parquet"),

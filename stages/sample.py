@@ -28,9 +28,7 @@ def main() -> None:
     params = load_params()
     dev, trained = set_up(params), ARMS[args.method].trained
     problem, cfg, sp = problem_from(params, args.problem), params.sampling, params.sample_sizes[args.problem]
-    n_problems, n_samples = (
-        (sp.n_val_problems, sp.n_val_samples) if args.split == "val" else (sp.n_test_problems, sp.n_samples)
-    )
+    n_problems, n_samples = sp.for_split(args.split)
     data = Path("data") / args.problem
     ids, p = evaluation_problems(
         problem,

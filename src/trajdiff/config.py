@@ -64,6 +64,12 @@ class SampleSizeParams(_Strict):
     n_val_problems: int = Field(ge=1, description="val problems whose raw samples decide recipes (no solves needed)")
     n_val_samples: int = Field(ge=1, description="samples per val problem and model seed")
 
+    def for_split(self, split: str) -> tuple[int, int]:
+        """(problems, samples per problem and model seed) of an evaluation split: val or test."""
+        if split not in ("val", "test"):
+            raise ValueError(f"sample sizes exist for val and test, not {split!r}")
+        return (self.n_val_problems, self.n_val_samples) if split == "val" else (self.n_test_problems, self.n_samples)
+
 
 class WarmstartParams(_Strict):
     n_problems: int = Field(ge=1, description="test problems fed to the solver (Table 2)")

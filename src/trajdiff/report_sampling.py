@@ -19,6 +19,13 @@ SAMPLING_CLAIMS = {
 }
 
 
+def _cis(items) -> str:
+    """'what: interval; ...' for (what, bootstrap, unit) triples ('no data' where a bootstrap is empty)."""
+    return "; ".join(
+        f"{what}: {_ci_text(b, unit) if b and b.get('estimate') is not None else 'no data'}" for what, b, unit in items
+    )
+
+
 def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
     """Verdicts (e)-(g) for one problem from the two-level bootstraps of evaluate.refined_comparisons.
 
@@ -45,24 +52,22 @@ def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
     verdict = (
         "supported" if vf == vo == "supported" else "not supported" if "not supported" in (vf, vo) else "inconclusive"
     )
-    text = "; ".join(
-        f"{what}: {_ci_text(bt, unit) if bt and bt.get('estimate') is not None else 'no data'}"
-        for what, bt, unit in (
+    text = _cis(
+        [
             ("feasible ratio", fu.get("feasible_permille"), "‰"),
             ("median t_f / best known − 1 of feasible samples", fu.get("rel_objective_median"), ""),
-        )
+        ]
     )
     out["f"] = (verdict, text)
     fv = refined.get(f"{a}_vs_{b}", {})
     out["g"] = (
         _directional(fv.get("feasible_permille"), False),
-        "; ".join(
-            f"{what}: {_ci_text(bt, unit) if bt and bt.get('estimate') is not None else 'no data'}"
-            for what, bt, unit in (
+        _cis(
+            [
                 ("feasible ratio", fv.get("feasible_permille"), "‰"),
                 ("q25 of V", fv.get("q25"), ""),
                 ("median objective gap", fv.get("rel_objective_median"), ""),
-            )
+            ]
         ),
     )
     return {k: {"claim": SAMPLING_CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}

@@ -120,7 +120,18 @@ def mu_per_sample(schedule, x0, t_mu, noise, y, violation_fn):
 
 
 def hybrid_loss(
-    model, schedule, x0, y, *, generator, prediction="eps", p_uncond=0.1, violation_fn=None, mu_curve=None, **term
+    model,
+    schedule,
+    x0,
+    y,
+    *,
+    generator,
+    prediction="eps",
+    p_uncond=0.1,
+    violation_fn=None,
+    mu_curve=None,
+    options: ViolationTermOptions | None = None,
+    **term,
 ):
     """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term.
 
@@ -139,13 +150,16 @@ def hybrid_loss(
         generator: torch.Generator (any device; draws are moved to x0's device).
         violation_fn: (x_norm [n, D], y [n, d_y]) -> V [n], differentiable; None gives the vanilla loss.
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
-        **term: ViolationTermOptions (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
+        options: ViolationTermOptions built once (HybridLoss does), or
+        **term: its fields as keywords (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
     Returns:
         dict of scalar tensors: loss, l_diff, l_vio (mean raw V over kept rows), ratio_mean (mean V / mu),
         floor_frac (fraction of kept rows where the floor binds); the last three are zeros when vanilla.
     """
     _check_prediction(prediction)
-    opts = ViolationTermOptions.of(**term)
+    if options is not None and term:
+        raise ValueError("give the violation-term options either as options= or as keywords, not both")
+    opts = options if options is not None else ViolationTermOptions.of(**term)
     K, (B, D), dev = schedule.n_steps, x0.shape, x0.device
     if violation_fn is not None and opts.mu_mode == "curve":
         mu_curve = _checked_curve(mu_curve, K, x0)
@@ -209,7 +223,7 @@ class HybridLoss:
         if violation_fn is not None and opts.mu_mode == "curve" and mu_curve is None:
             raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
         self.schedule, self.violation_fn, self.mu_curve = schedule, violation_fn, mu_curve
-        self.options = dict(prediction=prediction, p_uncond=p_uncond, **term)
+        self.prediction, self.p_uncond, self.opts = prediction, p_uncond, opts
 
     @classmethod
     def from_params(cls, schedule, *, prediction: str, p_uncond: float, term=None, violation_fn=None, mu_curve=None):
@@ -245,5 +259,7 @@ class HybridLoss:
             generator=generator,
             violation_fn=self.violation_fn,
             mu_curve=self.mu_curve,
-            **self.options,
+            prediction=self.prediction,
+            p_uncond=self.p_uncond,
+            options=self.opts,
         )
