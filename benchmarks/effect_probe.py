@@ -38,11 +38,16 @@ def main() -> None:
     ap.add_argument("--warmup-steps", type=int)
     ap.add_argument("--lam", type=float)
     ap.add_argument("--mu-mode", choices=["curve", "per_sample"])
-    ap.add_argument("--width", type=int)
+    ap.add_argument("--width", type=int, help="ResMLP width")
+    ap.add_argument("--denoiser", choices=["mlp", "unet"])
+    ap.add_argument("--base-width", type=int, help="U-Net base width")
     ap.add_argument("--batch-size", type=int)
     ap.add_argument("--split", default="val", help="problems to score: val (test is refused: probes decide)")
     ap.add_argument("--n-problems", type=int, default=200)
     ap.add_argument("--n-samples", type=int, default=10)
+    ap.add_argument(
+        "--guidance", nargs="+", type=float, help="CFG weights w to sample each model at (default: the params')"
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="append one JSON line per model to this file")
     args = ap.parse_args()
@@ -66,8 +71,13 @@ def main() -> None:
             if v is not None
         }
     )
-    if args.width:
-        mp = mp.model_copy(update={"mlp_width": args.width})
+    mp = mp.model_copy(
+        update={
+            k: v
+            for k, v in dict(mlp_width=args.width, denoiser=args.denoiser, base_width=args.base_width).items()
+            if v is not None
+        }
+    )
     lp = lp.model_copy(update={k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode).items() if v is not None})
     problem = problem_from(params, args.problem)
     data = Path("data") / args.problem
@@ -101,36 +111,44 @@ def main() -> None:
             res = trainer.fit(progress=False)
             train_s = time.perf_counter() - t0
             model = trainer.ema_model().eval()
-            x, _ = model_samples(
-                problem,
-                model,
-                schedule,
-                norm,
-                p,
-                n_samples=args.n_samples,
-                prediction=mp.prediction,
-                cfg=params.sampling,
-                generator=torch.Generator().manual_seed(seed),
-                progress=False,
-            )
-            t = samples_table(problem, x, p, ids, n_samples=args.n_samples, method=variant, model_seed=seed).to_pandas()
-            row = {
-                "problem": args.problem,
-                "split": args.split,
-                "variant": variant,
-                "seed": seed,
-                "steps": res["steps"],
-                "train_s": round(train_s, 1),
-                "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
-                "width": mp.mlp_width,
-                "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
-                **violation_stats(t.violation.to_numpy()),
-                "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")},
-            }
-            print(json.dumps(row), flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+            for w in args.guidance or [params.sampling.guidance[args.problem]]:
+                cfg = params.sampling.model_copy(update={"guidance": {**params.sampling.guidance, args.problem: w}})
+                x, sample_s = model_samples(
+                    problem,
+                    model,
+                    schedule,
+                    norm,
+                    p,
+                    n_samples=args.n_samples,
+                    prediction=mp.prediction,
+                    cfg=cfg,
+                    generator=torch.Generator().manual_seed(seed),
+                    progress=False,
+                )
+                t = samples_table(problem, x, p, ids, n_samples=args.n_samples, method=variant, model_seed=seed)
+                t = t.to_pandas()
+                row = {
+                    "problem": args.problem,
+                    "split": args.split,
+                    "data": str(Path.cwd()),
+                    "variant": variant,
+                    "seed": seed,
+                    "guidance": w,
+                    "n_train": len(x_tr),
+                    "steps": res["steps"],
+                    "train_s": round(train_s, 1),
+                    "sample_ms": round(1e3 * sample_s, 2),
+                    "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
+                    "denoiser": mp.denoiser,
+                    "width": mp.mlp_width if mp.denoiser == "mlp" else mp.base_width,
+                    "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
+                    **violation_stats(t.violation.to_numpy()),
+                    "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")},
+                }
+                print(json.dumps(row), flush=True)
+                if args.out:
+                    with open(args.out, "a") as f:
+                        f.write(json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":

@@ -24,11 +24,11 @@ def main() -> None:
     with stage_run("generate", profile=params.profile, params=stage_params, problem=args.problem) as run:
         metrics, timings = generate(
             problem,
-            solver_spec(params, args.problem),
+            solver_spec(params, args.problem, tie_break=gen.tie_break),
             out,
             workers=params.solver.workers,
             cluster=cluster_address(),
-            **gen.model_dump(exclude={"max_iter"}),
+            **gen.model_dump(exclude={"max_iter", "tie_break"}),
         )
         write_json(normalisation_from(problem, out).to_dict(), out / "normalisation.json")
         write_json(metrics, Path("metrics/generate") / f"{args.problem}.json")

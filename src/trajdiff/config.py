@@ -56,6 +56,11 @@ class GenerateParams(_Strict):
     seed: int = Field(ge=0, description="train seeds seed.., val seed+1e6.., test seed+2e6..")
     dedupe_tol: float = Field(gt=0, description="max |dx| (physical) under which two optima are one")
     max_iter: int = Field(ge=1)
+    tie_break: Literal["none", "effort", "smooth"] = Field(
+        "none",
+        description="second solve per optimum with t_f fixed: least control effort or smoothest controls "
+        "among the optima of equal t_f (one solution per homotopy class); none = the min-t_f optimum as found",
+    )
 
 
 class SampleSizeParams(_Strict):

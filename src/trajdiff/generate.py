@@ -128,6 +128,9 @@ def generate(
             "kept": kept,
         }
     )
+    tie_break = np.array([r.tie_break for r in results])
+    if spec.tie_break != "none":  # the second phase's status per start ("" where phase 1 failed)
+        attempts = attempts.append_column("tie_break_status", pa.array(tie_break.tolist(), pa.string()))
     sel = np.flatnonzero(kept)
     solutions = pa.table(
         {
@@ -164,6 +167,12 @@ def generate(
         "solves_per_s": len(results) / wall,
         "workers": workers,
     }
+    if spec.tie_break != "none":
+        ran = tie_break != ""
+        metrics["tie_break"] = spec.tie_break
+        metrics["tie_break_success_rate"] = (
+            float(np.mean([not t.startswith("failed") for t in tie_break[ran]])) if ran.any() else 0.0
+        )
     timings = pa.table(
         {"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])}
     )

@@ -30,10 +30,13 @@ def problem_from(params: Params, name: str) -> Problem:
         raise SystemExit(f"problem {name!r}: {err}") from None
 
 
-def solver_spec(params: Params, name: str, *, max_iter: int | None = None) -> SolverSpec:
-    """How a worker rebuilds this problem's NLP solver."""
+def solver_spec(params: Params, name: str, *, max_iter: int | None = None, tie_break: str = "none") -> SolverSpec:
+    """How a worker rebuilds this problem's NLP solver (tie_break: generate's second phase, data only)."""
     return SolverSpec.for_problem(
-        problem_from(params, name), method=params.solver.method, max_iter=max_iter or params.generate[name].max_iter
+        problem_from(params, name),
+        method=params.solver.method,
+        max_iter=max_iter or params.generate[name].max_iter,
+        tie_break=tie_break,
     )
 
 

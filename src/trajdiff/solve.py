@@ -27,18 +27,26 @@ class SolverSpec:
     method: str = "ipopt"
     max_iter: int = 500
     implementation: str | None = None
+    tie_break: str = "none"  # data generation's second phase (nlp.ParametricSolver); warm starts never use it
 
     @classmethod
-    def for_problem(cls, problem, *, method: str = "ipopt", max_iter: int = 500) -> SolverSpec:
+    def for_problem(cls, problem, *, method: str = "ipopt", max_iter: int = 500, tie_break: str = "none") -> SolverSpec:
         """The spec that rebuilds this very problem (its class and constructor options) in a worker."""
         opts = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in problem.options().items()))
         impl = f"{type(problem).__module__}:{type(problem).__qualname__}"
-        return cls(problem=problem.name, problem_kwargs=opts, method=method, max_iter=max_iter, implementation=impl)
+        return cls(
+            problem=problem.name,
+            problem_kwargs=opts,
+            method=method,
+            max_iter=max_iter,
+            implementation=impl,
+            tie_break=tie_break,
+        )
 
     def build(self):
         problem = get_problem(self.problem, implementation=self.implementation, **dict(self.problem_kwargs))
         key = "ipopt.max_iter" if self.method == "ipopt" else "max_iter"
-        return problem.build_solver(method=self.method, options={key: self.max_iter})
+        return problem.build_solver(method=self.method, options={key: self.max_iter}, tie_break=self.tie_break)
 
 
 class _WorkerState:

@@ -80,6 +80,7 @@ class SolveResult:
     iterations: int
     cpu_s: float
     wall_s: float
+    tie_break: str = ""  # the data-only second phase's IPOPT status, "failed: <status>" if it kept phase 1; "" if none
 
 
 class Problem(abc.ABC):
@@ -225,11 +226,13 @@ class Problem(abc.ABC):
     def lifted_nlp(self):
         """The NLP in lifted form (nlp.LiftedNLP): decision variables x first, then lifted states."""
 
-    def build_solver(self, *, method: str = "ipopt", options: dict | None = None):
+    def build_solver(self, *, method: str = "ipopt", options: dict | None = None, tie_break: str = "none"):
         """A parametric solver (nlp.ParametricSolver) with .solve(p, x0) -> SolveResult."""
         from .nlp import ParametricSolver
 
-        return ParametricSolver(self.lifted_nlp(), method=method, options=options)
+        return ParametricSolver(
+            self.lifted_nlp(), method=method, options=options, tie_break=tie_break, n_channels=self.n_channels
+        )
 
     # ---- plotting --------------------------------------------------------------------
     @abc.abstractmethod

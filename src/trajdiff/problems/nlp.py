@@ -31,6 +31,24 @@ SQP_DEFAULTS = {
     "error_on_fail": False,
 }
 METHODS = ("ipopt", "sqpmethod")
+# Second, data-only phase that picks one optimum per homotopy class (issue #10): t_f fixed at the phase-1 optimum.
+TIE_BREAKS = ("none", "effort", "smooth")
+
+
+def tie_break_objective(w: ca.SX, *, x_dim: int, n_channels: int, kind: str) -> ca.SX:
+    """The phase-2 objective over the controls u = w[1:x_dim] (column n = the C controls of step n).
+
+    effort: mean u^2 (least control effort); smooth: mean (u_{n+1} - u_n)^2 + 0.1 mean u^2 (smooth controls,
+    with a little effort so that the optimum is unique).
+    """
+    if kind not in TIE_BREAKS[1:]:
+        raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {kind!r}")
+    u = ca.reshape(w[1:x_dim], n_channels, (x_dim - 1) // n_channels)
+    effort = ca.sumsqr(u) / u.numel()
+    if kind == "effort":
+        return effort
+    du = u[:, 1:] - u[:, :-1]
+    return ca.sumsqr(du) / du.numel() + 0.1 * effort
 
 
 @dataclass
@@ -55,16 +73,55 @@ class LiftedNLP:
 
 
 class ParametricSolver:
-    """One solver for all instances of a problem (y enters as CasADi parameters)."""
+    """One solver for all instances of a problem (y enters as CasADi parameters).
 
-    def __init__(self, nlp: LiftedNLP, *, method: str = "ipopt", options: dict | None = None):
+    With tie_break != "none" (data generation only) every successful solve is followed by a second solve from its
+    optimum with t_f fixed at the optimum's value, minimising `tie_break_objective` under the same constraints: of
+    the many optima with equal t_f (e.g. the two-car's non-critical car, whose controls min t_f leaves free) it
+    keeps the one of least effort or smoothest controls. A failed second phase keeps the first phase's optimum.
+    """
+
+    def __init__(
+        self,
+        nlp: LiftedNLP,
+        *,
+        method: str = "ipopt",
+        options: dict | None = None,
+        tie_break: str = "none",
+        n_channels: int | None = None,
+    ):
         if method not in METHODS:
             raise ValueError(f"solver method must be one of {METHODS}, got {method!r}")
+        if tie_break not in TIE_BREAKS:
+            raise ValueError(f"tie_break must be one of {TIE_BREAKS}, got {tie_break!r}")
         opts = dict(IPOPT_DEFAULTS if method == "ipopt" else SQP_DEFAULTS)
         opts.update(options or {})
         self.method = method
         self.nlp = nlp
+        self.tie_break = tie_break
         self._solver = ca.nlpsol("solver", method, {"x": nlp.w, "p": nlp.p, "f": nlp.f, "g": nlp.g}, opts)
+        self._phase2 = None
+        if tie_break != "none":
+            if n_channels is None:
+                raise ValueError("a tie-break phase needs n_channels (controls per step)")
+            f2 = tie_break_objective(nlp.w, x_dim=nlp.x_dim, n_channels=n_channels, kind=tie_break)
+            self._phase2 = ca.nlpsol("tie_break", method, {"x": nlp.w, "p": nlp.p, "f": f2, "g": nlp.g}, opts)
+
+    def _run(self, solver, w0, p, lbw, ubw):
+        """One nlpsol call -> (w, status, success, iterations, objective); an exception is a failed solve."""
+        nlp = self.nlp
+        try:
+            sol = solver(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=nlp.lbg, ubg=nlp.ubg)
+            stats = solver.stats()
+            return (
+                np.asarray(sol["x"]).ravel(),
+                str(stats.get("return_status", "unknown")),
+                bool(stats.get("success", False)),
+                int(stats.get("iter_count", -1)),
+                float(sol["f"]),
+            )
+        except Exception as exc:  # a failed solve is recorded, never fatal
+            return np.full(nlp.w.numel(), np.nan), f"exception: {exc}", False, -1, float("nan")
 
     def solve(self, p: np.ndarray, x0: np.ndarray) -> SolveResult:
         """Solve instance p from initial guess x0 (physical units, stored order).
@@ -74,22 +131,15 @@ class ParametricSolver:
         nlp = self.nlp
         w0 = np.clip(nlp.init_w(np.asarray(x0, float), np.asarray(p, float)), nlp.lbw, nlp.ubw)
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        try:
-            sol = self._solver(x0=w0, p=p, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
-            stats = self._solver.stats()
-            w = np.asarray(sol["x"]).ravel()
-            status = str(stats.get("return_status", "unknown"))
-            success = bool(stats.get("success", False))
-            iters = int(stats.get("iter_count", -1))
-            obj = float(sol["f"])
-        except Exception as exc:  # a failed solve is recorded, never fatal
-            w, status, success, iters, obj = (
-                np.full(nlp.w.numel(), np.nan),
-                f"exception: {exc}",
-                False,
-                -1,
-                float("nan"),
-            )
+        w, status, success, iters, obj = self._run(self._solver, w0, p, nlp.lbw, nlp.ubw)
+        tie_break = ""
+        if self._phase2 is not None and success:
+            lbw, ubw = nlp.lbw.copy(), nlp.ubw.copy()
+            lbw[0] = ubw[0] = w[0]  # t_f stays exactly at the phase-1 optimum
+            w2, status2, success2, iters2, _ = self._run(self._phase2, np.clip(w, lbw, ubw), p, lbw, ubw)
+            tie_break = status2 if success2 else f"failed: {status2}"
+            if success2:
+                w, iters = w2, iters + iters2
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
         return SolveResult(
             x=w[: nlp.x_dim].copy(),
@@ -99,6 +149,7 @@ class ParametricSolver:
             iterations=iters,
             cpu_s=cpu,
             wall_s=wall,
+            tie_break=tie_break,
         )
 
 
