@@ -11,7 +11,7 @@ from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_torch
-from trajdiff.models import build_model, config_hash, load_mu_curve, load_normaliser, split_tensors
+from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors, training_resume_key
 from trajdiff.runtime import load_params, problem_from, set_up
 from trajdiff.tracking import stage_run
 
@@ -50,19 +50,23 @@ def main() -> None:
         "n_train": len(x_tr),
         "n_val": len(x_va),
     }
-    discard_stale_checkpoint(ckpt, config_hash(config))  # resume only a checkpoint of exactly this configuration
-
     torch.manual_seed(args.seed)  # weight initialisation
     model = build_model(problem, mp)
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
+    curve = Path("gt") / args.problem / "curve.parquet"
     loss = HybridLoss.from_params(
         schedule,
         prediction=mp.prediction,
         p_uncond=tp.p_uncond,
         term=term,
         violation_fn=problem.model_violation(norm) if term else None,
-        mu_curve=load_mu_curve(Path("gt") / args.problem) if term else None,
+        mu_curve=load_mu_curve(curve.parent) if term else None,
     )
+    uses_curve = loss.constrained and loss.opts.mu_mode == "curve"
+    key = training_resume_key(
+        problem=problem, config=config, tensors=(x_tr, y_tr, x_va, y_va), curve=curve if uses_curve else None
+    )
+    discard_stale_checkpoint(ckpt, key)  # resume only a checkpoint of exactly these params, data, curve and code
     trainer = Trainer(
         model,
         schedule,
@@ -72,7 +76,7 @@ def main() -> None:
         seed=args.seed,
         device=str(dev),
         checkpoint_path=str(ckpt),
-        extra_state={"config_hash": config_hash(config)},
+        extra_state={"resume_key": key},
     )
     stage_params = {
         "model": mp.model_dump(),

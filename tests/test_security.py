@@ -63,7 +63,8 @@ def test_corrupt_or_stale_checkpoint_is_discarded_not_blocking(tmp_path):
     assert not ck.exists() and not (tmp_path / ".ck.pt.tmp-123").exists()
     save_checkpoint(ck, {"extra_state": {"config_hash": "h1"}})
     assert discard_stale_checkpoint(ck, "h1") is True and ck.exists()
-    assert discard_stale_checkpoint(ck, "h2") is False and not ck.exists()
+    with pytest.warns(UserWarning, match="its params differ"):
+        assert discard_stale_checkpoint(ck, "h2") is False and not ck.exists()
 
 
 def test_a_model_of_another_problem_or_size_is_refused_by_name(tmp_path):

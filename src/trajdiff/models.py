@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pandas as pd
 import torch
 
 from .config import ModelParams
-from .diffusion.checkpoint import load_checkpoint
+from .diffusion.checkpoint import PACKAGE, load_checkpoint, resume_key, training_code_sha256
 from .diffusion.denoiser import build_denoiser
 from .diffusion.schedule import DDPMSchedule
 from .generate import load_split
@@ -54,6 +55,21 @@ def load_mu_curve(gt_dir: Path) -> torch.Tensor:
 
 def config_hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def training_resume_key(*, problem: Problem, config: dict, tensors, curve=None) -> dict[str, str]:
+    """The train stage's resume key: hashes of its configuration, data tensors, curve file and training code.
+
+    Args:
+        problem: the problem (a plugin problem's module outside the package counts as training code).
+        config: the run's configuration (the model file's "config").
+        tensors: (x_train, y_train, x_val, y_val).  curve: the curve file the loss reads, or None.
+    Returns:
+        diffusion.checkpoint.resume_key()'s dict.
+    """
+    src = inspect.getsourcefile(type(problem))
+    extra = [src] if src and not Path(src).resolve().is_relative_to(PACKAGE) else []
+    return resume_key(params=config_hash(config), data=tensors, curve=curve, code=training_code_sha256(extra))
 
 
 class IncompatibleModelError(ValueError):

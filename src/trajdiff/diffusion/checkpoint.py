@@ -1,4 +1,4 @@
-"""Checkpoint and model files: atomic writes, weights-only loading, discarding stale checkpoints."""
+"""Checkpoint and model files: atomic writes, weights-only loading, resume keys, discarding stale checkpoints."""
 
 from __future__ import annotations
 
@@ -8,7 +8,12 @@ from pathlib import Path
 
 import torch
 
+from ..digests import file_sha256, sources_sha256, tensors_sha256
 from ..io import write_torch
+
+PACKAGE = Path(__file__).resolve().parents[1]  # src/trajdiff
+TRAINING_CODE = ("diffusion", "models.py", "problems")  # the sources a trained model depends on (package-relative)
+KEY_PARTS = ("params", "data", "curve", "code")  # the parts of a resume key, in the order a warning names them
 
 
 class UnsafeModelFileError(ValueError):
@@ -34,10 +39,51 @@ def load_checkpoint(path, *, map_location="cpu"):
         raise UnsafeModelFileError(f"{path}: refused to load: not a weights-only torch file ({err})") from None
 
 
-def discard_stale_checkpoint(path, config_hash: str) -> bool:
-    """Keep `path` for resuming only if it loads and was written for `config_hash`; else delete it with a warning.
+def training_code_sha256(extra=()) -> str:
+    """sha256 of the training code: src/trajdiff/diffusion/, models.py and problems/ (+ `extra` source files).
 
-    Also removes the temporary files a kill during a write leaves behind.
+    Args:
+        extra: more source files, e.g. a plugin problem's module outside the package.
+    Returns:
+        64 hex characters.
+    """
+    return sources_sha256([PACKAGE / p for p in TRAINING_CODE] + [Path(e) for e in extra], root=PACKAGE)
+
+
+def resume_key(*, params: str, data, curve=None, code: str | None = None) -> dict[str, str]:
+    """The key a training checkpoint is resumed under: one content hash per part it depends on.
+
+    Args:
+        params: the hash of the run's configuration (models.config_hash).
+        data: the training tensors (x_train, y_train, x_val, y_val; None allowed) whose sha256 is the data part.
+        curve: the ground-truth violation curve file the loss reads, or None when the loss reads none.
+        code: the training code's sha256 (default: training_code_sha256()).
+    Returns:
+        {"params", "data", "curve", "code"}: strings ("none" for a curve not used).
+    """
+    return {
+        "params": params,
+        "data": tensors_sha256(*data),
+        "curve": file_sha256(curve) if curve is not None else "none",
+        "code": code if code is not None else training_code_sha256(),
+    }
+
+
+def _differing_parts(found: dict, key: dict) -> list[str]:
+    names = [k for k in KEY_PARTS if k in key or k in found] + sorted((set(key) | set(found)) - set(KEY_PARTS))
+    return [k for k in names if found.get(k) != key.get(k)]
+
+
+def discard_stale_checkpoint(path, key) -> bool:
+    """Keep `path` for resuming only if it loads and was written under `key`; else delete it with a warning.
+
+    A checkpoint written under another key (other params, data, curve or code) is deleted with a warning that
+    names the parts that differ, and the run starts afresh. Also removes the temporary files a kill during a
+    write leaves behind.
+    Args:
+        path: the checkpoint file.
+        key: resume_key()'s dict (compared with extra_state["resume_key"]), or a bare configuration hash
+            (compared with extra_state["config_hash"], the format before resume keys).
     Returns:
         True when the checkpoint is kept (the run resumes from it).
     """
@@ -47,12 +93,19 @@ def discard_stale_checkpoint(path, config_hash: str) -> bool:
     if not path.exists():
         return False
     try:
-        found = load_checkpoint(path).get("extra_state", {}).get("config_hash")
+        extra = load_checkpoint(path).get("extra_state") or {}
     except Exception as err:  # corrupt, truncated or unsafe: never block training on it
         warnings.warn(f"discarding unreadable checkpoint {path}: {err}", stacklevel=2)
         path.unlink()
         return False
-    if found != config_hash:
-        path.unlink()  # written for another configuration: start afresh
+    found = extra.get("resume_key") if isinstance(key, dict) else {"params": extra.get("config_hash")}
+    if not isinstance(found, dict):
+        why = "it has no resume key (written by an older version)"
+    else:
+        differ = _differing_parts(found, key if isinstance(key, dict) else {"params": key})
+        why = f"its {' / '.join(differ)} differ" if differ else ""
+    if why:
+        path.unlink()  # written for other inputs: start afresh
+        warnings.warn(f"discarding checkpoint {path}: {why}; training starts afresh", stacklevel=2)
         return False
     return True
