@@ -44,7 +44,8 @@ def main() -> None:
     best = best_known(pd.read_parquet(Path("data") / args.problem / "attempts.parquet"))
     samples = with_rel_objective(samples, best).drop(columns="x")
     stage_params = {"evaluate": cfg.model_dump(), "seeds": list(params.seeds), "split": args.split}
-    with stage_run("evaluate", profile=params.profile, params=stage_params, problem=args.problem) as run:
+    inputs = [Path("samples") / args.split / args.problem, Path("data") / args.problem / "attempts.parquet"]
+    with stage_run("evaluate", profile=params.profile, params=stage_params, problem=args.problem, inputs=inputs) as run:
         run.set_tags({"split": args.split})
         t1 = table1(samples)
         boot = {s: paired_bootstrap(samples, stat=s, n_boot=cfg.bootstrap, seed=cfg.seed) for s in STATS}

@@ -30,7 +30,9 @@ def main() -> None:
     idx = pick_points(len(x), cfg.n_points, gen)
     schedule = DDPMSchedule(n_steps=params.model.diffusion_steps)
     stage_params = {"gt_violation": cfg.model_dump(), "model.diffusion_steps": params.model.diffusion_steps}
-    with stage_run("gt_violation", profile=params.profile, params=stage_params, problem=args.problem) as run:
+    with stage_run(
+        "gt_violation", profile=params.profile, params=stage_params, problem=args.problem, inputs=[data]
+    ) as run:
         curve = violation_curve(problem, norm, schedule, x[idx], p[idx], n_draws=cfg.n_draws, generator=gen)
         write_parquet(pa.Table.from_pandas(curve, preserve_index=False), out / "curve.parquet")
         write_bytes_atomic(curve[["t", "mean", "q025", "q975"]].to_csv(index=False).encode(), out / "curve.csv")

@@ -54,6 +54,7 @@ def main() -> None:
         problem=args.problem,
         variant=out_arm.name,
         seed=args.seed if base.seeded else "",
+        inputs=[data / "problems.parquet", data / "normalisation.json", samples_dir / f"{stem}.parquet"],
     ) as run:
         run.set_tags({"split": args.split, "base_arm": args.arm})
         x0, p = np.stack(raw.x.to_numpy()), np.stack([p_by_id[i] for i in raw.problem_id])

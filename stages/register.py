@@ -30,6 +30,7 @@ def main() -> None:
         problem=args.problem,
         variant=args.variant,
         seed=args.seed,
+        inputs=[model_file],
     ) as run:
         info = register_model(
             run,

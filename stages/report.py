@@ -146,7 +146,13 @@ def main() -> None:
     summary = {"profile": params.profile, "claims": {}, **{k: {} for k in keys}}
     figures = {}
     stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
-    with stage_run("report", profile=params.profile, params=stage_params) as run:
+    inputs = [  # the stage's data deps, per problem
+        path
+        for p in problems
+        for path in (f"data/{p}", f"gt/{p}/curve.parquet", f"tables/val/{p}", f"tables/test/{p}")
+        + (f"samples/test/{p}", f"metrics/sample/test/{p}")
+    ]
+    with stage_run("report", profile=params.profile, params=stage_params, inputs=inputs) as run:
         for name in problems:
             r = problem_report(params, name, figdir)
             summary[name], summary["claims"][name] = r["entry"], r["verdicts"]

@@ -54,6 +54,8 @@ def main() -> None:
         problem=args.problem,
         variant=args.method,
         seed=seed if trained else "",
+        inputs=[data / "problems.parquet"]
+        + ([Path("models") / args.problem / f"{name}.pt"] if trained else [data / "normalisation.json"]),
     ) as run:
         run.set_tags({"split": args.split})
         if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows

@@ -86,7 +86,13 @@ def main() -> None:
         "n_val": len(x_va),
     }
     with stage_run(
-        "train", profile=params.profile, params=stage_params, problem=args.problem, variant=args.variant, seed=args.seed
+        "train",
+        profile=params.profile,
+        params=stage_params,
+        problem=args.problem,
+        variant=args.variant,
+        seed=args.seed,
+        inputs=[data] + ([curve] if uses_curve else []),
     ) as run:
         summary = trainer.fit()
         raw, ema = trainer.state_dicts()

@@ -37,7 +37,10 @@ def main() -> None:
         for s in [int(seed)] if seed else params.seeds:
             sample_time[(arm, s)] = per_sample
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
-    with stage_run("warmstart", profile=params.profile, params=stage_params, problem=args.problem) as run:
+    inputs = [data / "problems.parquet", data / "attempts.parquet", samples_dir, timing_dir]
+    with stage_run(
+        "warmstart", profile=params.profile, params=stage_params, problem=args.problem, inputs=inputs
+    ) as run:
         table = warm_start(
             problem,
             solver_spec(params, args.problem),

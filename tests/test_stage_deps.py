@@ -9,9 +9,19 @@ import pytest
 import yaml
 
 # Read by every stage or by the tooling, never a result input: params (declared per key), the MLflow store
-# (tracking only), the code (declared per stage as src/... deps, not traced here) and the train stage's own
-# resumable checkpoint.
-ALWAYS_ALLOWED = ("params.yaml", "mlflow.db", "mlruns/", "src/", "stages/", "checkpoints/", ".dvc/", ".git/")
+# (tracking only), dvc.lock (the DVC md5 of an input, for the MLflow run's provenance only), the code (declared per
+# stage as src/... deps, not traced here) and the train stage's own resumable checkpoint.
+ALWAYS_ALLOWED = (
+    "params.yaml",
+    "mlflow.db",
+    "mlruns/",
+    "dvc.lock",
+    "src/",
+    "stages/",
+    "checkpoints/",
+    ".dvc/",
+    ".git/",
+)
 
 
 def _stage_of(argv: list[str], lock: dict) -> tuple[str, dict]:

@@ -119,3 +119,72 @@ def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path)
     np.testing.assert_array_equal(got[[f"x{i}" for i in range(problem.x_dim)]].to_numpy(), want)
     weights = download_registered_weights(info["model_uri"], tmp_path)  # what `trajdiff solve` loads
     assert weights.read_bytes() == model_file.read_bytes()
+
+
+def _dataset_inputs(run_id):
+    run = MlflowClient(tracking_uri=tracking.tracking_uri()).get_run(run_id)
+    return {
+        d.dataset.name: (d.dataset.digest, {t.key: t.value for t in d.tags}, d.dataset.source_type)
+        for d in run.inputs.dataset_inputs
+    }
+
+
+def test_a_stage_run_records_its_inputs_with_dvc_or_sha256_digests(tmp_path, monkeypatch):
+    import hashlib
+    import os
+
+    import yaml
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data/tabletop").mkdir(parents=True)
+    (tmp_path / "data/tabletop/solutions.parquet").write_bytes(b"12345")
+    (tmp_path / "data/tabletop/normalisation.json").write_text("{}")
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "gt/curve.parquet").write_bytes(b"curve")
+    lock = {
+        "schema": "2.0",
+        "stages": {
+            "generate@tabletop": {
+                "outs": [{"path": "data/tabletop", "md5": "d" * 32 + ".dir", "size": 7, "nfiles": 2}]
+            },
+            "train@x": {"deps": [{"path": "gt/curve.parquet", "md5": "e" * 32, "size": 5}]},  # a dep: not trusted
+        },
+    }
+    (tmp_path / "dvc.lock").write_text(yaml.safe_dump(lock))
+    inputs = ["data/tabletop", "gt/curve.parquet", "not/there.parquet"]
+    with stage_run("train", profile="smoke", params={}, problem="tabletop", inputs=inputs) as run:
+        pass
+    got = _dataset_inputs(run.run_id)
+    assert set(got) == {"data/tabletop", "gt/curve.parquet"}  # a missing path is skipped
+    digest, tags, source_type = got["data/tabletop"]
+    assert digest == "d" * 32 + ".dir" and tags["digest_kind"] == "dvc-md5" and tags["mlflow.data.context"] == "train"
+    assert source_type == "local"
+    digest, tags, _ = got["gt/curve.parquet"]
+    full = hashlib.sha256(b"curve").hexdigest()
+    assert tags["digest_kind"] == "sha256" and tags["digest_sha256"] == full and digest == full[:32]
+
+    later = (tmp_path / "dvc.lock").stat().st_mtime + 5  # data changed after dvc.lock was written
+    os.utime(tmp_path / "data/tabletop/solutions.parquet", (later, later))
+    with stage_run("train", profile="smoke", params={}, problem="tabletop", inputs=inputs[:1]) as run:
+        pass
+    digest, tags, _ = _dataset_inputs(run.run_id)["data/tabletop"]
+    assert tags["digest_kind"] == "sha256" and digest != "d" * 32 + ".dir"
+
+
+def test_system_metrics_are_sampled_and_never_block_or_fail_a_stage(monkeypatch):
+    import sys
+
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "0.2")
+    t0 = time.monotonic()
+    with stage_run("report", profile="smoke", params={}) as run:
+        time.sleep(1.0)
+    assert time.monotonic() - t0 < 15
+    metrics = MlflowClient(tracking_uri=tracking.tracking_uri()).get_run(run.run_id).data.metrics
+    assert any(k.startswith("system/cpu_utilization") for k in metrics), sorted(metrics)
+
+    monkeypatch.setitem(sys.modules, "psutil", None)  # psutil not installed: no sampler, the stage runs
+    with stage_run("report", profile="smoke", params={}) as run:
+        pass
+    client = MlflowClient(tracking_uri=tracking.tracking_uri())
+    assert client.get_run(run.run_id).info.status == "FINISHED"
+    assert not [k for k in client.get_run(run.run_id).data.metrics if k.startswith("system/")]

@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
+import logging
 import math
 import os
 import socket
-import subprocess
+import threading
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from .config import PROJECT_ROOT
+from .digests import input_digest
+from .runinfo import flatten, git_commit, git_dirty, pipeline_id
+
+logger = logging.getLogger(__name__)
 
 EXPERIMENT = os.environ.get("TRAJDIFF_MLFLOW_EXPERIMENT", "trajdiff")
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch call
@@ -35,54 +40,6 @@ HTTP_DEFAULTS = {
 
 class TrackingError(RuntimeError):
     """The MLflow store cannot be used; the message names the URI and what to do."""
-
-
-def git_commit(root: Path | None = None) -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root or Path.cwd(), capture_output=True, text=True, timeout=10
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def git_dirty(root: Path | None = None) -> str:
-    """'true' when tracked files differ from the commit, 'false' when not, 'unknown' outside git."""
-    try:
-        out = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root or Path.cwd(),
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return "unknown" if out.returncode else str(bool(out.stdout.strip())).lower()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def pipeline_id() -> str:
-    """TRAJDIFF_PIPELINE_ID if set (the Makefile sets one per `make run`), else the DVC experiment
-    name (set by `dvc exp run`) or commit + hash of the working directory's params.yaml."""
-    if os.environ.get("TRAJDIFF_PIPELINE_ID"):
-        return os.environ["TRAJDIFF_PIPELINE_ID"]
-    params = Path("params.yaml")
-    digest = hashlib.sha1(params.read_bytes() if params.exists() else b"").hexdigest()[:10]
-    prefix = os.environ.get("DVC_EXP_NAME") or git_commit(Path.cwd())[:10]
-    return f"{prefix}-{digest}"
-
-
-def flatten(d: dict, prefix: str = "") -> dict[str, object]:
-    """{'a': {'b': 1}} -> {'a.b': 1}."""
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 class StageRun:
@@ -128,6 +85,38 @@ class StageRun:
     def set_tags(self, tags: dict) -> None:
         for k, v in tags.items():
             self.client.set_tag(self.run_id, k, str(v))
+
+    def log_inputs(self, paths: Iterable, *, context: str) -> list[dict]:
+        """Record input files or directories as MLflow dataset inputs (metadata only: path and digest).
+
+        The digest is the DVC md5 of the path from dvc.lock when current, else its sha256 (first 32 hex
+        characters; MLflow allows 36, the full hash is the input tag `sha256`). Missing paths are skipped.
+        Args:
+            paths: paths relative to the project root.  context: the mlflow.data.context tag (the stage).
+        Returns:
+            digests.input_digest() of each path logged.
+        """
+        from mlflow.data.dataset_source_registry import resolve_dataset_source
+        from mlflow.data.meta_dataset import MetaDataset
+        from mlflow.entities import DatasetInput, InputTag
+        from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+        found, inputs = [], []
+        for path in map(Path, paths):
+            if not path.exists():
+                continue
+            d = input_digest(path)
+            with warnings.catch_warnings():  # local paths match two equivalent source kinds: MLflow warns
+                warnings.simplefilter("ignore")
+                source = resolve_dataset_source(str(path.resolve()))
+            dataset = MetaDataset(source, name=d["path"], digest=d["digest"])._to_mlflow_entity()
+            extra = {k: str(d[k]) for k in ("kind", "sha256", "size", "nfiles") if k in d}
+            tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)] + [InputTag(f"digest_{k}", v) for k, v in extra.items()]
+            inputs.append(DatasetInput(dataset, tags=tags))
+            found.append(d)
+        if inputs:
+            self.client.log_inputs(self.run_id, datasets=inputs)
+        return found
 
 
 def _client():
@@ -175,6 +164,44 @@ def _experiment_id(client) -> str:
             f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside"
         )
     return exp.experiment_id
+
+
+def _start_system_metrics(run_id: str):
+    """MLflow's system-metrics sampler on the run (what start_run(log_system_metrics=True) starts), or None.
+
+    Off without psutil, with MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING=false, or on any error: it never fails a stage.
+    """
+    if os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "").strip().lower() in ("false", "0", "no"):
+        return None
+    try:
+        import psutil  # noqa: F401  (MLflow's sampler needs it)
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+        logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)  # no start/stop chatter per stage
+        monitor = SystemMetricsMonitor(run_id, tracking_uri=tracking_uri())
+        monitor.start()
+        return monitor
+    except Exception as err:
+        logger.debug("system metrics logging off: %s", err)
+        return None
+
+
+def _stop_system_metrics(monitor, timeout_s: float = 10.0) -> None:
+    """Stop the sampler and flush its metrics, waiting at most timeout_s (a stuck store cannot hang a stage)."""
+    if monitor is None:
+        return
+
+    def finish():
+        try:
+            monitor.finish()
+        except Exception as err:
+            logger.debug("system metrics: %s", err)
+
+    stopper = threading.Thread(target=finish, daemon=True, name="stop-system-metrics")
+    stopper.start()
+    stopper.join(timeout_s)
+    if stopper.is_alive():
+        logger.warning("system metrics: the sampler did not stop within %.0f s; left behind", timeout_s)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -238,12 +265,15 @@ def stage_run(
     variant: str = "",
     seed: int | str = "",
     name: str | None = None,
+    inputs: Iterable = (),
 ) -> Iterator[StageRun]:
     """A child run for one stage execution under the pipeline's parent run.
 
     Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
     pipeline id, host and pid (and the DVC experiment name when DVC sets one). The run ends FAILED if the body
-    raises; earlier runs of the same stage left RUNNING by a killed process are marked FAILED.
+    raises; earlier runs of the same stage left RUNNING by a killed process are marked FAILED. `inputs` (the
+    stage's data deps, paths relative to the project root) are logged as dataset inputs (StageRun.log_inputs);
+    system metrics (system/...) are sampled while the run is open when psutil is installed.
     Raises:
         TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
     """
@@ -280,8 +310,13 @@ def stage_run(
     flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]
     for i in range(0, len(flat), 90):
         client.log_batch(run_id, params=flat[i : i + 90])
+    run, monitor = StageRun(client, run_id), _start_system_metrics(run_id)
     try:
-        yield StageRun(client, run_id)
+        try:
+            run.log_inputs(inputs, context=stage)
+            yield run
+        finally:
+            _stop_system_metrics(monitor)
     except BaseException:
         client.set_terminated(run_id, "FAILED")
         client.set_terminated(parent, "FAILED")
