@@ -20,7 +20,7 @@ from trajdiff.evaluate import (
 )
 from trajdiff.figures import violation_cdf_figure, violation_hist_figure
 from trajdiff.io import write_bytes_atomic, write_json
-from trajdiff.runtime import load_params
+from trajdiff.runtime import load_params, setup_logging
 from trajdiff.splits import EVAL_SPLITS, check_split_use
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known
@@ -29,6 +29,7 @@ STATS = ("q25", "feasible_permille")
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     ap.add_argument("--split", required=True, choices=EVAL_SPLITS)

@@ -5,11 +5,12 @@ from pathlib import Path
 
 from trajdiff.generate import generate, normalisation_from
 from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, setup_logging, solver_spec
 from trajdiff.tracking import stage_run
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     args = ap.parse_args()

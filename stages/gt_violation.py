@@ -12,11 +12,12 @@ from trajdiff.generate import load_split
 from trajdiff.gt_violation import pick_points, plot_corruption, plot_curve, violation_curve
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_parquet
 from trajdiff.problems import Normaliser
-from trajdiff.runtime import load_params, problem_from, set_up
+from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
 from trajdiff.tracking import stage_run
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     args = ap.parse_args()

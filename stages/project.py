@@ -13,13 +13,14 @@ from trajdiff.io import write_json, write_parquet
 from trajdiff.models import load_normaliser
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from, set_up
+from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
 from trajdiff.sampler import samples_table
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     ap.add_argument("--arm", required=True, choices=[a for a, arm in ARMS.items() if arm.source != "refine"])

@@ -9,11 +9,12 @@ from pathlib import Path
 from trajdiff.arms import ARMS
 from trajdiff.generate import SPLIT_OFFSETS
 from trajdiff.io import write_json
-from trajdiff.runtime import load_params, problem_from
+from trajdiff.runtime import load_params, problem_from, setup_logging
 from trajdiff.tracking import register_model, stage_run
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     ap.add_argument("--variant", required=True, choices=[a for a, arm in ARMS.items() if arm.trained])

@@ -1,7 +1,7 @@
 """DVC stage `report`: reports/summary.json and reports/report.md (Tables 1-2 beside the paper's, claims, figures)."""
 
 import json
-import sys
+import logging
 from pathlib import Path
 
 import pandas as pd
@@ -13,8 +13,10 @@ from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
-from trajdiff.runtime import load_params, problem_from
+from trajdiff.runtime import load_params, problem_from, setup_logging
 from trajdiff.tracking import stage_run
+
+logger = logging.getLogger(__name__)
 
 VERDICT_CODE = {"supported": 1, "inconclusive": 0, "not supported": -1}
 
@@ -27,7 +29,7 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     warm_path = tables / "warmstart.parquet"
     warm = pd.read_parquet(warm_path).assign(method=lambda d: d.method.astype(str)) if warm_path.exists() else None
     if warm is None:
-        print(f"report: {warm_path} not found, Table 2 left empty", file=sys.stderr)
+        logger.warning("%s not found, Table 2 left empty", warm_path)
     ev = params.evaluate
     t2 = table2(warm) if warm is not None else {}
     tboot = time_bootstraps(warm, n_boot=ev.bootstrap, seed=ev.seed) if warm is not None else {}
@@ -139,6 +141,7 @@ def headline(summary: dict, problems) -> dict:
 
 
 def main() -> None:
+    setup_logging()
     params = load_params()
     problems = list(params.problems)
     out, figdir = Path("reports"), Path("reports") / "figures"

@@ -10,7 +10,7 @@ import torch
 from trajdiff.arms import ARMS
 from trajdiff.io import write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
-from trajdiff.runtime import load_params, problem_from, set_up
+from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
 from trajdiff.sampler import model_samples, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
@@ -19,6 +19,7 @@ SPLIT_STREAM = {"test": 0, "val": 1}  # val draws its noise from another stream 
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     ap.add_argument("--method", required=True, choices=list(ARMS), help="the arm (trajdiff.arms)")

@@ -12,13 +12,14 @@ from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_torch
 from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors, training_resume_key
-from trajdiff.runtime import load_params, problem_from, set_up
+from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
 from trajdiff.tracking import stage_run
 
 CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "grad_norm")
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     ap.add_argument("--variant", required=True, choices=[a for a, arm in ARMS.items() if arm.trained])

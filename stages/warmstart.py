@@ -8,7 +8,7 @@ import pandas as pd
 
 from trajdiff.arms import present, sample_files
 from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, setup_logging, solver_spec
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known, pick_starts, warm_start
 
@@ -16,6 +16,7 @@ SPLIT = "test"  # Table 2 is a reported result: test problems only
 
 
 def main() -> None:
+    setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
     args = ap.parse_args()

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import sys
 import tempfile
 from pathlib import Path
 
 from .config import PROFILES, ParamsError, write_profile
+
+logger = logging.getLogger(__name__)
 
 
 def _positive_int(text: str) -> int:
@@ -44,7 +47,7 @@ def _solve(args) -> int:
         problem = get_problem(args.problem, implementation=args.implementation)
         p = make_params(problem, goal=args.goal, obstacles=args.obstacle or [])
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+        logger.error("%s", err)
         return 2
     model = None
     if args.model and args.model != UNIFORM:
@@ -58,7 +61,7 @@ def _solve(args) -> int:
 
             model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
         if not model.exists():
-            print(f"error: model file not found: {model}", file=sys.stderr)
+            logger.error("model file not found: %s", model)
             return 2
     result = solve_online(
         problem,
@@ -72,9 +75,9 @@ def _solve(args) -> int:
         seed=args.seed,
         precision=args.precision,
     )
-    print(result.table())
+    print(result.table())  # the command's result, on stdout
     if args.png:
-        print(f"wrote {plot_result(problem, p, result, Path(args.png))}")
+        logger.info("wrote %s", plot_result(problem, p, result, Path(args.png)))
     return 0 if result.optima else 1
 
 
@@ -111,11 +114,14 @@ def main(argv=None) -> int:
     pr = sub.add_parser("profile", help="render a profile into params.yaml")
     pr.add_argument("name", choices=PROFILES)
     args = ap.parse_args(argv)
+    from .logs import setup_logging
+
+    setup_logging()
     if args.cmd == "profile":
         try:
-            print(f"wrote {write_profile(args.name)}")
+            logger.info("wrote %s", write_profile(args.name))
         except ParamsError as err:
-            print(err, file=sys.stderr)
+            logger.error("%s", err)
             return 2
         return 0
     return _solve(args)

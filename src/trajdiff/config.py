@@ -350,11 +350,17 @@ def main(argv=None) -> None:
     use.add_argument("profile", choices=PROFILES)
     sub.add_parser("check", help="validate params.yaml")
     args = ap.parse_args(argv)
+    import logging
+
+    from .logs import setup_logging
+
+    setup_logging()
+    log = logging.getLogger(__name__)
     try:
         if args.cmd == "use":
-            print(f"wrote {write_profile(args.profile)} (profile {args.profile})")
+            log.info("wrote %s (profile %s)", write_profile(args.profile), args.profile)
         else:
-            print(f"params.yaml OK (profile {load_params().profile})")
+            log.info("params.yaml OK (profile %s)", load_params().profile)
     except ParamsError as err:
         raise SystemExit(str(err)) from None
 

@@ -1,4 +1,4 @@
-"""Process set-up shared by the stage scripts: params, problem construction, threads, device."""
+"""Process set-up shared by the stage scripts: logging, params, problem construction, threads, device."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import torch
 
 from .config import Params, ParamsError
 from .config import load_params as _load_params
+from .logs import setup_logging
 from .problems import Problem, get_problem
 from .solve import SolverSpec
 
@@ -70,4 +71,14 @@ def set_up(params: Params) -> torch.device:
     return device(params)
 
 
-__all__ = ["Params", "cluster_address", "load_params", "problem_from", "solver_spec", "set_threads", "set_up", "device"]
+__all__ = [
+    "Params",
+    "cluster_address",
+    "device",
+    "load_params",
+    "problem_from",
+    "set_threads",
+    "set_up",
+    "setup_logging",
+    "solver_spec",
+]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import os
 import time
@@ -17,6 +18,7 @@ from .precision import AutocastModel, grad_scaler
 
 LOG_KEYS = ("loss", "l_diff", "l_vio", "ratio_mean", "floor_frac")
 VAL_SEED = 1234  # fixed generator seed of the validation loss
+logger = logging.getLogger(__name__)
 
 
 def epoch_permutation(n, seed, epoch):
@@ -238,6 +240,7 @@ class Trainer:
         if ck.get("scaler"):
             self.scaler.load_state_dict(ck["scaler"])
         self.state = TrainState(**ck["state"])
+        logger.info("resuming from %s at step %d (epoch %d)", path, self.state.step, self.state.epoch)
 
     def _checkpoint(self, t_start: float, wall0: float) -> None:
         self.state.wall = wall0 + time.time() - t_start
