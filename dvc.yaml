@@ -317,3 +317,185 @@ plots:
         tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
         tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
   - reports/figures
+  # the training curves (plots/train/*.csv of the train stage), one plot per loss column and problem; the
+  # violation terms are zero for vanilla models, so only the constrained ones are drawn; `dvc plots diff` overlays
+  # experiments
+  - train_loss_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-vanilla-0.csv: loss
+        plots/train/tabletop-vanilla-1.csv: loss
+        plots/train/tabletop-vanilla-2.csv: loss
+        plots/train/tabletop-constrained-0.csv: loss
+        plots/train/tabletop-constrained-1.csv: loss
+        plots/train/tabletop-constrained-2.csv: loss
+  - train_l_diff_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-vanilla-0.csv: l_diff
+        plots/train/tabletop-vanilla-1.csv: l_diff
+        plots/train/tabletop-vanilla-2.csv: l_diff
+        plots/train/tabletop-constrained-0.csv: l_diff
+        plots/train/tabletop-constrained-1.csv: l_diff
+        plots/train/tabletop-constrained-2.csv: l_diff
+  - train_l_vio_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-constrained-0.csv: l_vio
+        plots/train/tabletop-constrained-1.csv: l_vio
+        plots/train/tabletop-constrained-2.csv: l_vio
+  - train_ratio_mean_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-constrained-0.csv: ratio_mean
+        plots/train/tabletop-constrained-1.csv: ratio_mean
+        plots/train/tabletop-constrained-2.csv: ratio_mean
+  - train_floor_frac_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-constrained-0.csv: floor_frac
+        plots/train/tabletop-constrained-1.csv: floor_frac
+        plots/train/tabletop-constrained-2.csv: floor_frac
+  - train_grad_norm_tabletop:
+      template: linear
+      x: step
+      y:
+        plots/train/tabletop-vanilla-0.csv: grad_norm
+        plots/train/tabletop-vanilla-1.csv: grad_norm
+        plots/train/tabletop-vanilla-2.csv: grad_norm
+        plots/train/tabletop-constrained-0.csv: grad_norm
+        plots/train/tabletop-constrained-1.csv: grad_norm
+        plots/train/tabletop-constrained-2.csv: grad_norm
+  - train_loss_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-vanilla-0.csv: loss
+        plots/train/twocar-vanilla-1.csv: loss
+        plots/train/twocar-vanilla-2.csv: loss
+        plots/train/twocar-constrained-0.csv: loss
+        plots/train/twocar-constrained-1.csv: loss
+        plots/train/twocar-constrained-2.csv: loss
+  - train_l_diff_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-vanilla-0.csv: l_diff
+        plots/train/twocar-vanilla-1.csv: l_diff
+        plots/train/twocar-vanilla-2.csv: l_diff
+        plots/train/twocar-constrained-0.csv: l_diff
+        plots/train/twocar-constrained-1.csv: l_diff
+        plots/train/twocar-constrained-2.csv: l_diff
+  - train_l_vio_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-constrained-0.csv: l_vio
+        plots/train/twocar-constrained-1.csv: l_vio
+        plots/train/twocar-constrained-2.csv: l_vio
+  - train_ratio_mean_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-constrained-0.csv: ratio_mean
+        plots/train/twocar-constrained-1.csv: ratio_mean
+        plots/train/twocar-constrained-2.csv: ratio_mean
+  - train_floor_frac_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-constrained-0.csv: floor_frac
+        plots/train/twocar-constrained-1.csv: floor_frac
+        plots/train/twocar-constrained-2.csv: floor_frac
+  - train_grad_norm_twocar:
+      template: linear
+      x: step
+      y:
+        plots/train/twocar-vanilla-0.csv: grad_norm
+        plots/train/twocar-vanilla-1.csv: grad_norm
+        plots/train/twocar-vanilla-2.csv: grad_norm
+        plots/train/twocar-constrained-0.csv: grad_norm
+        plots/train/twocar-constrained-1.csv: grad_norm
+        plots/train/twocar-constrained-2.csv: grad_norm
+
+# The trained models in DVC's model registry (`dvc artifacts get . tabletop-constrained-seed0`). DVC has no foreach
+# or matrix for artifacts (a name may interpolate ${...}, but one entry is one artifact), so these are the models of
+# the default profile (problems x variants x seeds); the same files are in MLflow as models:/trajdiff-P-V@seed-S.
+artifacts:
+  tabletop-vanilla-seed0:
+    path: models/tabletop/vanilla-0.pt
+    type: model
+    desc: tabletop conditional DDPM (plain DDPM loss), seed 0; weights-only torch file
+    labels: [tabletop, vanilla, seed-0, ddpm, pytorch]
+    meta: {problem: tabletop, variant: vanilla, seed: 0, mlflow_model: 'models:/trajdiff-tabletop-vanilla@seed-0'}
+  tabletop-vanilla-seed1:
+    path: models/tabletop/vanilla-1.pt
+    type: model
+    desc: tabletop conditional DDPM (plain DDPM loss), seed 1; weights-only torch file
+    labels: [tabletop, vanilla, seed-1, ddpm, pytorch]
+    meta: {problem: tabletop, variant: vanilla, seed: 1, mlflow_model: 'models:/trajdiff-tabletop-vanilla@seed-1'}
+  tabletop-vanilla-seed2:
+    path: models/tabletop/vanilla-2.pt
+    type: model
+    desc: tabletop conditional DDPM (plain DDPM loss), seed 2; weights-only torch file
+    labels: [tabletop, vanilla, seed-2, ddpm, pytorch]
+    meta: {problem: tabletop, variant: vanilla, seed: 2, mlflow_model: 'models:/trajdiff-tabletop-vanilla@seed-2'}
+  tabletop-constrained-seed0:
+    path: models/tabletop/constrained-0.pt
+    type: model
+    desc: tabletop conditional DDPM (hybrid loss with the constraint-violation term), seed 0; weights-only torch file
+    labels: [tabletop, constrained, seed-0, ddpm, pytorch]
+    meta: {problem: tabletop, variant: constrained, seed: 0, mlflow_model: 'models:/trajdiff-tabletop-constrained@seed-0'}
+  tabletop-constrained-seed1:
+    path: models/tabletop/constrained-1.pt
+    type: model
+    desc: tabletop conditional DDPM (hybrid loss with the constraint-violation term), seed 1; weights-only torch file
+    labels: [tabletop, constrained, seed-1, ddpm, pytorch]
+    meta: {problem: tabletop, variant: constrained, seed: 1, mlflow_model: 'models:/trajdiff-tabletop-constrained@seed-1'}
+  tabletop-constrained-seed2:
+    path: models/tabletop/constrained-2.pt
+    type: model
+    desc: tabletop conditional DDPM (hybrid loss with the constraint-violation term), seed 2; weights-only torch file
+    labels: [tabletop, constrained, seed-2, ddpm, pytorch]
+    meta: {problem: tabletop, variant: constrained, seed: 2, mlflow_model: 'models:/trajdiff-tabletop-constrained@seed-2'}
+  twocar-vanilla-seed0:
+    path: models/twocar/vanilla-0.pt
+    type: model
+    desc: twocar conditional DDPM (plain DDPM loss), seed 0; weights-only torch file
+    labels: [twocar, vanilla, seed-0, ddpm, pytorch]
+    meta: {problem: twocar, variant: vanilla, seed: 0, mlflow_model: 'models:/trajdiff-twocar-vanilla@seed-0'}
+  twocar-vanilla-seed1:
+    path: models/twocar/vanilla-1.pt
+    type: model
+    desc: twocar conditional DDPM (plain DDPM loss), seed 1; weights-only torch file
+    labels: [twocar, vanilla, seed-1, ddpm, pytorch]
+    meta: {problem: twocar, variant: vanilla, seed: 1, mlflow_model: 'models:/trajdiff-twocar-vanilla@seed-1'}
+  twocar-vanilla-seed2:
+    path: models/twocar/vanilla-2.pt
+    type: model
+    desc: twocar conditional DDPM (plain DDPM loss), seed 2; weights-only torch file
+    labels: [twocar, vanilla, seed-2, ddpm, pytorch]
+    meta: {problem: twocar, variant: vanilla, seed: 2, mlflow_model: 'models:/trajdiff-twocar-vanilla@seed-2'}
+  twocar-constrained-seed0:
+    path: models/twocar/constrained-0.pt
+    type: model
+    desc: twocar conditional DDPM (hybrid loss with the constraint-violation term), seed 0; weights-only torch file
+    labels: [twocar, constrained, seed-0, ddpm, pytorch]
+    meta: {problem: twocar, variant: constrained, seed: 0, mlflow_model: 'models:/trajdiff-twocar-constrained@seed-0'}
+  twocar-constrained-seed1:
+    path: models/twocar/constrained-1.pt
+    type: model
+    desc: twocar conditional DDPM (hybrid loss with the constraint-violation term), seed 1; weights-only torch file
+    labels: [twocar, constrained, seed-1, ddpm, pytorch]
+    meta: {problem: twocar, variant: constrained, seed: 1, mlflow_model: 'models:/trajdiff-twocar-constrained@seed-1'}
+  twocar-constrained-seed2:
+    path: models/twocar/constrained-2.pt
+    type: model
+    desc: twocar conditional DDPM (hybrid loss with the constraint-violation term), seed 2; weights-only torch file
+    labels: [twocar, constrained, seed-2, ddpm, pytorch]
+    meta: {problem: twocar, variant: constrained, seed: 2, mlflow_model: 'models:/trajdiff-twocar-constrained@seed-2'}
