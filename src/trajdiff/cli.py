@@ -25,6 +25,28 @@ def _positive_int(text: str) -> int:
     return n
 
 
+def _nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {n}")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (x > 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return x
+
+
 def _weight(text: str) -> float:
     """argparse type: a finite float >= 0."""
     try:
@@ -74,6 +96,8 @@ def _solve(args) -> int:
         ddim_steps=args.ddim_steps,
         seed=args.seed,
         precision=args.precision,
+        project_steps=args.project_steps,
+        project_lr=args.project_lr,
     )
     print(result.table())  # the command's result, on stdout
     if args.png:
@@ -110,6 +134,17 @@ def main(argv=None) -> int:
     s.add_argument("--ddim-steps", type=_positive_int, default=50, help="DDIM steps (>= 1)")
     s.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
     s.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
+    s.add_argument(
+        "--project-steps",
+        type=_nonnegative_int,
+        default=0,
+        metavar="M",
+        help="terminal projection of the candidates before the solves: Adam steps on V at most "
+        "(0 = none; the pipeline: 300)",
+    )
+    s.add_argument(
+        "--project-lr", type=_positive_float, default=0.03, help="projection Adam step size (> 0; the pipeline: 0.03)"
+    )
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")
     pr.add_argument("name", choices=PROFILES)

@@ -14,6 +14,7 @@ import torch
 from .config import SamplingParams
 from .models import load_trained
 from .problems import FEASIBLE_TOL, Problem, get_problem
+from .projection import project
 from .sampler import model_samples, uniform_samples
 from .solve import SolverSpec, _init_worker, _solve_chunk
 
@@ -30,6 +31,23 @@ class Optimum:
 
 @dataclass
 class OnlineResult:
+    """What one online call found, and when.
+
+    Attributes:
+        optima: the distinct feasible local optima, best objective first.
+        n_candidates: candidates sampled (and solved from); n_converged: solves that converged.
+        sample_s: wall seconds of the sampling (model loading included).
+        total_s: wall seconds of the whole call.
+        time_to_first_feasible_s: wall seconds to the first feasible *solve* (None: none).
+        candidates: the starts handed to the solver, physical [n_candidates, D] (projected when project_steps > 0).
+        project_steps, project_lr: the terminal projection's Adam steps (0: none) and step size.
+        project_s: wall seconds of the projection (0.0 without one).
+        candidate_violation: V of each candidate straight after the projection [n_candidates] (None without one).
+        n_feasible_before_solve: candidates with V < FEASIBLE_TOL straight after the projection (None without one).
+        time_to_first_feasible_candidate_s: sampling + projection wall seconds when any candidate is feasible
+            before any solve (the projection is batched: all candidates are ready at once), else None.
+    """
+
     optima: list[Optimum]
     n_candidates: int
     n_converged: int
@@ -37,11 +55,26 @@ class OnlineResult:
     total_s: float
     time_to_first_feasible_s: float | None
     candidates: np.ndarray = field(repr=False, default=None)
+    project_steps: int = 0
+    project_lr: float | None = None
+    project_s: float = 0.0
+    candidate_violation: np.ndarray | None = field(repr=False, default=None)
+    n_feasible_before_solve: int | None = None
+    time_to_first_feasible_candidate_s: float | None = None
 
     def table(self) -> str:
+        """The optima, one per line, then (with a projection) the candidates' feasibility, then a summary."""
         lines = [f"{'#':>3s} {'t_f (objective)':>16s} {'violation':>10s} {'found after s':>14s}"]
         for i, o in enumerate(self.optima):
             lines.append(f"{i:3d} {o.objective:16.4f} {o.violation:10.2e} {o.found_after_s:14.3f}")
+        if self.project_steps > 0:
+            ready = self.time_to_first_feasible_candidate_s
+            lines.append(
+                f"before any solve: {self.n_feasible_before_solve}/{self.n_candidates} candidates feasible "
+                f"(V < {FEASIBLE_TOL:g}) after the projection ({self.project_steps} Adam steps at most, "
+                f"lr {self.project_lr:g}, {self.project_s:.3f} s); first feasible candidate after "
+                + ("none" if ready is None else f"{ready:.3f} s (sampling + projection)")
+            )
         first = "none" if self.time_to_first_feasible_s is None else f"{self.time_to_first_feasible_s:.3f} s"
         lines.append(
             f"{len(self.optima)} distinct optima from {self.n_converged}/{self.n_candidates} converged starts; "
@@ -89,17 +122,40 @@ def solve_online(
     dedupe_tol: float = 1e-3,
     threads: int = 1,
     precision: str = "fp32",
+    project_steps: int = 0,
+    project_lr: float = 0.03,
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
+    With project_steps > 0 the candidates first take the terminal projection (`trajdiff.projection.project`:
+    Adam on V in the model's normalised box, or the problem's default box for uniform guesses), and the
+    solves start from the projected candidates; project_steps == 0 is the plain call, bit for bit.
     With workers == 1 the solves run in this process, in order (no start-up cost); with more,
     in a process pool and the first feasible solution is taken as soon as any solve finishes.
+
+    Args:
+        problem: the problem; p: the instance's parameters [P] (see make_params).
+        model_path: a train-stage model file, or None for uniform guesses.
+        n_samples: candidates; workers: solver processes; guidance, sampler, ddim_steps, use_ema, seed,
+            precision: the sampling (see SamplingParams); threads: torch intra-op threads.
+        dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
+        project_steps: projection Adam steps at most (0: no projection; the pipeline's params: 300).
+        project_lr: projection Adam step size in the normalised box (> 0; the pipeline's params: 0.03).
+    Returns:
+        OnlineResult; its times are wall seconds from the call's start.
+    Raises:
+        ValueError: project_steps < 0 or project_lr not a positive number.
     """
+    if project_steps < 0 or not (project_lr > 0 and np.isfinite(project_lr)):
+        raise ValueError(
+            f"project_steps must be >= 0 and project_lr a positive number, got {project_steps}, {project_lr}"
+        )
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(seed)
     if model_path is None:
-        x0 = uniform_samples(problem, problem.normaliser(), 1, n_samples, gen)
+        norm = problem.normaliser()
+        x0 = uniform_samples(problem, norm, 1, n_samples, gen)
         sample_s = time.perf_counter() - t0
     else:
         model, schedule, norm, config = load_trained(Path(model_path), problem, use_ema=use_ema)
@@ -126,6 +182,11 @@ def solve_online(
             progress=False,
         )
         sample_s = time.perf_counter() - t0
+    proj, project_s = None, 0.0
+    if project_steps > 0:
+        proj = project(problem, norm, x0, np.repeat(p[None], len(x0), 0), steps=project_steps, lr=project_lr)
+        x0 = proj.x
+        project_s = time.perf_counter() - t0 - sample_s
     found: list[tuple[float, object]] = []
     if workers == 1:
         solver = problem.build_solver()
@@ -156,7 +217,13 @@ def solve_online(
                 optima.append(Optimum(r.x, float(r.x[0]), v, when))
     n_conv = sum(1 for _, r in found if r.success)
     optima.sort(key=lambda o: o.objective)
-    return OnlineResult(optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0)
+    result = OnlineResult(optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0)
+    if proj is not None:
+        n_ok = int((proj.violation < FEASIBLE_TOL).sum())
+        result.project_steps, result.project_lr, result.project_s = project_steps, project_lr, project_s
+        result.candidate_violation, result.n_feasible_before_solve = proj.violation, n_ok
+        result.time_to_first_feasible_candidate_s = sample_s + project_s if n_ok else None
+    return result
 
 
 def plot_result(problem: Problem, p: np.ndarray, result: OnlineResult, path: Path) -> Path:
