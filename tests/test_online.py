@@ -10,8 +10,10 @@ import pytest
 import torch
 from conftest import BIN
 
+from trajdiff import online
 from trajdiff.online import make_params, solve_online
-from trajdiff.problems import get_problem
+from trajdiff.problems import FEASIBLE_TOL, get_problem
+from trajdiff.sampler import uniform_samples
 
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
 
@@ -123,12 +125,89 @@ def test_make_params_two_car_obstacle_on_a_car_start():
 
 @pytest.mark.parametrize(
     "flag, value",
-    [("--samples", "0"), ("--samples", "-3"), ("--workers", "0"), ("--guidance", "nan"), ("--ddim-steps", "0")],
+    [
+        ("--samples", "0"),
+        ("--samples", "-3"),
+        ("--workers", "0"),
+        ("--guidance", "nan"),
+        ("--ddim-steps", "0"),
+        ("--project-steps", "-1"),
+        ("--project-steps", "1.5"),
+        ("--project-lr", "0"),
+        ("--project-lr", "-0.1"),
+        ("--project-lr", "inf"),
+    ],
 )
-def test_cli_rejects_bad_counts_with_a_message(flag, value):
+def test_cli_rejects_bad_counts_with_a_message(flag, value, capsys):
     from trajdiff.cli import main
 
     obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
     with pytest.raises(SystemExit) as err:
         main(["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, flag, value])
     assert err.value.code == 2
+    stderr = capsys.readouterr().err
+    assert f"argument {flag}: expected" in stderr and "Traceback" not in stderr
+
+
+def _uniform_starts(problem, n: int, seed: int = 0) -> np.ndarray:
+    """The uniform candidates solve_online draws (model_path=None) with this seed."""
+    return uniform_samples(problem, problem.normaliser(), 1, n, torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("steps", [10, 300])  # 10: none feasible yet on this instance; 300: the pipeline's
+def test_solve_online_projects_uniform_candidates_and_reports_feasibility_before_any_solve(steps):
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    res = solve_online(problem, p, model_path=None, n_samples=4, project_steps=steps, project_lr=0.03)
+    raw = _uniform_starts(problem, 4)
+    with torch.no_grad():
+        v_raw = problem.violation(torch.as_tensor(raw), torch.as_tensor(np.repeat(p[None], 4, 0))).numpy()
+        v = problem.violation(torch.as_tensor(res.candidates), torch.as_tensor(np.repeat(p[None], 4, 0))).numpy()
+    assert res.candidates.shape == raw.shape and not np.array_equal(res.candidates, raw)  # solved from projected
+    np.testing.assert_allclose(res.candidate_violation, v, rtol=1e-12)
+    assert (v < v_raw).all() and res.project_steps == steps and res.project_lr == 0.03 and res.project_s > 0
+    n_ok = int((v < FEASIBLE_TOL).sum())
+    assert res.n_feasible_before_solve == n_ok
+    assert (n_ok == 0) == (steps == 10)  # both branches of the report are exercised
+    if n_ok:
+        assert res.time_to_first_feasible_candidate_s == pytest.approx(res.sample_s + res.project_s)
+        assert all(res.time_to_first_feasible_candidate_s < o.found_after_s for o in res.optima)  # no solve yet
+        assert f"before any solve: {n_ok}/4 candidates feasible" in res.table()
+    else:
+        assert res.time_to_first_feasible_candidate_s is None
+        assert "before any solve: 0/4 candidates feasible" in res.table() and "candidate after none" in res.table()
+    with pytest.raises(ValueError, match="project_steps must be >= 0"):
+        solve_online(problem, p, model_path=None, n_samples=1, project_steps=-1)
+
+
+def test_solve_online_without_projection_is_the_plain_call(monkeypatch):
+    """project_steps=0 never calls the projection: the starts are the raw uniform draws, the optima their solves."""
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+
+    def _no_projection(*args, **kwargs):
+        raise AssertionError("project() called with project_steps=0")
+
+    monkeypatch.setattr(online, "project", _no_projection)
+    res = solve_online(problem, p, model_path=None, n_samples=4, project_steps=0, project_lr=0.5)
+    raw = _uniform_starts(problem, 4)
+    assert np.array_equal(res.candidates, raw)
+    solver = problem.build_solver()
+    direct = [solver.solve(p, x) for x in raw]
+    assert res.n_converged == sum(r.success for r in direct)
+    assert {round(o.objective, 9) for o in res.optima} <= {round(float(r.x[0]), 9) for r in direct if r.success}
+    assert res.optima and all(any(np.array_equal(o.x, r.x) for r in direct) for o in res.optima)
+    assert (res.project_steps, res.project_s, res.candidate_violation) == (0, 0.0, None)
+    assert res.n_feasible_before_solve is None and res.time_to_first_feasible_candidate_s is None
+    assert "before any solve" not in res.table()
+
+
+def test_cli_prints_the_feasibility_before_any_solve(capsys):
+    from trajdiff.cli import main
+
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    argv = ["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--samples", "2", "--png", ""]
+    assert main([*argv, "--project-steps", "300", "--project-lr", "0.03"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"before any solve: [0-2]/2 candidates feasible .* \(300 Adam steps at most, lr 0.03", out)
+    assert "distinct optima from" in out
