@@ -7,6 +7,7 @@ import torch
 from trajdiff.generate import load_split, normalisation_from
 from trajdiff.problems import get_problem
 from trajdiff.projection import project
+from trajdiff.sampler import samples_table
 
 
 @pytest.mark.parametrize("name", ["tabletop", "twocar"])
@@ -46,3 +47,28 @@ def test_zero_steps_and_feasible_samples_come_back_bit_for_bit(small_data):
     assert np.array_equal(res.x[done], x[done]) and (res.steps_taken[done] == 0).all()
     with pytest.raises(ValueError, match="steps must be >= 0"):
         project(problem, norm, x, p, steps=-1)
+
+
+@pytest.mark.parametrize("steps", [0, 1, 300])
+def test_feasible_samples_stay_bit_identical_in_mixed_batches_and_in_the_stage_table(steps, small_data):
+    """Feasible samples interleaved with infeasible guesses, batches of 3: any steps leave them (and steps=0 all)."""
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    x, p, _ = load_split(problem, small_data["tabletop"], "train")
+    with torch.no_grad():
+        ok = problem.violation(torch.as_tensor(x), torch.as_tensor(p)).numpy() < 1e-4  # below stop_below
+    n = int(ok.sum())
+    assert n >= 2
+    xm, pm = np.empty((2 * n, problem.x_dim)), np.repeat(p[ok], 2, 0)
+    xm[0::2] = x[ok]
+    xm[1::2] = norm.x_from_unit(np.random.default_rng(2).uniform(-1, 1, size=(n, problem.x_dim)))
+    res = project(problem, norm, xm, pm, steps=steps, lr=0.03, batch_size=3)
+    kept = np.arange(2 * n) if steps == 0 else np.arange(0, 2 * n, 2)
+    assert np.array_equal(res.x[kept], xm[kept]) and (res.steps_taken[kept] == 0).all()
+    if steps:
+        assert (res.steps_taken[1::2] > 0).all() and not np.array_equal(res.x[1::2], xm[1::2])
+    # The project stage's samples table (samples_table of the projected x): the same rows as the raw samples'.
+    ids = np.arange(2 * n)
+    table = samples_table(problem, res.x, pm, ids, n_samples=1, method="m_proj", model_seed=0)
+    raw = samples_table(problem, xm, pm, ids, n_samples=1, method="m_proj", model_seed=0)
+    assert table.take(kept).equals(raw.take(kept))
