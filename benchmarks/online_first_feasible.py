@@ -1,0 +1,69 @@
+"""Time to the first feasible candidate before any solve of `trajdiff solve --project-steps` (issue #11: < 0.1 s).
+
+Calls trajdiff.online.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
+ones, and prints one JSON line of medians: sampling (model loading included), projection, their sum, the
+candidates feasible straight after the projection and the time to the first feasible solve.
+
+    .venv/bin/python benchmarks/online_first_feasible.py --model uniform --samples 16 --project-steps 300
+"""
+
+import argparse
+import json
+import statistics
+
+import torch
+
+from trajdiff.online import make_params, solve_online
+from trajdiff.problems import get_problem
+
+OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="uniform", help="a train-stage tabletop model file, or 'uniform'")
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm")
+    ap.add_argument("--ddim-steps", type=int, default=50)
+    ap.add_argument("--project-steps", type=int, default=300)
+    ap.add_argument("--project-lr", type=float, default=0.03)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    runs = []
+    for seed in range(args.repeats + 1):  # seed 0: warm-up, not counted
+        res = solve_online(
+            problem,
+            p,
+            model_path=None if args.model == "uniform" else args.model,
+            n_samples=args.samples,
+            sampler=args.sampler,
+            ddim_steps=args.ddim_steps,
+            seed=seed,
+            threads=args.threads,
+            project_steps=args.project_steps,
+            project_lr=args.project_lr,
+        )
+        runs.append(res)
+    runs = runs[1:]
+    med = lambda values: statistics.median(values) if values else None  # noqa: E731
+    print(
+        json.dumps(
+            {
+                **vars(args),
+                "sample_s": med([r.sample_s for r in runs]),
+                "project_s": med([r.project_s for r in runs]),
+                "sample_plus_project_s": med([r.sample_s + r.project_s for r in runs]),
+                "n_feasible_before_solve": [r.n_feasible_before_solve for r in runs],
+                "time_to_first_feasible_candidate_s": [r.time_to_first_feasible_candidate_s for r in runs],
+                "time_to_first_feasible_solve_s": [r.time_to_first_feasible_s for r in runs],
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
