@@ -10,6 +10,7 @@ A probe decides, so it never reads the test problems (spec §6): `--split test` 
 """
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.evaluate import violation_stats
+from trajdiff.generate import params_from_table
 from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
@@ -49,6 +51,9 @@ def main() -> None:
         "--guidance", nargs="+", type=float, help="CFG weights w to sample each model at (default: the params')"
     )
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--train-check", type=int, default=0, help="also score the first N train problems (fit vs generalisation)"
+    )
     ap.add_argument("--out", help="append one JSON line per model to this file")
     args = ap.parse_args()
     try:
@@ -91,6 +96,10 @@ def main() -> None:
         data_seed=params.generate[args.problem].seed,
         user="effect_probe",
     )
+    sets = [(args.split, ids, p)]
+    if args.train_check:
+        train = pd.read_parquet(data / "problems.parquet").query("split == 'train'").head(args.train_check)
+        sets.append(("train", train.problem_id.to_numpy(), params_from_table(problem, train)))
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
     for seed in args.seeds:
         for variant in args.variants:
@@ -111,7 +120,9 @@ def main() -> None:
             res = trainer.fit(progress=False)
             train_s = time.perf_counter() - t0
             model = trainer.ema_model().eval()
-            for w in args.guidance or [params.sampling.guidance[args.problem]]:
+            for (split, ids, p), w in itertools.product(
+                sets, args.guidance or [params.sampling.guidance[args.problem]]
+            ):
                 cfg = params.sampling.model_copy(update={"guidance": {**params.sampling.guidance, args.problem: w}})
                 x, sample_s = model_samples(
                     problem,
@@ -129,7 +140,7 @@ def main() -> None:
                 t = t.to_pandas()
                 row = {
                     "problem": args.problem,
-                    "split": args.split,
+                    "split": split,
                     "data": str(Path.cwd()),
                     "variant": variant,
                     "seed": seed,
