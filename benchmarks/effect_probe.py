@@ -62,7 +62,7 @@ def main() -> None:
         raise SystemExit(f"effect_probe: {err}") from None
     params = load_params()
     set_threads(args.threads)
-    tp, mp, lp = params.train, params.model, params.loss_term("constrained")
+    tp, mp, lp = params.train.for_problem(args.problem), params.model, params.loss_term("constrained")
     tp = tp.model_copy(
         update={
             k: v

@@ -29,7 +29,7 @@ def main() -> None:
     dev = set_up(params)
     problem, tp, mp, term = (
         problem_from(params, args.problem),
-        params.train,
+        params.train.for_problem(args.problem),
         params.model,
         params.loss_term(args.variant),
     )

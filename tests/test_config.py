@@ -154,3 +154,29 @@ def test_arm_and_runtime_sections_are_checked(edit, needle):
     with pytest.raises(ParamsError) as err:
         validate(raw)
     assert needle in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "per_problem, needle",
+    [
+        ({"twocar": {"epochs": 0}}, "per_problem.twocar.epochs: Input should be greater than or equal to 1"),
+        ({"twocar": {"epoch": 600}}, "per_problem.twocar.epoch: Extra inputs are not permitted"),
+        ({"cars": {"epochs": 600}}, "train.per_problem has unknown problems ['cars']"),
+        ({"twocar": {"per_problem": {}}}, "per_problem.twocar: cannot nest per_problem"),
+    ],
+)
+def test_per_problem_train_overrides_are_checked(per_problem, needle):
+    raw = render_profile("smoke")
+    raw["train"]["per_problem"] = per_problem
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+
+
+def test_per_problem_train_overrides_apply_to_their_problem_only():
+    raw = render_profile("smoke")
+    raw["train"]["per_problem"] = {"twocar": {"epochs": 7, "batch_size": 16}}
+    train = validate(raw).train
+    assert (train.for_problem("twocar").epochs, train.for_problem("twocar").batch_size) == (7, 16)
+    assert train.for_problem("tabletop").model_dump() == train.model_dump()  # no overrides: the same params
+    assert "per_problem" not in train.for_problem("twocar").model_dump()  # models record resolved values only

@@ -120,6 +120,29 @@ class TrainParams(_Strict):
     log_every: int = Field(ge=1, description="steps between logged loss averages")
     val_every: int = Field(ge=1, description="epochs between validation losses")
     checkpoint_every_epochs: int = Field(ge=1, description="epochs between resumable checkpoints")
+    # Not part of a dump: a problem's model records the values it was trained with (for_problem), not this map.
+    per_problem: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        exclude=True,
+        description="overrides of the keys above for one problem, e.g. {twocar: {epochs: 660}}",
+    )
+
+    @model_validator(mode="after")
+    def _valid_overrides(self):
+        for name, overrides in self.per_problem.items():
+            if "per_problem" in overrides:
+                raise ValueError(f"per_problem.{name}: cannot nest per_problem")
+            try:
+                TrainParams.model_validate({**self.model_dump(), **overrides})
+            except ValidationError as err:
+                raise ValueError(
+                    "; ".join(f"per_problem.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
+                ) from None
+        return self
+
+    def for_problem(self, name: str) -> TrainParams:
+        """These params with the overrides of problem `name` applied (what its models are trained with)."""
+        return TrainParams.model_validate({**self.model_dump(), **self.per_problem.get(name, {})})
 
 
 class RuntimeParams(_Strict):
@@ -239,9 +262,13 @@ class Params(_Strict):
                 f"{self.model.diffusion_steps}"
             )
         known = set(self.problems) | set(self.problem)  # a profile may configure problems it does not run
-        unknown = sorted(set(self.sampling.guidance) - known)
-        if unknown:
-            raise ValueError(f"sampling.guidance has unknown problems {unknown} (configured: {sorted(known)})")
+        for key, names in (
+            ("sampling.guidance", self.sampling.guidance),
+            ("train.per_problem", self.train.per_problem),
+        ):
+            unknown = sorted(set(names) - known)
+            if unknown:
+                raise ValueError(f"{key} has unknown problems {unknown} (configured: {sorted(known)})")
         trainable = [a for a, arm in ARMS.items() if arm.trained]
         for v in self.variants:
             if v not in trainable:
