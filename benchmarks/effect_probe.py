@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--denoiser", choices=["mlp", "unet"])
     ap.add_argument("--base-width", type=int, help="U-Net base width")
     ap.add_argument("--batch-size", type=int)
+    ap.add_argument("--precision", choices=["fp32", "bf16"], help="training precision (sampling keeps the params')")
     ap.add_argument("--split", default="val", help="problems to score: val (test is refused: probes decide)")
     ap.add_argument("--n-problems", type=int, default=200)
     ap.add_argument("--n-samples", type=int, default=10)
@@ -72,6 +73,7 @@ def main() -> None:
                 lr_schedule=args.lr_schedule,
                 warmup_steps=args.warmup_steps,
                 batch_size=args.batch_size,
+                precision=args.precision,
             ).items()
             if v is not None
         }
@@ -149,7 +151,9 @@ def main() -> None:
                     "steps": res["steps"],
                     "train_s": round(train_s, 1),
                     "sample_ms": round(1e3 * sample_s, 2),
-                    "train": tp.model_dump(include={"epochs", "lr", "lr_schedule", "warmup_steps"}),
+                    "train": tp.model_dump(
+                        include={"epochs", "lr", "lr_schedule", "warmup_steps", "batch_size", "precision"}
+                    ),
                     "denoiser": mp.denoiser,
                     "width": mp.mlp_width if mp.denoiser == "mlp" else mp.base_width,
                     "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
