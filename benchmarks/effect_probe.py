@@ -114,6 +114,7 @@ def main() -> None:
                 term=term,
                 violation_fn=problem.model_violation(norm) if constrained else None,
                 mu_curve=load_mu_curve(Path("gt") / args.problem) if constrained else None,
+                clip=norm.unit_bounds(x_tr),
             )
             t0 = time.perf_counter()
             trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr), tp, seed=seed)

@@ -29,9 +29,9 @@ def main() -> None:
             out,
             workers=params.solver.workers,
             cluster=cluster_address(),
-            **gen.model_dump(exclude={"max_iter", "tie_break"}),
+            **gen.model_dump(exclude={"max_iter", "tie_break", "normalisation"}),
         )
-        write_json(normalisation_from(problem, out).to_dict(), out / "normalisation.json")
+        write_json(normalisation_from(problem, out, kind=gen.normalisation).to_dict(), out / "normalisation.json")
         write_json(metrics, Path("metrics/generate") / f"{args.problem}.json")
         write_parquet(timings, Path("metrics/generate") / f"{args.problem}_timings.parquet")
         run.log_metrics(metrics)

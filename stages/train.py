@@ -62,6 +62,7 @@ def main() -> None:
         term=term,
         violation_fn=problem.model_violation(norm) if term else None,
         mu_curve=load_mu_curve(curve.parent) if term else None,
+        clip=norm.unit_bounds(x_tr),
     )
     uses_curve = loss.constrained and loss.opts.mu_mode == "curve"
     key = training_resume_key(

@@ -61,6 +61,11 @@ class GenerateParams(_Strict):
         description="second solve per optimum with t_f fixed: least control effort or smoothest controls "
         "among the optima of equal t_f (one solution per homotopy class); none = the min-t_f optimum as found",
     )
+    normalisation: Literal["box", "standard"] = Field(
+        "box",
+        description="how x is normalised for the model: box = the physical box to [-1, 1]; standard = "
+        "(x - mean) / std per component, fitted on the train split (the clip box stays the physical box)",
+    )
 
 
 class SampleSizeParams(_Strict):

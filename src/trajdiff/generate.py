@@ -11,7 +11,7 @@ import pyarrow as pa
 import torch
 
 from .io import write_parquet
-from .problems import FEASIBLE_TOL, Problem
+from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .solve import SolverSpec, solve_many
 
 SPLIT_OFFSETS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
@@ -221,10 +221,34 @@ def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray
     return x, p, sols.problem_id.to_numpy()
 
 
-def normalisation_from(problem: Problem, data_dir: Path):
-    """Normaliser with t_f's lower bound at the training data minimum (spec §1)."""
+NORMALISATIONS = ("box", "standard")
+STD_FLOOR = 1e-3  # the standard normaliser's std is floored at this fraction of the box width
+
+
+def normalisation_from(problem: Problem, data_dir: Path, *, kind: str = "box") -> Normaliser:
+    """The normaliser of a problem's data, fitted on the train split only.
+
+    The physical box has t_f in [the training data minimum (floored to 0.01), tf_filter] and controls in [-1, 1]
+    (spec §1). kind="box" maps that box to [-1, 1]; kind="standard" maps x to (x - mean) / std per component,
+    mean and std (ddof 0) of the training solutions, std floored at STD_FLOOR times the box width, with the box
+    kept as box_lo, box_hi (the clip box of sampling, the loss and projection).
+
+    Args:
+        problem: the problem; data_dir: its generate output; kind: "box" or "standard".
+    Returns:
+        Normaliser (x_lo, x_hi = mean -+ std for "standard").
+    Raises:
+        ValueError: an unknown kind.  RuntimeError: no training solutions.
+    """
+    if kind not in NORMALISATIONS:
+        raise ValueError(f"unknown normalisation {kind!r}; expected one of {NORMALISATIONS}")
     x, _, _ = load_split(problem, data_dir, "train")
     if not len(x):
         raise RuntimeError(f"no training solutions in {data_dir}: cannot fix the normalisation")
     tf_lo = float(np.floor(x[:, 0].min() * 100) / 100)
-    return problem.normaliser(min(tf_lo, problem.tf_filter - 0.1))
+    box = problem.normaliser(min(tf_lo, problem.tf_filter - 0.1))
+    if kind == "box":
+        return box
+    mean = x.mean(0)
+    std = np.maximum(x.std(0), STD_FLOOR * (box.x_hi - box.x_lo))
+    return Normaliser(mean - std, mean + std, box.y_lo, box.y_hi, box_lo=box.x_lo, box_hi=box.x_hi)

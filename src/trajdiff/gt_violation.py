@@ -25,6 +25,8 @@ def violation_curve(
 ) -> pd.DataFrame:
     """mu_GT[t] = E_eps V(clip(q_sample(x0, t)), y) for t = 0..K-1 (the paper's Eq. for mu_vio_GT).
 
+    clip: to the normaliser's box in normalised space (Normaliser.unit_bounds; [-1, 1] for the box normaliser).
+
     Args:
         x0: [M, D] physical training solutions; p: [M, P] their instance parameters.
         n_draws: noise draws per point and step (paper: 100, with M = 128).
@@ -34,6 +36,7 @@ def violation_curve(
     """
     z0 = torch.as_tensor(norm.x_to_unit(x0), dtype=torch.float32)
     pt = torch.as_tensor(p, dtype=torch.float32)
+    z_lo, z_hi = norm.unit_bounds(z0)
     M, D, K = z0.shape[0], z0.shape[1], schedule.n_steps
     rows = []
     chunks = range(0, K, steps_per_chunk)
@@ -44,7 +47,7 @@ def violation_curve(
         x = z0.expand(T, n_draws, M, D).reshape(-1, D)
         t = ts.repeat_interleave(n_draws * M)
         noise = torch.randn(x.shape, generator=generator)
-        xt = schedule.q_sample(x, t, noise).clamp(-1.0, 1.0)
+        xt = torch.clamp(schedule.q_sample(x, t, noise), z_lo, z_hi)
         phys = norm.x_from_unit(xt.double())
         with torch.no_grad():
             terms = problem.violation_terms(phys, pt.double().repeat(T * n_draws, 1))
@@ -105,7 +108,8 @@ def plot_corruption(
     """The paper's Figs. 5-6: one training trajectory at increasing noise, with its V."""
     z0 = torch.as_tensor(norm.x_to_unit(x0[None]), dtype=torch.float32).expand(len(steps), -1)
     t = torch.as_tensor(steps)
-    xt = schedule.q_sample(z0, t, torch.randn(z0.shape, generator=generator)).clamp(-1, 1)
+    z_lo, z_hi = norm.unit_bounds(z0)
+    xt = torch.clamp(schedule.q_sample(z0, t, torch.randn(z0.shape, generator=generator)), z_lo, z_hi)
     phys = norm.x_from_unit(xt.double())
     V = problem.violation(phys, torch.as_tensor(p, dtype=torch.float64).expand(len(steps), -1))
     axes = fig.subplots(1, len(steps))

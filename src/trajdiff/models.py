@@ -39,9 +39,12 @@ def load_normaliser(data_dir: Path) -> Normaliser:
 
 
 def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x in [-1, 1] [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions."""
+    """(x normalised and clipped to the box [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions.
+
+    The box is norm.unit_bounds(): [-1, 1] for the box normaliser, the physical box's image for the standard one.
+    """
     x, p, _ = load_split(problem, data_dir, split)
-    xu = np.clip(norm.x_to_unit(x), -1.0, 1.0)
+    xu = np.clip(norm.x_to_unit(x), *norm.unit_bounds())
     yu = norm.y_to_unit(problem.condition_features(p))
     return torch.as_tensor(xu, dtype=torch.float32), torch.as_tensor(yu, dtype=torch.float32)
 

@@ -44,9 +44,9 @@ def project(
     """Minimise V in the model's normalised box with Adam, every sample on its own, all of them at once.
 
     Each sample z = x_to_unit(x) takes up to `steps` Adam steps (Kingma & Ba, 2015, Alg. 1) on V(x_from_unit(z), p),
-    is clipped to [-1, 1] after each step, and stops (keeps its z, its moments freeze) once V < stop_below,
-    so a feasible sample is not moved further than it needs to be. Samples already below stop_below are
-    returned unchanged; steps=0 returns x bit for bit.
+    is clipped to the normalised box (Normaliser.unit_bounds; [-1, 1] for the box normaliser) after each step,
+    and stops (keeps its z, its moments freeze) once V < stop_below, so a feasible sample is not moved further
+    than it needs to be. Samples already below stop_below are returned unchanged; steps=0 returns x bit for bit.
 
     Args:
         x: samples, physical [M, D]; p: their problems' parameters [M, P]; steps: Adam steps at most;
@@ -84,7 +84,8 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
         with torch.no_grad():
             v = problem.violation(x, p)
         return x.numpy(), v.numpy(), np.zeros(len(x), np.int64)
-    z = norm.x_to_unit(x).clamp(-1.0, 1.0)
+    z_lo, z_hi = norm.unit_bounds(x)
+    z = torch.clamp(norm.x_to_unit(x), z_lo, z_hi)
     m, s = torch.zeros_like(z), torch.zeros_like(z)
     taken = torch.zeros(len(z), dtype=torch.int64)
     b1, b2 = betas
@@ -101,7 +102,7 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
         taken += active[:, 0].long()
         k = taken.clamp(min=1)[:, None].double()
         step = lr * (m / (1 - b1**k)) / ((s / (1 - b2**k)).sqrt() + eps)
-        z = torch.where(active, (z - step).clamp(-1.0, 1.0), z)
+        z = torch.where(active, torch.clamp(z - step, z_lo, z_hi), z)
     x_out = norm.x_from_unit(z)
     # Samples that never moved keep their exact input (clamping and the affine round trip are not exact).
     x_out = torch.where((taken == 0)[:, None], x, x_out)

@@ -38,6 +38,7 @@ def model_samples(
     """
     y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
     y = y.repeat_interleave(n_samples, 0).to(device)
+    clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)
     out, wall = [], 0.0
     for i in range(0, len(y), cfg.batch_size):
         yb = y[i : i + cfg.batch_size]
@@ -55,6 +56,7 @@ def model_samples(
             ddim_steps=cfg.ddim_steps,
             precision=cfg.precision,
             progress=progress,
+            clip=clip,
         )
         if xb.is_cuda:
             torch.cuda.synchronize()
@@ -67,9 +69,17 @@ def model_samples(
 def uniform_samples(
     problem: Problem, norm: Normaliser, n_problems: int, n_samples: int, generator: torch.Generator
 ) -> np.ndarray:
-    """The paper's uniform baseline: x uniform in the normalised box, mapped to physical units."""
-    z = torch.rand(n_problems * n_samples, problem.x_dim, generator=generator, dtype=torch.float64) * 2 - 1
-    return norm.x_from_unit(z).numpy()
+    """The paper's uniform baseline: x uniform in the physical box, drawn in normalised space and mapped back.
+
+    z = z_lo + u (z_hi - z_lo), u ~ U[0, 1) per component, with (z_lo, z_hi) = norm.unit_bounds(); for the box
+    normaliser z_hi - z_lo == 2 and z_lo == -1 exactly, so z == u * 2 - 1 bit for bit.
+
+    Returns:
+        x [n_problems * n_samples, D] physical.
+    """
+    u = torch.rand(n_problems * n_samples, problem.x_dim, generator=generator, dtype=torch.float64)
+    z_lo, z_hi = norm.unit_bounds(u)
+    return norm.x_from_unit(z_lo + u * (z_hi - z_lo)).numpy()
 
 
 def samples_table(

@@ -5,7 +5,7 @@ from dataclasses import dataclass, fields
 import torch
 import torch.nn.functional as F
 
-from .schedule import _check_prediction
+from .schedule import _check_prediction, clip_box
 
 MU_MODES = ("curve", "per_sample")
 
@@ -77,12 +77,14 @@ def _checked_curve(mu_curve, K, like):
     return mu_curve
 
 
-def one_step_violation(model, schedule, x_t, t, y, out, z, violation_fn, opts, prediction):
-    """V of the one-step reverse sample x~_{t-1} of the rows given (paper Eq. reverse sample), clipped to [-1, 1].
+def one_step_violation(model, schedule, x_t, t, y, out, z, violation_fn, opts, prediction, clip=None):
+    """V of the one-step reverse sample x~_{t-1} of the rows given (paper Eq. reverse sample), clipped to the box.
 
     Paper: reuse the conditional prediction `out` of the L_diff pass, variance opts.vio_variance. guided=True is
     the authors' variant: two extra passes (conditional and null), (s + 1) out_c - s out_u CFG-rescaled, then the
     posterior variance and clipped x0 as in their p_sample.
+    Args:
+        clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
     Returns:
         V [n], differentiable through the network.
     """
@@ -96,7 +98,7 @@ def one_step_violation(model, schedule, x_t, t, y, out, z, violation_fn, opts, p
         variance, clip_x0 = opts.vio_variance, False
     eps = schedule.predict_eps(x_t, t, out, prediction)
     # x~_{t-1} = 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps) + sigma_t z, clipped to the data box
-    x_prev = schedule.reverse_step(x_t, t, eps, z, variance=variance, clip_x0=clip_x0).clamp(-1.0, 1.0)
+    x_prev = clip_box(schedule.reverse_step(x_t, t, eps, z, variance=variance, clip_x0=clip_x0, clip=clip), clip)
     return violation_fn(x_prev, y)
 
 
@@ -106,17 +108,18 @@ def mu_from_curve(mu_curve, t_mu):
 
 
 @torch.no_grad()
-def mu_per_sample(schedule, x0, t_mu, noise, y, violation_fn):
-    """mu_GT of each row: mean V over M forward samples q(x_{t_mu} | x0) of its own x0, clipped to [-1, 1].
+def mu_per_sample(schedule, x0, t_mu, noise, y, violation_fn, clip=None):
+    """mu_GT of each row: mean V over M forward samples q(x_{t_mu} | x0) of its own x0, clipped to the box.
 
     Args:
         x0: [n, D]; t_mu: [n]; noise: [n, M, D] standard normal draws; y: [n, d_y].
+        clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
     Returns:
         [n] (no gradient).
     """
     n, M, D = noise.shape
     x_gt = schedule.q_sample(x0.repeat_interleave(M, 0), t_mu.repeat_interleave(M), noise.reshape(n * M, D))
-    return violation_fn(x_gt.clamp(-1.0, 1.0), y.repeat_interleave(M, 0)).view(n, M).mean(1)
+    return violation_fn(clip_box(x_gt, clip), y.repeat_interleave(M, 0)).view(n, M).mean(1)
 
 
 def hybrid_loss(
@@ -131,6 +134,7 @@ def hybrid_loss(
     violation_fn=None,
     mu_curve=None,
     options: ViolationTermOptions | None = None,
+    clip=None,
     **term,
 ):
     """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term.
@@ -151,6 +155,7 @@ def hybrid_loss(
         violation_fn: (x_norm [n, D], y [n, d_y]) -> V [n], differentiable; None gives the vanilla loss.
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
         options: ViolationTermOptions built once (HybridLoss does), or
+        clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
         **term: its fields as keywords (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
     Returns:
         dict of scalar tensors: loss, l_diff, l_vio (mean raw V over kept rows), ratio_mean (mean V / mu),
@@ -183,13 +188,13 @@ def hybrid_loss(
     if not bool(keep.any()):
         return vanilla
     v = one_step_violation(
-        model, schedule, x_t[keep], t[keep], y[keep], out[keep], z[keep], violation_fn, opts, prediction
+        model, schedule, x_t[keep], t[keep], y[keep], out[keep], z[keep], violation_fn, opts, prediction, clip
     )
     t_mu = (t[keep] - opts.mu_lag).clamp_min(0)
     if opts.mu_mode == "curve":
         mu = mu_from_curve(mu_curve, t_mu)
     else:
-        mu = mu_per_sample(schedule, x0[keep], t_mu, mu_noise[keep], y[keep], violation_fn)
+        mu = mu_per_sample(schedule, x0[keep], t_mu, mu_noise[keep], y[keep], violation_fn, clip)
     ratio = v / mu.clamp_min(opts.mu_floor)
     ratio_mean = ratio.mean()
     return dict(
@@ -210,11 +215,20 @@ class HybridLoss:
     Args:
         schedule: DDPMSchedule.  prediction: "eps" or "v".  p_uncond: condition-dropout probability.
         violation_fn, mu_curve: as in hybrid_loss (None: the vanilla DDPM loss).
+        clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
         **term: ViolationTermOptions of the violation term.
     """
 
     def __init__(
-        self, schedule, *, prediction: str = "eps", p_uncond: float = 0.1, violation_fn=None, mu_curve=None, **term
+        self,
+        schedule,
+        *,
+        prediction: str = "eps",
+        p_uncond: float = 0.1,
+        violation_fn=None,
+        mu_curve=None,
+        clip=None,
+        **term,
     ):
         _check_prediction(prediction)
         if term and violation_fn is None:
@@ -224,10 +238,17 @@ class HybridLoss:
             raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
         self.schedule, self.violation_fn, self.mu_curve = schedule, violation_fn, mu_curve
         self.prediction, self.p_uncond, self.opts = prediction, p_uncond, opts
+        self.clip = None if clip is None else tuple(torch.as_tensor(b, dtype=torch.float32) for b in clip)
 
     @classmethod
-    def from_params(cls, schedule, *, prediction: str, p_uncond: float, term=None, violation_fn=None, mu_curve=None):
-        """From config params: term = config.ViolationTermParams of the arm, or None for the plain loss."""
+    def from_params(
+        cls, schedule, *, prediction: str, p_uncond: float, term=None, violation_fn=None, mu_curve=None, clip=None
+    ):
+        """From config params: term = config.ViolationTermParams of the arm, or None for the plain loss.
+
+        clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), None for [-1, 1]; only the violation
+        term clips, so the plain loss ignores it.
+        """
         if term is None:
             return cls(schedule, prediction=prediction, p_uncond=p_uncond)
         return cls(
@@ -236,6 +257,7 @@ class HybridLoss:
             p_uncond=p_uncond,
             violation_fn=violation_fn,
             mu_curve=mu_curve,
+            clip=clip,
             **term.model_dump(),
         )
 
@@ -244,9 +266,11 @@ class HybridLoss:
         return self.violation_fn is not None
 
     def to(self, device) -> "HybridLoss":
-        """Move the mu_GT curve (if any) to `device`; returns self."""
+        """Move the mu_GT curve and the clip box (if any) to `device`; returns self."""
         if self.mu_curve is not None:
             self.mu_curve = torch.as_tensor(self.mu_curve, dtype=torch.float32).to(device)
+        if self.clip is not None:
+            self.clip = tuple(b.to(device) for b in self.clip)
         return self
 
     def __call__(self, model, x0, y, *, generator) -> dict:
@@ -262,4 +286,5 @@ class HybridLoss:
             prediction=self.prediction,
             p_uncond=self.p_uncond,
             options=self.opts,
+            clip=self.clip,
         )

@@ -4,7 +4,7 @@ import torch
 
 from .losses import _randn, cfg_combine
 from .precision import AutocastModel
-from .schedule import _check_prediction
+from .schedule import _check_prediction, clip_box
 
 
 def guided_output(model, x, t, y, *, guidance, rescale=0.0):
@@ -56,13 +56,14 @@ def sample(
     variance="beta",
     progress=False,
     precision="fp32",
+    clip=None,
 ):
     """Draw one sample per condition row.
 
     ddpm: from x_{K-1} ~ N(0, I), for t = K-1 .. 0 apply the paper's reverse step with the guided noise
     eps_bar = (w + 1) eps(x, t, y) - w eps(x, t, null) (paper Eq. guided noise predictor), sigma_t^2 = beta_t
     (variance="beta", the paper) or the posterior variance ("posterior", the authors). With clip_x0 the mean is the
-    posterior mean of the clean estimate clipped to [-1, 1] (authors' code); without, the paper's formula verbatim.
+    posterior mean of the clean estimate clipped to the box (authors' code); without, the paper's formula verbatim.
     ddim: deterministic DDIM (eta = 0) over `ddim_steps` steps of the same K-step schedule; with clip_x0 the noise
     is re-derived from the clipped clean estimate.
 
@@ -74,8 +75,9 @@ def sample(
         x_dim: D.  prediction: "eps" or "v", what the model outputs.  guidance: w.  rescale: CFG-rescale phi.
         progress: False, True (tqdm) or a callable progress(i, total).
         precision: "fp32", "bf16" or "fp16" (CUDA): the network under autocast, the update in fp32.
+        clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
     Returns:
-        [B, D] samples clipped to [-1, 1].
+        [B, D] samples clipped to the box.
     """
     _check_prediction(prediction)
     if sampler not in ("ddpm", "ddim"):
@@ -90,8 +92,8 @@ def sample(
                 x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction
             )
             noise = _randn((B, x_dim), generator, dev) if step > 0 else None
-            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0)
-        return x.clamp(-1.0, 1.0)
+            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip)
+        return clip_box(x, clip)
 
     times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]
     for step, step_next in _progress(list(zip(times[:-1], times[1:])), progress, ddim_steps):
@@ -99,7 +101,7 @@ def sample(
         out = guided_output(model, x, t, y, guidance=guidance, rescale=rescale)
         x0 = schedule.predict_x0(x, t, out, prediction)
         if clip_x0:
-            x0 = x0.clamp(-1.0, 1.0)
+            x0 = clip_box(x0, clip)
             eps = schedule.eps_from_x0(x, t, x0)
         else:
             eps = schedule.predict_eps(x, t, out, prediction)
@@ -107,4 +109,4 @@ def sample(
             x = x0
         else:  # x_{t'} = sqrt(abar_{t'}) x0 + sqrt(1 - abar_{t'}) eps
             x = schedule.sqrt_alpha_bars[step_next] * x0 + schedule.sqrt_one_minus_alpha_bars[step_next] * eps
-    return x.clamp(-1.0, 1.0)
+    return clip_box(x, clip)

@@ -18,6 +18,20 @@ def cosine_beta_schedule(n_steps, s=0.008):
     return torch.clip(1 - f[1:] / f[:-1], 0, 0.999)
 
 
+def clip_box(x, clip=None):
+    """x clipped to the normalised box: clip = (lo, hi) tensors [D] broadcast over rows, or None for [-1, 1].
+
+    Args:
+        x: [..., D].  clip: (lo [D], hi [D]) tensors or arrays (taken in x's dtype and device), or None.
+    Returns:
+        [..., D] of x's dtype; with clip=None exactly x.clamp(-1.0, 1.0).
+    """
+    if clip is None:
+        return x.clamp(-1.0, 1.0)
+    lo, hi = (torch.as_tensor(b, dtype=x.dtype, device=x.device) for b in clip)
+    return torch.clamp(x, lo, hi)
+
+
 def _check_prediction(prediction):
     if prediction not in PREDICTIONS:
         raise ValueError(f"unknown prediction {prediction!r}; expected one of {PREDICTIONS}")
@@ -139,24 +153,25 @@ class DDPMSchedule:
         """
         return self._at(self.posterior_mean_coef1, t, x_t) * x0_hat + self._at(self.posterior_mean_coef2, t, x_t) * x_t
 
-    def reverse_step(self, x_t, t, eps_hat, noise, *, variance="beta", clip_x0=False):
+    def reverse_step(self, x_t, t, eps_hat, noise, *, variance="beta", clip_x0=False, clip=None):
         """One ancestral step x_t -> x_{t-1}, paper Eq. (reverse sample):
 
             x_{t-1} = 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps_hat) + sigma_t z,
 
         with sigma_t^2 = beta_t (variance="beta", the paper) or the posterior variance
         beta_t (1 - abar_{t-1}) / (1 - abar_t) (variance="posterior", the authors' code). With clip_x0=True
-        the mean is instead the posterior mean of the clean estimate clipped to [-1, 1] (authors' code).
+        the mean is instead the posterior mean of the clean estimate clipped to the box `clip` (authors' code).
         Rows with t == 0 get no noise, so they return the clean estimate.
 
         Args:
             x_t: [B, D].  t: [B] long.  eps_hat: [B, D] (guided or conditional) noise prediction.
             noise: [B, D] standard normal z, or None for the mean only.
+            clip: (lo, hi) tensors [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
         Returns:
             [B, D] x_{t-1}.
         """
         if clip_x0:
-            x0_hat = self.predict_x0(x_t, t, eps_hat, "eps").clamp(-1.0, 1.0)
+            x0_hat = clip_box(self.predict_x0(x_t, t, eps_hat, "eps"), clip)
             mean = self.posterior_mean(x0_hat, x_t, t)
         else:
             coef = self._at(self.betas, t, x_t) / self._at(self.sqrt_one_minus_alpha_bars, t, x_t)

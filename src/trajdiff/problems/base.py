@@ -21,29 +21,65 @@ def point_label(pt) -> str:
     return f"({float(pt[0]):.1f}, {float(pt[1]):.1f})"
 
 
+X_KEYS = ("x_lo", "x_hi", "y_lo", "y_hi")
+BOX_KEYS = ("box_lo", "box_hi")
+
+
 @dataclass(frozen=True)
 class Normaliser:
-    """Affine maps x <-> [-1, 1] and physical parameters -> condition y in [0, 1].
+    """Affine maps x <-> normalised z and physical parameters -> condition y in [0, 1].
+
+    z = 2 (x - x_lo) / (x_hi - x_lo) - 1 per component: the box normaliser has x_lo, x_hi = the physical box (z in
+    [-1, 1]); the standard one has x_lo, x_hi = mean -+ std (z = (x - mean) / std) and box_lo, box_hi = the box.
 
     Attributes:
-        x_lo, x_hi: per-component bounds of x, shape [D].
+        x_lo, x_hi: per-component points mapped to -1 and +1, shape [D].
         y_lo, y_hi: per-component bounds of the condition vector, shape [d_y].
+        box_lo, box_hi: physical bounds every sample must respect, shape [D]; None: x_lo, x_hi.
     """
 
     x_lo: np.ndarray
     x_hi: np.ndarray
     y_lo: np.ndarray
     y_hi: np.ndarray
+    box_lo: np.ndarray | None = None
+    box_hi: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.box_lo is None:
+            object.__setattr__(self, "box_lo", self.x_lo)
+        if self.box_hi is None:
+            object.__setattr__(self, "box_hi", self.x_hi)
+
+    @property
+    def is_box(self) -> bool:
+        """True when the clip box is the x bounds themselves (z in [-1, 1]: the box normaliser)."""
+        return bool(np.array_equal(self.box_lo, self.x_lo) and np.array_equal(self.box_hi, self.x_hi))
 
     def x_to_unit(self, x):
-        """Physical x [..., D] -> normalised [-1, 1] (numpy or torch)."""
+        """Physical x [..., D] -> normalised z (numpy or torch); [-1, 1] for the box normaliser."""
         lo, hi = self._like(x, self.x_lo), self._like(x, self.x_hi)
         return 2.0 * (x - lo) / (hi - lo) - 1.0
 
     def x_from_unit(self, z):
-        """Normalised [-1, 1] [..., D] -> physical x (numpy or torch)."""
+        """Normalised z [..., D] -> physical x (numpy or torch)."""
         lo, hi = self._like(z, self.x_lo), self._like(z, self.x_hi)
         return lo + (z + 1.0) * 0.5 * (hi - lo)
+
+    def unit_bounds(self, ref=None):
+        """The clip box in normalised space, (x_to_unit(box_lo), x_to_unit(box_hi)), computed in float64.
+
+        Exactly -1 and +1 for the box normaliser (2 (hi - lo) / (hi - lo) - 1 == 1 in floating point).
+
+        Args:
+            ref: a tensor whose dtype and device the bounds take; None gives float64 numpy arrays.
+        Returns:
+            (z_lo, z_hi), each shape [D].
+        """
+        z_lo, z_hi = self.x_to_unit(np.asarray(self.box_lo)), self.x_to_unit(np.asarray(self.box_hi))
+        if ref is None:
+            return z_lo, z_hi
+        return self._like(ref, z_lo), self._like(ref, z_hi)
 
     def y_to_unit(self, y):
         """Condition features in physical units [..., d_y] -> [0, 1]."""
@@ -62,11 +98,15 @@ class Normaliser:
         return arr
 
     def to_dict(self) -> dict[str, list[float]]:
-        return {k: getattr(self, k).tolist() for k in ("x_lo", "x_hi", "y_lo", "y_hi")}
+        """JSON-able dict: exactly the x and y keys for the box normaliser, plus box_lo, box_hi otherwise."""
+        keys = X_KEYS if self.is_box else X_KEYS + BOX_KEYS
+        return {k: np.asarray(getattr(self, k)).tolist() for k in keys}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Normaliser:
-        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ("x_lo", "x_hi", "y_lo", "y_hi")})
+        """The inverse of to_dict; a dict without box_lo, box_hi (the older format) has the box x_lo, x_hi."""
+        keys = X_KEYS + tuple(k for k in BOX_KEYS if k in d)
+        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in keys})
 
 
 @dataclass
