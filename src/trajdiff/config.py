@@ -168,7 +168,7 @@ class ProjectionParams(_Strict):
     """Sampling-time terminal projection (the *_proj arms): Adam on V in the normalised box, per sample."""
 
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
-    lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised box [-1, 1]")
+    lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised space (the box [-1, 1] by default)")
     batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
 
 
