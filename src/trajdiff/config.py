@@ -61,6 +61,11 @@ class GenerateParams(_Strict):
         description="second solve per optimum with t_f fixed: least control effort or smoothest controls "
         "among the optima of equal t_f (one solution per homotopy class); none = the min-t_f optimum as found",
     )
+    normalisation: Literal["box", "standard"] = Field(
+        "box",
+        description="how x is normalised for the model: box = the physical box to [-1, 1]; standard = "
+        "(x - mean) / std per component, fitted on the train split (the clip box stays the physical box)",
+    )
 
 
 class SampleSizeParams(_Strict):
@@ -186,7 +191,7 @@ class ProjectionParams(_Strict):
     """Sampling-time terminal projection (the *_proj arms): Adam on V in the normalised box, per sample."""
 
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
-    lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised box [-1, 1]")
+    lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised space (the box [-1, 1] by default)")
     batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
 
 
