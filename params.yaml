@@ -28,8 +28,22 @@ model:
   mlp_blocks: 4
   cond_hidden: [256, 512]
   null_token: learned
-train: {epochs: 220, batch_size: 256, lr: 0.001, lr_schedule: cosine, warmup_steps: 0, lr_min_ratio: 0.0,
-  grad_clip: 1.0, precision: fp32, ema_decay: 0.995, p_uncond: 0.1, log_every: 25, val_every: 20, checkpoint_every_epochs: 20}
+train:
+  epochs: 220
+  batch_size: 256
+  lr: 0.001
+  lr_schedule: cosine
+  warmup_steps: 0
+  lr_min_ratio: 0.0
+  grad_clip: 1.0
+  precision: fp32
+  ema_decay: 0.995
+  p_uncond: 0.1
+  log_every: 25
+  val_every: 20
+  checkpoint_every_epochs: 20
+  per_problem:
+    twocar: {epochs: 660}
 loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,

@@ -41,9 +41,12 @@ def main() -> None:
         choices=["bf16", "none"],
         help="also time the constrained step at this autocast precision (none: skip)",
     )
+    ap.add_argument("--batches", nargs="+", type=int, default=[256, 1024], help="batch sizes to time")
+    ap.add_argument("--denoiser", choices=["mlp", "unet"], help="override the profile's denoiser")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    mp = ModelParams(**render_profile(args.profile)["model"])
+    raw = render_profile(args.profile)["model"]
+    mp = ModelParams(**{**raw, **({"denoiser": args.denoiser} if args.denoiser else {})})
     size = f"width {mp.mlp_width} x {mp.mlp_blocks}" if mp.denoiser == "mlp" else mp.base_width
     print(f"model: {mp.denoiser} ({size}), prediction {mp.prediction}, {args.threads} threads")
     amp = args.precision != "none"
@@ -59,7 +62,7 @@ def main() -> None:
         schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
         mu = torch.full((mp.diffusion_steps,), 1.0)
         _, p = problem.sample_instances(1024, 0)
-        for batch in (256, 1024):
+        for batch in args.batches:
             x = torch.rand(batch, problem.x_dim) * 2 - 1
             y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p[:batch])), dtype=torch.float32)
             # interleave the two so machine load hits both alike

@@ -42,6 +42,8 @@ train:
   log_every: 25
   val_every: 20
   checkpoint_every_epochs: 20
+  per_problem:                # overrides for one problem; two-car: 3x the epochs (its models underfit:
+    twocar: {epochs: 660}     # README, How the recipe was decided)
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}

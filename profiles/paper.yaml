@@ -5,7 +5,7 @@ generate:
 solver: {workers: 16}
 gt_violation: {n_points: 128, n_draws: 100}
 model: {denoiser: unet, prediction: eps, base_width: 128, mults: [4, 4, 8]}
-train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant}   # the authors: constant lr
+train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant, per_problem: {twocar: {epochs: 200}}}   # the authors: constant lr
 sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 10}
   twocar: {n_test_problems: 500, n_samples: 10, n_val_problems: 500, n_val_samples: 10}

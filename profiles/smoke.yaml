@@ -4,7 +4,7 @@ generate:
   twocar: {n_train: 12, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
 gt_violation: {n_points: 16, n_draws: 4}
 model: {mlp_width: 64, mlp_blocks: 2, base_width: 8, cond_hidden: [32, 64]}
-train: {epochs: 2, batch_size: 32, log_every: 5, val_every: 1, checkpoint_every_epochs: 1}
+train: {epochs: 2, batch_size: 32, log_every: 5, val_every: 1, checkpoint_every_epochs: 1, per_problem: {twocar: {epochs: 2}}}
 sample_sizes:
   tabletop: {n_test_problems: 6, n_samples: 4, n_val_problems: 6, n_val_samples: 2}
   twocar: {n_test_problems: 6, n_samples: 4, n_val_problems: 6, n_val_samples: 2}

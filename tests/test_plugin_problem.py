@@ -34,6 +34,7 @@ def _dint_params() -> dict:
     raw["sample_sizes"] = {"dint": {"n_test_problems": 3, "n_samples": 2, "n_val_problems": 4, "n_val_samples": 2}}
     raw["warmstart"] = {"dint": {"n_problems": 2, "n_samples": 2, "order_seed": 0}}
     raw["sampling"]["guidance"] = {"dint": 1.0}
+    raw["train"]["per_problem"] = {}  # the profile's overrides name problems this project does not have
     return raw
 
 
