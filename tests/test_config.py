@@ -166,11 +166,7 @@ def test_arm_and_runtime_sections_are_checked(edit, needle):
     ],
 )
 def test_per_problem_train_overrides_are_checked(per_problem, needle):
-    raw = render_profile("smoke")
-    raw["train"]["per_problem"] = per_problem
-    with pytest.raises(ParamsError) as err:
-        validate(raw)
-    assert needle in str(err.value)
+    test_arm_and_runtime_sections_are_checked(lambda r: r["train"].update(per_problem=per_problem), needle)
 
 
 def test_per_problem_train_overrides_apply_to_their_problem_only():

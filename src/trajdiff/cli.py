@@ -14,48 +14,29 @@ from .config import PROFILES, ParamsError, write_profile
 logger = logging.getLogger(__name__)
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {n}")
-    return n
+def _bounded(kind, minimum, *, inclusive: bool = True):
+    """An argparse type: a finite `kind` (int or float) >= minimum (> minimum when not inclusive)."""
+    op = ">=" if inclusive else ">"
+    what = "an integer" if kind is int else "a number"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} {op} {minimum}, got {text!r}") from None
+        ok = value >= minimum if inclusive else value > minimum
+        if not (ok and math.isfinite(value)):
+            finite_what = what if kind is int else "a finite number"
+            raise argparse.ArgumentTypeError(f"expected {finite_what} {op} {minimum}, got {text}")
+        return value
+
+    return parse
 
 
-def _nonnegative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {n}")
-    return n
-
-
-def _positive_float(text: str) -> float:
-    """argparse type: a finite float > 0."""
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (x > 0 and math.isfinite(x)):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
-    return x
-
-
-def _weight(text: str) -> float:
-    """argparse type: a finite float >= 0."""
-    try:
-        w = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (w >= 0 and math.isfinite(w)):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text}")
-    return w
+_positive_int = _bounded(int, 1)
+_nonnegative_int = _bounded(int, 0)
+_positive_float = _bounded(float, 0, inclusive=False)
+_weight = _bounded(float, 0)
 
 
 UNIFORM = "uniform"  # --model value: uniform random guesses instead of a model

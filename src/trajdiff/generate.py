@@ -128,8 +128,8 @@ def generate(
             "kept": kept,
         }
     )
-    tie_break = np.array([r.tie_break for r in results])
     if spec.tie_break != "none":  # the second phase's status per start ("" where phase 1 failed)
+        tie_break = np.array([r.tie_break for r in results])
         attempts = attempts.append_column("tie_break_status", pa.array(tie_break.tolist(), pa.string()))
     sel = np.flatnonzero(kept)
     solutions = pa.table(
