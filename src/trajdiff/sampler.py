@@ -9,6 +9,7 @@ import pyarrow as pa
 import torch
 
 from .config import SamplingParams
+from .diffusion.guidance import ViolationGuidance
 from .diffusion.sampling import sample
 from .problems import Normaliser, Problem
 
@@ -26,12 +27,15 @@ def model_samples(
     generator: torch.Generator,
     device="cpu",
     progress: bool = True,
+    guide: dict | None = None,
 ) -> tuple[np.ndarray, float]:
     """n_samples per problem from the model, batched across problems.
 
     Args:
         p: [n_problems, P] physical parameters of the unseen problems.
         cfg: the sampling params; cfg.guidance[problem.name] is the CFG weight w.
+        guide: violation guidance of the last reverse steps, {"last_steps", "scale", "max_move"}
+            (diffusion.guidance.ViolationGuidance, on this problem's V), or None.
     Returns:
         x [n_problems * n_samples, D] physical (problem-major order) and the sampling
         wall time per sample (batch time / batch size, summed over batches).
@@ -39,6 +43,7 @@ def model_samples(
     y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
     y = y.repeat_interleave(n_samples, 0).to(device)
     clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)
+    vg = ViolationGuidance(problem.model_violation(norm), **guide) if guide else None
     out, wall = [], 0.0
     for i in range(0, len(y), cfg.batch_size):
         yb = y[i : i + cfg.batch_size]
@@ -57,6 +62,7 @@ def model_samples(
             precision=cfg.precision,
             progress=progress,
             clip=clip,
+            guide=vg,
         )
         if xb.is_cuda:
             torch.cuda.synchronize()

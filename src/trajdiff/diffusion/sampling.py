@@ -2,6 +2,7 @@
 
 import torch
 
+from .guidance import ViolationGuidance
 from .losses import _randn, cfg_combine
 from .precision import AutocastModel
 from .schedule import _check_prediction, clip_box
@@ -57,6 +58,7 @@ def sample(
     progress=False,
     precision="fp32",
     clip=None,
+    guide: ViolationGuidance | None = None,
 ):
     """Draw one sample per condition row.
 
@@ -76,12 +78,16 @@ def sample(
         progress: False, True (tqdm) or a callable progress(i, total).
         precision: "fp32", "bf16" or "fp16" (CUDA): the network under autocast, the update in fp32.
         clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
+        guide: violation guidance of the last reverse steps (ddpm only), or None; an inactive guide (0 steps or
+            scale 0) leaves the samples bit for bit as without it.
     Returns:
         [B, D] samples clipped to the box.
     """
     _check_prediction(prediction)
     if sampler not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
+    if guide is not None and guide.active and sampler != "ddpm":
+        raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={sampler!r}")
     B, dev, K = y.shape[0], y.device, schedule.n_steps
     model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
@@ -92,7 +98,13 @@ def sample(
                 x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction
             )
             noise = _randn((B, x_dim), generator, dev) if step > 0 else None
-            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip)
+            shift = None
+            if guide is not None and guide.applies(step):
+                x0 = schedule.predict_x0(x, t, eps, "eps")
+                shift = guide.mean_shift(clip_box(x0, clip) if clip_x0 else x0, y, schedule.noise_std(t, x, variance))
+            x = schedule.reverse_step(
+                x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift
+            )
         return clip_box(x, clip)
 
     times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]

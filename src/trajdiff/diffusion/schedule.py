@@ -153,7 +153,18 @@ class DDPMSchedule:
         """
         return self._at(self.posterior_mean_coef1, t, x_t) * x0_hat + self._at(self.posterior_mean_coef2, t, x_t) * x_t
 
-    def reverse_step(self, x_t, t, eps_hat, noise, *, variance="beta", clip_x0=False, clip=None):
+    def noise_std(self, t, x, variance="beta"):
+        """sigma_t of the reverse step per row, shaped to broadcast against x: sqrt(beta_t) ("beta", the paper) or
+        the posterior std sqrt(beta_t (1 - abar_{t-1}) / (1 - abar_t)) ("posterior", the authors' code)."""
+        if variance == "beta":
+            var = self.betas
+        elif variance == "posterior":
+            var = self.posterior_variance
+        else:
+            raise ValueError(f"unknown variance {variance!r}; expected 'beta' or 'posterior'")
+        return self._at(var.sqrt(), t, x)
+
+    def reverse_step(self, x_t, t, eps_hat, noise, *, variance="beta", clip_x0=False, clip=None, mean_shift=None):
         """One ancestral step x_t -> x_{t-1}, paper Eq. (reverse sample):
 
             x_{t-1} = 1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps_hat) + sigma_t z,
@@ -167,6 +178,8 @@ class DDPMSchedule:
             x_t: [B, D].  t: [B] long.  eps_hat: [B, D] (guided or conditional) noise prediction.
             noise: [B, D] standard normal z, or None for the mean only.
             clip: (lo, hi) tensors [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
+            mean_shift: [B, D] subtracted from the mean before the noise is added (guidance.ViolationGuidance),
+                or None.
         Returns:
             [B, D] x_{t-1}.
         """
@@ -176,13 +189,9 @@ class DDPMSchedule:
         else:
             coef = self._at(self.betas, t, x_t) / self._at(self.sqrt_one_minus_alpha_bars, t, x_t)
             mean = (x_t - coef * eps_hat) / self._at(self.sqrt_alphas, t, x_t)
+        if mean_shift is not None:
+            mean = mean - mean_shift
         if noise is None:
             return mean
-        if variance == "beta":
-            var = self.betas
-        elif variance == "posterior":
-            var = self.posterior_variance
-        else:
-            raise ValueError(f"unknown variance {variance!r}; expected 'beta' or 'posterior'")
         nonzero = (t > 0).to(x_t.dtype).view(-1, *([1] * (x_t.dim() - 1)))  # no noise where t == 0
-        return mean + nonzero * self._at(var.sqrt(), t, x_t) * noise
+        return mean + nonzero * self.noise_std(t, x_t, variance) * noise
