@@ -102,9 +102,7 @@ def sample(
             if guide is not None and guide.applies(step):
                 x0 = schedule.predict_x0(x, t, eps, "eps")
                 shift = guide.mean_shift(clip_box(x0, clip) if clip_x0 else x0, y, schedule.noise_std(t, x, variance))
-            x = schedule.reverse_step(
-                x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift
-            )
+            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift)
         return clip_box(x, clip)
 
     times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]
