@@ -136,6 +136,9 @@ def test_make_params_two_car_obstacle_on_a_car_start():
         ("--project-lr", "0"),
         ("--project-lr", "-0.1"),
         ("--project-lr", "inf"),
+        ("--guide-steps", "-2"),
+        ("--guide-scale", "0"),
+        ("--guide-max-move", "nan"),
     ],
 )
 def test_cli_rejects_bad_counts_with_a_message(flag, value, capsys):
@@ -211,3 +214,15 @@ def test_cli_prints_the_feasibility_before_any_solve(capsys):
     out = capsys.readouterr().out
     assert re.search(r"before any solve: [0-2]/2 candidates feasible .* \(300 Adam steps at most, lr 0.03", out)
     assert "distinct optima from" in out
+
+
+@pytest.mark.parametrize("extra", [[], ["--model", "some.pt", "--sampler", "ddim"]])
+def test_cli_refuses_guidance_without_a_model_or_with_ddim(extra, tmp_path, caplog):
+    from trajdiff.cli import main
+
+    if extra:
+        (tmp_path / "some.pt").write_bytes(b"")
+        extra = ["--model", str(tmp_path / "some.pt"), *extra[2:]]
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    code = main(["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--guide-steps", "20", *extra])
+    assert code == 2 and "--guide-steps needs a model" in caplog.text

@@ -66,6 +66,10 @@ def _solve(args) -> int:
         if not model.exists():
             logger.error("model file not found: %s", model)
             return 2
+    if args.guide_steps > 0 and (model is None or args.sampler != "ddpm"):
+        logger.error("--guide-steps needs a model (--model) and the ddpm sampler; got --model %s --sampler %s",
+                     args.model, args.sampler)  # fmt: skip
+        return 2
     result = solve_online(
         problem,
         p,
@@ -79,6 +83,9 @@ def _solve(args) -> int:
         precision=args.precision,
         project_steps=args.project_steps,
         project_lr=args.project_lr,
+        guide={"last_steps": args.guide_steps, "scale": args.guide_scale, "max_move": args.guide_max_move}
+        if args.guide_steps
+        else None,
     )
     print(result.table())  # the command's result, on stdout
     if args.png:
@@ -125,6 +132,19 @@ def main(argv=None) -> int:
     )
     s.add_argument(
         "--project-lr", type=_positive_float, default=0.03, help="projection Adam step size (> 0; the pipeline: 0.03)"
+    )
+    s.add_argument(
+        "--guide-steps",
+        type=_nonnegative_int,
+        default=0,
+        metavar="K",
+        help="violation guidance in the last K reverse steps (ddpm; 0 = none; trajdiff.diffusion.guidance)",
+    )
+    s.add_argument(
+        "--guide-scale", type=_positive_float, default=1.0, help="guidance move rms per step, in units of sigma_t"
+    )
+    s.add_argument(
+        "--guide-max-move", type=_positive_float, default=0.05, help="guidance move bound per component and step"
     )
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")

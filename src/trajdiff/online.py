@@ -124,6 +124,7 @@ def solve_online(
     precision: str = "fp32",
     project_steps: int = 0,
     project_lr: float = 0.03,
+    guide: dict | None = None,
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
@@ -141,6 +142,8 @@ def solve_online(
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
         project_steps: projection Adam steps at most (0: no projection; the pipeline's params: 300).
         project_lr: projection Adam step size in the normalised box (> 0; the pipeline's params: 0.03).
+        guide: violation guidance of the last reverse steps, {"last_steps", "scale", "max_move"} (a model and the
+            ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
     Returns:
         OnlineResult; its times are wall seconds from the call's start.
     Raises:
@@ -180,6 +183,7 @@ def solve_online(
             cfg=cfg,
             generator=gen,
             progress=False,
+            guide=guide,
         )
         sample_s = time.perf_counter() - t0
     proj, project_s = None, 0.0
