@@ -80,10 +80,11 @@ def test_oracle_loop_keeps_only_the_last_move():
 
 def test_guidance_lowers_a_problems_violation():
     """On the tabletop's V, through the sampler's API: an oracle whose data point is infeasible, guided in its last
-    steps with a large step, ends with a lower V than unguided (the same generator, so the runs are paired)."""
+    steps with a large step, ends with a lower V than unguided (the same generator, so the runs are paired); the
+    one-pass pair gives both bit for bit."""
     from trajdiff.config import SamplingParams
     from trajdiff.problems import get_problem
-    from trajdiff.sampler import model_samples
+    from trajdiff.sampler import model_sample_pair, model_samples
 
     problem = get_problem("tabletop")
     rng = np.random.default_rng(0)
@@ -107,6 +108,17 @@ def test_guidance_lowers_a_problems_violation():
         guide={"last_steps": 30, "scale": 1.0, "max_move": 0.05},
         **kw,
     )
+    x_a, x_b, t_raw, t_branch = model_sample_pair(
+        problem,
+        Oracle(sch, x_star),
+        sch,
+        norm,
+        p,
+        generator=torch.Generator().manual_seed(0),
+        guide={"last_steps": 30, "scale": 1.0, "max_move": 0.05},
+        **kw,
+    )
+    assert np.array_equal(x_a, raw) and np.array_equal(x_b, guided) and t_raw > 0 and t_branch > 0
     pr = torch.as_tensor(np.repeat(p, 2, 0))
     v_raw = problem.violation(torch.as_tensor(raw), pr)
     v_guided = problem.violation(torch.as_tensor(guided), pr)
@@ -129,3 +141,21 @@ def test_bad_guidance_is_refused():
             sampler="ddim",
             guide=ViolationGuidance(above_half, last_steps=5, scale=1.0),
         )
+
+
+def test_branch_returns_both_chains_bit_for_bit():
+    """One branched pass gives exactly the unguided and the guided samples of two separate passes."""
+    torch.manual_seed(0)
+    net = ResMLP(dim=9, cond_dim=3, width=16, n_blocks=2, cond_hidden=(8, 16)).eval()
+    sch = DDPMSchedule(n_steps=60)
+    guide = ViolationGuidance(above_half, last_steps=15, scale=2.0, max_move=0.1)
+    kw = dict(x_dim=9, guidance=2.0)
+    plain = sample(net, sch, Y, generator=torch.Generator().manual_seed(4), **kw)
+    guided = sample(net, sch, Y, generator=torch.Generator().manual_seed(4), guide=guide, **kw)
+    timings = {}
+    pair = sample(net, sch, Y, generator=torch.Generator().manual_seed(4), guide=guide, branch=True, timings=timings,
+                  **kw)  # fmt: skip
+    assert torch.equal(pair[0], plain) and torch.equal(pair[1], guided) and not torch.equal(plain, guided)
+    assert timings["branch_s"] > 0
+    with pytest.raises(ValueError, match="ddpm"):
+        sample(net, sch, Y, generator=torch.Generator(), sampler="ddim", branch=True, **kw)

@@ -40,11 +40,48 @@ def model_samples(
         x [n_problems * n_samples, D] physical (problem-major order) and the sampling
         wall time per sample (batch time / batch size, summed over batches).
     """
+    (x,), wall, _ = _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device,
+                             progress, guide, branch=False)  # fmt: skip
+    return x, wall / max(len(x), 1)
+
+
+def model_sample_pair(
+    problem: Problem,
+    model,
+    schedule,
+    norm: Normaliser,
+    p: np.ndarray,
+    *,
+    n_samples: int,
+    prediction: str,
+    cfg: SamplingParams,
+    generator: torch.Generator,
+    guide: dict,
+    device="cpu",
+    progress: bool = True,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The unguided and the violation-guided samples of the same noise, from one pass (sample(branch=True)).
+
+    Both are bit for bit what model_samples returns with guide=None and with `guide`, for the same generator.
+
+    Returns:
+        x, x_guided (each [n_problems * n_samples, D] physical), the unguided chain's wall time per sample, and
+        the guided chain's own (its guide["last_steps"] steps: network passes and V gradients) per sample.
+    """
+    (x, x_guided), wall, branch_s = _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator,
+                                             device, progress, guide, branch=True)  # fmt: skip
+    n = max(len(x), 1)
+    return x, x_guided, (wall - branch_s) / n, branch_s / n
+
+
+def _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress, guide, *,
+             branch):  # fmt: skip
+    """model_samples and model_sample_pair: (the outputs, physical [M, D] each), total wall s, guided-chain s."""
     y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
     y = y.repeat_interleave(n_samples, 0).to(device)
     clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)
     vg = ViolationGuidance(problem.model_violation(norm), **guide) if guide else None
-    out, wall = [], 0.0
+    outs, wall, timings = [], 0.0, {}
     for i in range(0, len(y), cfg.batch_size):
         yb = y[i : i + cfg.batch_size]
         t0 = time.perf_counter()
@@ -63,13 +100,16 @@ def model_samples(
             progress=progress,
             clip=clip,
             guide=vg,
+            branch=branch,
+            timings=timings,
         )
-        if xb.is_cuda:
+        xb = xb if branch else (xb,)
+        if xb[0].is_cuda:
             torch.cuda.synchronize()
         wall += time.perf_counter() - t0
-        out.append(xb.cpu())
-    z = torch.cat(out).double()
-    return norm.x_from_unit(z).numpy(), wall / max(len(y), 1)
+        outs.append([part.cpu() for part in xb])
+    parts = [torch.cat(col).double() if outs else torch.zeros(0, problem.x_dim) for col in zip(*outs)]
+    return [norm.x_from_unit(z).numpy() for z in parts], wall, timings.get("branch_s", 0.0)
 
 
 def uniform_samples(

@@ -1,5 +1,7 @@
 """Classifier-free-guided sampling: K-step ancestral DDPM (the paper) or deterministic DDIM."""
 
+import time
+
 import torch
 
 from .guidance import ViolationGuidance
@@ -59,6 +61,8 @@ def sample(
     precision="fp32",
     clip=None,
     guide: ViolationGuidance | None = None,
+    branch=False,
+    timings=None,
 ):
     """Draw one sample per condition row.
 
@@ -80,29 +84,52 @@ def sample(
         clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
         guide: violation guidance of the last reverse steps (ddpm only), or None; an inactive guide (0 steps or
             scale 0) leaves the samples bit for bit as without it.
+        branch: with a guide, return the unguided and the guided samples of the same noise from one pass: the
+            chains are shared until the first guided step and then run side by side on the same z, each in its own
+            forward of B rows, so both are bit for bit what two separate calls (guide=None, guide) return, at the
+            cost of one pass plus guide.last_steps guided steps.
+        timings: a dict; with branch, its "branch_s" is increased by the wall time of the guided chain's steps.
     Returns:
-        [B, D] samples clipped to the box.
+        [B, D] samples clipped to the box; with branch, the pair (unguided, guided).
     """
     _check_prediction(prediction)
     if sampler not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
     if guide is not None and guide.active and sampler != "ddpm":
         raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={sampler!r}")
-    B, dev, K = y.shape[0], y.device, schedule.n_steps
+    if branch and sampler != "ddpm":
+        raise ValueError(f"branch needs the ddpm sampler, got sampler={sampler!r}")
+    B, dev, K, branch_s = y.shape[0], y.device, schedule.n_steps, 0.0
     model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
     if sampler == "ddpm":
-        for step in _progress(reversed(range(K)), progress, K):
+
+        def ddpm_step(x, step, noise, guided):
             t = torch.full((B,), step, dtype=torch.long, device=dev)
             eps = schedule.predict_eps(
                 x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction
             )
-            noise = _randn((B, x_dim), generator, dev) if step > 0 else None
             shift = None
-            if guide is not None and guide.applies(step):
+            if guided:  # guidance.ViolationGuidance: move the mean against grad V at the step's clean estimate
                 x0 = schedule.predict_x0(x, t, eps, "eps")
                 shift = guide.mean_shift(clip_box(x0, clip) if clip_x0 else x0, y, schedule.noise_std(t, x, variance))
-            x = schedule.reverse_step(x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift)
+            return schedule.reverse_step(
+                x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift
+            )
+
+        x_guided = None  # branch: the guided chain, split off the shared one at its first guided step
+        for step in _progress(reversed(range(K)), progress, K):
+            noise = _randn((B, x_dim), generator, dev) if step > 0 else None
+            guided = guide is not None and guide.applies(step)
+            if branch and guided:
+                t0 = time.perf_counter()
+                x_guided = ddpm_step(x if x_guided is None else x_guided, step, noise, True)
+                branch_s += time.perf_counter() - t0
+            x = ddpm_step(x, step, noise, guided and not branch)
+        if branch:
+            if timings is not None:
+                timings["branch_s"] = timings.get("branch_s", 0.0) + branch_s
+            return clip_box(x, clip), clip_box(x if x_guided is None else x_guided, clip)
         return clip_box(x, clip)
 
     times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]
