@@ -110,6 +110,8 @@ stages:
       - src/trajdiff/sampler.py
       - src/trajdiff/splits.py
       - src/trajdiff/diffusion/sampling.py
+      - src/trajdiff/diffusion/guidance.py    # the *_guided arms
+      - src/trajdiff/arms.py
       - src/trajdiff/diffusion/losses.py      # cfg_combine, the noise draws
       - src/trajdiff/diffusion/schedule.py
       - src/trajdiff/diffusion/precision.py
@@ -120,6 +122,7 @@ stages:
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
       - sampling.guidance.${item.problem}
+      - sampling.violation_guidance.${item.problem}
       - sampling.rescale
       - sampling.sampler
       - sampling.ddim_steps
@@ -134,6 +137,9 @@ stages:
     outs:
       - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
       - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
+          cache: false
+      - samples/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.parquet   # the same pass, guided
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.json:
           cache: false
 
   sample_uniform:

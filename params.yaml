@@ -50,6 +50,9 @@ loss:
     guide_scale: 6.0, guide_rescale: 0.7}
 sampling:
   guidance: {tabletop: 4.0, twocar: 1.0}
+  violation_guidance:
+    tabletop: {last_steps: 20, scale: 0.5, max_move: 0.05}
+    twocar: {last_steps: 20, scale: 0.5, max_move: 0.05}
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50

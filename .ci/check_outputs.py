@@ -8,6 +8,7 @@ from pathlib import Path
 import yaml
 from mlflow.tracking import MlflowClient
 
+from trajdiff.arms import present
 from trajdiff.tracking import EXPERIMENT, tracking_uri
 
 
@@ -25,7 +26,7 @@ def main() -> int:
     summary = json.loads(Path("reports/summary.json").read_text())
     errors = []
     for problem in params["problems"]:
-        for method in ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"):
+        for method in present(params["variants"]):
             for table, keys in (
                 ("table1", ("mean", "std", "q25", "median", "feasible_permille")),
                 ("table2", ("converged_rate",)),

@@ -85,6 +85,8 @@ def main() -> None:
             "sample_time_per_sample_s": raw_time + per_sample,  # what a user pays per candidate: sampling + S
             "projection_time_per_sample_s": per_sample,
             "projection_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
+            "extra_time_per_sample_s": per_sample,  # the names every sampling-time arm shares (the report's)
+            "extra_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
             "n": int(len(x0)),
             "feasible_permille_raw": float((raw.violation.to_numpy() < FEASIBLE_TOL).mean() * 1000),
             "feasible_permille": float((res.violation < FEASIBLE_TOL).mean() * 1000),

@@ -95,10 +95,10 @@ def sampling_summary(params, name: str, t1: dict) -> dict:
     """The sampling-time arms of one problem: Table 1 rows, objective of feasible samples, cost, claims (e)-(g)."""
     timing = Path("metrics/sample") / "test" / name
     cost = {}
-    for arm in [a for a in present(params.variants) if ARMS[a].source == "refine"]:
+    for arm in [a for a in present(params.variants) if ARMS[a].sampling_time]:
         stems = sample_files([arm], params.seeds)
         recs = [json.loads((timing / f"{s}.json").read_text()) for s in stems if (timing / f"{s}.json").exists()]
-        keys = ("projection_time_per_sample_s", "projection_cost_ratio", "tf_rel_change_mean", "control_rms_change")
+        keys = ("extra_time_per_sample_s", "extra_cost_ratio", "tf_rel_change_mean", "control_rms_change")
         cost[arm] = {
             k: (sum(r[k] for r in recs) / len(recs) if recs and all(r.get(k) is not None for r in recs) else None)
             for k in keys

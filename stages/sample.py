@@ -3,15 +3,17 @@
 import argparse
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import torch
 
-from trajdiff.arms import ARMS
+from trajdiff.arms import ARMS, guided
 from trajdiff.io import write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
+from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
-from trajdiff.sampler import model_samples, samples_table, uniform_samples
+from trajdiff.sampler import model_sample_pair, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
 
@@ -78,7 +80,7 @@ def main() -> None:
             model, schedule, norm, config = load_trained(
                 Path("models") / args.problem / f"{name}.pt", problem, use_ema=cfg.use_ema, device=dev
             )
-            x, per_sample = model_samples(
+            x, x_guided, per_sample, extra = model_sample_pair(  # the raw and the guided arm from one pass
                 problem,
                 model,
                 schedule,
@@ -88,9 +90,11 @@ def main() -> None:
                 prediction=config["model"]["prediction"],
                 cfg=cfg,
                 generator=stream(seed),
+                guide=cfg.violation_guidance[args.problem].model_dump(),
                 device=dev,
             )
             table = samples_table(problem, x, p, ids, n_samples=n_samples, method=args.method, model_seed=seed)
+            guided_metrics = write_guided(problem, norm, x, x_guided, p, ids, n_samples, args, seed, per_sample, extra)
         write_parquet(table, Path("samples") / args.split / args.problem / f"{name}.parquet")
         v = table.column("violation").to_numpy()
         metrics = {
@@ -104,7 +108,32 @@ def main() -> None:
         }
         write_json(metrics, Path("metrics/sample") / args.split / args.problem / f"{name}.json")
         run.log_metrics(metrics)
+        if trained:
+            run.log_metrics({f"guided_{k}": v for k, v in guided_metrics.items()})
         run.set_tags({"weights": metrics["weights"]})
+
+
+def write_guided(problem, norm, x, x_guided, p, ids, n_samples, args, seed, per_sample, extra) -> dict:
+    """The guided arm <method>_guided-<seed>: its samples, and its cost and moves against the raw samples
+    (returned too)."""
+    method = guided(args.method).name
+    name = f"{method}-{seed}"
+    table = samples_table(problem, x_guided, p, ids, n_samples=n_samples, method=method, model_seed=seed)
+    write_parquet(table, Path("samples") / args.split / args.problem / f"{name}.parquet")
+    v, dz = table.column("violation").to_numpy(), norm.x_to_unit(x_guided) - norm.x_to_unit(x)
+    metrics = {
+        "sample_time_per_sample_s": per_sample + extra,  # what a user pays per candidate for guided sampling
+        "extra_time_per_sample_s": extra,
+        "extra_cost_ratio": extra / per_sample if per_sample > 0 else None,
+        "n": int(len(v)),
+        "violation_mean": float(v.mean()),
+        "feasible_permille": float((v < FEASIBLE_TOL).mean() * 1000),
+        "tf_rel_change_mean": float(np.mean(np.abs(x_guided[:, 0] - x[:, 0]) / x[:, 0])),
+        "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+        "split": args.split,
+    }
+    write_json(metrics, Path("metrics/sample") / args.split / args.problem / f"{name}.json")
+    return metrics
 
 
 if __name__ == "__main__":

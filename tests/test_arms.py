@@ -14,6 +14,8 @@ def test_present_arms_in_registry_order_with_their_refine_arms():
         "constrained_proj",
         "vanilla_proj",
         "uniform_proj",
+        "constrained_guided",
+        "vanilla_guided",
     ]
     assert arms.sample_files(["uniform_proj", "vanilla", "constrained_proj"], [0, 2]) == [
         "vanilla-0",
@@ -45,3 +47,5 @@ def test_registration_rules(monkeypatch):
     register_arm(Arm("ablation", "Ablation", "red", "model", violation_term=True))
     derived = arms.refined("ablation")
     assert derived.name == "ablation_proj" and derived.seeded and derived.label == "Ablation + proj."
+    g = arms.guided("ablation")
+    assert g.name == "ablation_guided" and g.seeded and g.sampling_time and g.compare_with == ("ablation",)

@@ -101,7 +101,7 @@ def test_unknown_profile_and_missing_file(tmp_path):
 @pytest.mark.parametrize(
     "guidance, needle",
     [
-        ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
+        ({"tabletop": 4.0}, "sampling.guidance lacks an entry for problems ['twocar']"),
         ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
         ({"tabletop": 4.0, "twocar": float("inf")}, "sampling.guidance.twocar: Input should be a finite number"),
         ({"tabletop": -1.0, "twocar": 1.0}, "sampling.guidance.tabletop: Input should be greater than or equal to 0"),
@@ -110,6 +110,29 @@ def test_unknown_profile_and_missing_file(tmp_path):
 def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     raw = render_profile("smoke")
     raw["sampling"]["guidance"] = guidance
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+
+
+G = {"last_steps": 20, "scale": 0.5, "max_move": 0.05}
+
+
+@pytest.mark.parametrize(
+    "vg, sampler, needle",
+    [
+        ({"tabletop": G}, "ddpm", "sampling.violation_guidance lacks an entry for problems ['twocar']"),
+        ({"tabletop": G, "twocar": G, "car": G}, "ddpm", "sampling.violation_guidance has unknown problems ['car']"),
+        ({"tabletop": G, "twocar": {**G, "last_steps": 501}}, "ddpm", "twocar.last_steps=501 exceeds model.diff"),
+        ({"tabletop": G, "twocar": {**G, "max_move": 0}}, "ddpm", "twocar.max_move: Input should be greater than 0"),
+        ({"tabletop": G, "twocar": {**G, "scale": float("nan")}}, "ddpm", "twocar.scale: Input should be a finite"),
+        ({"tabletop": G, "twocar": {**G, "last_steps": True}}, "ddpm", "last_steps: Value error, expected a number"),
+        ({"tabletop": G, "twocar": G}, "ddim", "sampling.violation_guidance.tabletop needs sampling.sampler: ddpm"),
+    ],
+)
+def test_violation_guidance_per_problem_is_validated(vg, sampler, needle):
+    raw = render_profile("smoke")
+    raw["sampling"]["violation_guidance"], raw["sampling"]["sampler"] = vg, sampler
     with pytest.raises(ParamsError) as err:
         validate(raw)
     assert needle in str(err.value)

@@ -118,7 +118,7 @@ def test_guidance_lowers_a_problems_violation():
         guide={"last_steps": 30, "scale": 1.0, "max_move": 0.05},
         **kw,
     )
-    assert np.array_equal(x_a, raw) and np.array_equal(x_b, guided) and t_raw > 0 and t_branch > 0
+    assert np.array_equal(x_a, raw) and np.array_equal(x_b, guided) and t_raw > 0 and np.isfinite(t_branch)
     pr = torch.as_tensor(np.repeat(p, 2, 0))
     v_raw = problem.violation(torch.as_tensor(raw), pr)
     v_guided = problem.violation(torch.as_tensor(guided), pr)

@@ -35,7 +35,8 @@ def test_dvc_repro_runs_every_stage(project):
         assert f"Running stage '{stage}'" in project["log"]
     proj = project["dir"]
     summary = json.loads((proj / "reports/summary.json").read_text())
-    for method in ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"):
+    every_arm = ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj")
+    for method in every_arm + ("constrained_guided", "vanilla_guided"):
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
         assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1  # val: its own count
@@ -44,6 +45,10 @@ def test_dvc_repro_runs_every_stage(project):
     assert refined["table2"]["n"] > 0  # the sampling-time arms are warm-started too
     assert refined["table1"]["mean"] <= summary["tabletop"]["constrained"]["table1"]["mean"]  # projection lowers V
     assert set(summary["sampling"]["tabletop"]["claims"]) == set("efg")
+    guided = summary["tabletop"]["constrained_guided"]
+    assert guided["table2"]["n"] > 0 and summary["sampling"]["tabletop"]["cost"]["constrained_guided"]
+    cost = json.loads((proj / "metrics/sample/test/tabletop/constrained_guided-0.json").read_text())
+    assert cost["extra_time_per_sample_s"] is not None and cost["n"] == 3 * 2
     md = (proj / "reports/report.md").read_text()
     assert "Claims" in md and "How the recipe was decided" in md
     again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])

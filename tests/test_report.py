@@ -156,7 +156,16 @@ def test_per_seed_and_term_tables():
     assert "Uniform" not in md and "Two-car" not in md  # nothing to show: no rows
 
 
-ALL_ARMS = ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj")
+ALL_ARMS = (
+    "constrained",
+    "vanilla",
+    "uniform",
+    "constrained_proj",
+    "vanilla_proj",
+    "uniform_proj",
+    "constrained_guided",
+    "vanilla_guided",
+)
 
 
 def _fake_project(root: Path, params: dict) -> None:
@@ -177,6 +186,8 @@ def _fake_project(root: Path, params: dict) -> None:
             ("constrained_proj", 1e-4, 0.9),
             ("vanilla_proj", 1e-3, 0.8),
             ("uniform_proj", 1e-2, 0.5),
+            ("constrained_guided", 1e-3, 0.7),
+            ("vanilla_guided", 1e-2, 0.6),
         )
         for (method, scale, p0), split in itertools.product(arms_v, ("val", "test")):
             seeded = method not in ("uniform", "uniform_proj")
@@ -193,8 +204,8 @@ def _fake_project(root: Path, params: dict) -> None:
                 write_parquet(table, root / "samples" / split / name / f"{fname}.parquet")
                 cost = {
                     "sample_time_per_sample_s": 0.01,
-                    "projection_time_per_sample_s": 0.002,
-                    "projection_cost_ratio": 0.2,
+                    "extra_time_per_sample_s": 0.002,
+                    "extra_cost_ratio": 0.2,
                     "tf_rel_change_mean": 0.02,
                     "control_rms_change": 0.1,
                 }
@@ -285,6 +296,11 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "vanilla_proj_vs_uniform_proj",
             "vanilla_proj_vs_vanilla",
             "uniform_proj_vs_uniform",
+            "constrained_guided_vs_uniform_proj",
+            "constrained_guided_vs_vanilla_guided",
+            "constrained_guided_vs_constrained",
+            "constrained_guided_vs_constrained_proj",
+            "vanilla_guided_vs_vanilla",
         }
         assert t1["refined"]["constrained_proj_vs_constrained"]["feasible_permille"]["estimate"] > 0
         assert t1["objective"]["constrained_proj"]["n_feasible_scored"] > 0
@@ -342,7 +358,8 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert set(summary["claims"][name]) == set("abcd")
         assert set(summary["sampling"][name]["claims"]) == set("efg")
         assert summary["sampling"][name]["claims"]["e"]["verdict"] in ("supported", "not supported")
-        assert summary["sampling"][name]["cost"]["constrained_proj"]["projection_cost_ratio"] == pytest.approx(0.2)
+        assert summary["sampling"][name]["cost"]["constrained_proj"]["extra_cost_ratio"] == pytest.approx(0.2)
+        assert summary["sampling"][name]["cost"]["constrained_guided"]["extra_cost_ratio"] == pytest.approx(0.2)
         assert summary["claims"][name]["c"]["verdict"] == "supported"  # uniform is 20x slower
         assert summary[name]["constrained"]["table1"]["q25"] < summary[name]["vanilla"]["table1"]["q25"]
         warmed = {m: summary[name][m] for m in ("constrained", "vanilla", "uniform")}

@@ -13,18 +13,19 @@ class Arm:
     Attributes:
         name: the arm's key in params, file names (samples/<split>/<problem>/<name>-<seed>.parquet) and tables.
         label: its name in the report and figures.  color: its matplotlib colour.
-        source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses) or
-            "refine" (the samples of arm `base`, moved by a sampling-time method: the project stage).
+        source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses), "refine"
+            (the samples of arm `base`, moved by a sampling-time method: the project stage) or "guided" (the model
+            arm `base` sampled with violation guidance of its last reverse steps, in the sample stage's pass).
         violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
             (loss.ViolationTerm); an arm without it trains with the plain diffusion loss and loss.<name> = {}.
         compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
-        base: the arm a "refine" arm starts from.
+        base: the arm a "refine" or "guided" arm starts from.
     """
 
     name: str
     label: str
     color: str
-    source: Literal["model", "uniform", "refine"]
+    source: Literal["model", "uniform", "refine", "guided"]
     violation_term: bool = False
     compare_with: tuple[str, ...] = field(default=())
     base: str | None = None
@@ -36,7 +37,12 @@ class Arm:
     @property
     def seeded(self) -> bool:
         """One sample file per model seed (<name>-<seed>.parquet), else one file (<name>.parquet)."""
-        return self.trained or (self.source == "refine" and self.base in ARMS and ARMS[self.base].seeded)
+        return self.trained or (self.source in ("refine", "guided") and self.base in ARMS and ARMS[self.base].seeded)
+
+    @property
+    def sampling_time(self) -> bool:
+        """Constraint handling at sampling time on top of another arm's samples (refine or guided)."""
+        return self.source in ("refine", "guided")
 
 
 ARMS: dict[str, Arm] = {}
@@ -78,10 +84,19 @@ def refined(base: str) -> Arm:
     return ARMS[name]
 
 
+def guided(base: str) -> Arm:
+    """The guided arm of the trained arm `base` (registered as <base>_guided; derived with a plain label if not)."""
+    name = f"{base}_guided"
+    if name not in ARMS:
+        register_arm(Arm(name, f"{label(base)} + guid.", None, "guided", base=base, compare_with=(base,)))
+    return ARMS[name]
+
+
 def present(variants) -> list[str]:
-    """The arms a run has: its trained variants, the baseline, and the refine arm of each, in registry order."""
+    """The arms a run has: its trained variants, the baseline, the refine arm of each and the guided arm of each
+    trained one, in registry order."""
     raw = [*variants, BASELINE]
-    return ordered(raw + [refined(a).name for a in raw])
+    return ordered(raw + [refined(a).name for a in raw] + [guided(a).name for a in variants])
 
 
 def sample_files(names, seeds) -> list[str]:
@@ -128,6 +143,21 @@ register_arm(
     )
 )
 register_arm(Arm("uniform_proj", "Uniform + proj.", "0.35", "refine", base="uniform", compare_with=("uniform",)))
+# Violation guidance inside the reverse process (trajdiff.diffusion.guidance), the other sampling-time method: the
+# same 2 x 2 design; it needs a model, so the "optimiser alone" baseline stays uniform_proj.
+register_arm(
+    Arm(
+        "constrained_guided",
+        "Constr. Diff. + guid.",
+        "tab:purple",
+        "guided",
+        base="constrained",
+        compare_with=("uniform_proj", "vanilla_guided", "constrained", "constrained_proj"),
+    )
+)
+register_arm(
+    Arm("vanilla_guided", "Diffusion + guid.", "tab:olive", "guided", base="vanilla", compare_with=("vanilla",))
+)
 
 # The paper's central comparison: claims (a), (b), (d) and the headline metric.
 PRIMARY = ("constrained", "vanilla")

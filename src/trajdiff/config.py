@@ -174,9 +174,20 @@ class NoLossOptions(_Strict):
     """loss.<arm> of an arm trained with the plain diffusion loss: {}."""
 
 
+class ViolationGuidanceParams(_Strict):
+    """Gradient guidance by V in the last reverse steps (the *_guided arms; diffusion.guidance.ViolationGuidance)."""
+
+    last_steps: int = Field(ge=0, description="guided final reverse steps k (0: the guided arms equal the raw ones)")
+    scale: float = Field(ge=0, le=100, description="each step's move rms, in units of the step's noise std sigma_t")
+    max_move: float = Field(gt=0, le=2, description="bound on one component's move in one step (normalised units)")
+
+
 class SamplingParams(_Strict):
     guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(
         min_length=1, description="CFG weight w per problem (paper: 4)"
+    )
+    violation_guidance: dict[str, ViolationGuidanceParams] = Field(
+        min_length=1, description="per problem: the guidance of the *_guided arms (sampled in the same pass)"
     )
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
@@ -269,6 +280,7 @@ class Params(_Strict):
         known = set(self.problems) | set(self.problem)  # a profile may configure problems it does not run
         for key, names in (
             ("sampling.guidance", self.sampling.guidance),
+            ("sampling.violation_guidance", self.sampling.violation_guidance),
             ("train.per_problem", self.train.per_problem),
         ):
             unknown = sorted(set(names) - known)
@@ -280,9 +292,21 @@ class Params(_Strict):
                 raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
             if v not in self.loss:
                 raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
-        missing = [p for p in self.problems if p not in self.sampling.guidance]
-        if missing:
-            raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
+        for key, names in (
+            ("sampling.guidance", self.sampling.guidance),
+            ("sampling.violation_guidance", self.sampling.violation_guidance),
+        ):
+            missing = [p for p in self.problems if p not in names]
+            if missing:
+                raise ValueError(f"{key} lacks an entry for problems {missing}")
+        for p, g in self.sampling.violation_guidance.items():
+            if g.last_steps > self.model.diffusion_steps:
+                raise ValueError(
+                    f"sampling.violation_guidance.{p}.last_steps={g.last_steps} exceeds model.diffusion_steps="
+                    f"{self.model.diffusion_steps}"
+                )
+            if g.last_steps and self.sampling.sampler != "ddpm":
+                raise ValueError(f"sampling.violation_guidance.{p} needs sampling.sampler: ddpm (the guided arms)")
         for section in ("problem", "generate", "sample_sizes", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:

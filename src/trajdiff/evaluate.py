@@ -385,7 +385,7 @@ def headline(t1: dict, boot: dict) -> dict:
     constrained - vanilla intervals (metrics/headline/<split>/<problem>.json, the stage's declared metric)."""
     out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")} for m, d in t1.items() if m in PRIMARY}
     out["delta"] = {s: {k: b[k] for k in ("estimate", "lo", "hi")} for s, b in boot.items()}
-    refine = {m: d["pooled"]["feasible_permille"] for m, d in t1.items() if arms.get_arm(m).source == "refine"}
+    refine = {m: d["pooled"]["feasible_permille"] for m, d in t1.items() if arms.get_arm(m).sampling_time}
     if refine:  # the sampling-time arms: their feasible ratio only (dvc exp show stays readable)
         out["refined_feasible_permille"] = refine
     return out
@@ -446,7 +446,7 @@ def objective_stats(samples: pd.DataFrame) -> dict:
 
 
 def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dict:
-    """Two-level paired bootstraps of each sampling-time (refine) arm against the arms it is compared with.
+    """Two-level paired bootstraps of each sampling-time (refine or guided) arm against the arms it is compared with.
 
     Stats: feasible_permille and q25 of V over all samples; median rel_objective over the feasible samples
     (problems where both arms have one), lower is better.
@@ -457,7 +457,7 @@ def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dic
     feasible = samples[np.isfinite(samples.rel_objective)] if "rel_objective" in samples else samples.iloc[:0]
     out = {}
     for a, b in arms.comparisons(present):
-        if arms.get_arm(a).source != "refine":
+        if not arms.get_arm(a).sampling_time:
             continue
         kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
         out[f"{a}_vs_{b}"] = {

@@ -1,4 +1,4 @@
-"""The report's section beyond the paper: the sampling-time (projection) arms, their table and claims (e)-(g)."""
+"""The report's section beyond the paper: the sampling-time arms (projection, guidance) and claims (e)-(g)."""
 
 from __future__ import annotations
 
@@ -31,13 +31,13 @@ def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
 
     Args:
         t1: {arm: pooled Table 1 stats}; refined: {"<a>_vs_<b>": {stat: bootstrap}}; cost: {arm: {
-        "projection_cost_ratio": mean over seeds of projection time / sampling time per sample, ...}}.
+        "extra_cost_ratio": mean over seeds of the method's extra time / sampling time per sample, ...}}.
     Returns:
         {"e".."g": {"claim", "verdict", "text"}}.
     """
     (a, b), u = REFINED_PRIMARY, REFINED_BASELINE
     out = {}
-    feas, ratio = (t1.get(a) or {}).get("feasible_permille"), (cost.get(a) or {}).get("projection_cost_ratio")
+    feas, ratio = (t1.get(a) or {}).get("feasible_permille"), (cost.get(a) or {}).get("extra_cost_ratio")
     if feas is None or ratio is None:
         out["e"] = ("inconclusive", "no constrained_proj samples or no timing")
     else:
@@ -86,11 +86,11 @@ def markdown_sampling(summary: dict, problems) -> str:
         s = summary.get("sampling", {}).get(p) or {}
         for m in arms.ordered(s.get("table1", {})):
             t, o, c = s["table1"][m], (s.get("objective") or {}).get(m) or {}, (s.get("cost") or {}).get(m) or {}
-            ms = c.get("projection_time_per_sample_s")
+            ms = c.get("extra_time_per_sample_s")
             rows.append(
                 f"| {problem_label(p)} | {arms.label(m)} | {num(t.get('mean'), 3)} | {num(t.get('q25'), 3)} | "
                 f"{num(t.get('feasible_permille'), 1)}‰ | {num(o.get('rel_objective_median'), 4)} | "
-                f"{'—' if ms is None else f'{1000 * ms:.1f} ms'} | {num(c.get('projection_cost_ratio'), 3)} | "
+                f"{'—' if ms is None else f'{1000 * ms:.1f} ms'} | {num(c.get('extra_cost_ratio'), 3)} | "
                 f"{num(c.get('tf_rel_change_mean'), 3)} | {num(c.get('control_rms_change'), 3)} |"
             )
         if s.get("claims"):

@@ -40,8 +40,8 @@ def model_samples(
         x [n_problems * n_samples, D] physical (problem-major order) and the sampling
         wall time per sample (batch time / batch size, summed over batches).
     """
-    (x,), wall, _ = _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device,
-                             progress, guide, branch=False)  # fmt: skip
+    args = (problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress)
+    (x,), wall, _ = _batches(*args, guide=guide, branch=False)
     return x, wall / max(len(x), 1)
 
 
@@ -66,17 +66,20 @@ def model_sample_pair(
 
     Returns:
         x, x_guided (each [n_problems * n_samples, D] physical), the unguided chain's wall time per sample, and
-        the guided chain's own (its guide["last_steps"] steps: network passes and V gradients) per sample.
+        guidance's extra time per sample: the guided chain's last guide["last_steps"] steps (network passes and V
+        gradients) less the unguided chain's same steps, both timed in this pass.
     """
-    (x, x_guided), wall, branch_s = _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator,
-                                             device, progress, guide, branch=True)  # fmt: skip
+    args = (problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress)
+    (x, x_guided), wall, (branch_s, tail_s) = _batches(*args, guide=guide, branch=True)
     n = max(len(x), 1)
-    return x, x_guided, (wall - branch_s) / n, branch_s / n
+    return x, x_guided, (wall - branch_s) / n, (branch_s - tail_s) / n
 
 
-def _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress, guide, *,
-             branch):  # fmt: skip
-    """model_samples and model_sample_pair: (the outputs, physical [M, D] each), total wall s, guided-chain s."""
+def _batches(
+    problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress, *, guide, branch
+):
+    """model_samples and model_sample_pair: (the outputs, physical [M, D] each), total wall s, and the s of the
+    guided chain's steps and of the unguided chain's over the same steps."""
     y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
     y = y.repeat_interleave(n_samples, 0).to(device)
     clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)
@@ -109,7 +112,11 @@ def _batches(problem, model, schedule, norm, p, n_samples, prediction, cfg, gene
         wall += time.perf_counter() - t0
         outs.append([part.cpu() for part in xb])
     parts = [torch.cat(col).double() if outs else torch.zeros(0, problem.x_dim) for col in zip(*outs)]
-    return [norm.x_from_unit(z).numpy() for z in parts], wall, timings.get("branch_s", 0.0)
+    return (
+        [norm.x_from_unit(z).numpy() for z in parts],
+        wall,
+        (timings.get("branch_s", 0.0), timings.get("tail_s", 0.0)),
+    )
 
 
 def uniform_samples(

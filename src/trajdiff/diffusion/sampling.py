@@ -88,7 +88,8 @@ def sample(
             chains are shared until the first guided step and then run side by side on the same z, each in its own
             forward of B rows, so both are bit for bit what two separate calls (guide=None, guide) return, at the
             cost of one pass plus guide.last_steps guided steps.
-        timings: a dict; with branch, its "branch_s" is increased by the wall time of the guided chain's steps.
+        timings: a dict; with branch, its "branch_s" and "tail_s" grow by the wall time of the guided chain's steps
+            and of the unguided chain's steps over the same last steps.
     Returns:
         [B, D] samples clipped to the box; with branch, the pair (unguided, guided).
     """
@@ -99,7 +100,7 @@ def sample(
         raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={sampler!r}")
     if branch and sampler != "ddpm":
         raise ValueError(f"branch needs the ddpm sampler, got sampler={sampler!r}")
-    B, dev, K, branch_s = y.shape[0], y.device, schedule.n_steps, 0.0
+    B, dev, K, branch_s, tail_s = y.shape[0], y.device, schedule.n_steps, 0.0, 0.0
     model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
     if sampler == "ddpm":
@@ -124,11 +125,15 @@ def sample(
             if branch and guided:
                 t0 = time.perf_counter()
                 x_guided = ddpm_step(x if x_guided is None else x_guided, step, noise, True)
-                branch_s += time.perf_counter() - t0
-            x = ddpm_step(x, step, noise, guided and not branch)
+                t1 = time.perf_counter()
+                x = ddpm_step(x, step, noise, False)
+                branch_s, tail_s = branch_s + t1 - t0, tail_s + time.perf_counter() - t1
+            else:
+                x = ddpm_step(x, step, noise, guided and not branch)
         if branch:
             if timings is not None:
                 timings["branch_s"] = timings.get("branch_s", 0.0) + branch_s
+                timings["tail_s"] = timings.get("tail_s", 0.0) + tail_s
             return clip_box(x, clip), clip_box(x if x_guided is None else x_guided, clip)
         return clip_box(x, clip)
 
