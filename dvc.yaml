@@ -27,6 +27,7 @@ stages:
       deps:
         - stages/gt_violation.py
         - src/trajdiff/gt_violation.py
+        - src/trajdiff/models.py              # load_normaliser
         - src/trajdiff/diffusion/schedule.py
         - src/trajdiff/problems
         - data/${item}

@@ -3,8 +3,6 @@
 import argparse
 from pathlib import Path
 
-import pandas as pd
-
 from trajdiff.arms import present
 from trajdiff.evaluate import (
     headline,
@@ -19,8 +17,8 @@ from trajdiff.evaluate import (
     with_rel_objective,
 )
 from trajdiff.figures import violation_cdf_figure, violation_hist_figure
-from trajdiff.io import write_bytes_atomic, write_json
-from trajdiff.runtime import load_params, setup_logging
+from trajdiff.io import read_parquet, write_bytes_atomic, write_json
+from trajdiff.runtime import load_params, run_stage, setup_logging
 from trajdiff.splits import EVAL_SPLITS, check_split_use
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known
@@ -42,7 +40,7 @@ def main() -> None:
     samples = load_samples(
         Path("samples") / args.split / args.problem, params.seeds, methods=present(params.variants), with_x=True
     )
-    best = best_known(pd.read_parquet(Path("data") / args.problem / "attempts.parquet"))
+    best = best_known(read_parquet(Path("data") / args.problem / "attempts.parquet"))
     samples = with_rel_objective(samples, best).drop(columns="x")
     stage_params = {"evaluate": cfg.model_dump(), "seeds": list(params.seeds), "split": args.split}
     inputs = [Path("samples") / args.split / args.problem, Path("data") / args.problem / "attempts.parquet"]
@@ -98,4 +96,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from trajdiff.generate import generate, normalisation_from
 from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, setup_logging, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging, solver_spec
 from trajdiff.tracking import stage_run
 
 
@@ -39,4 +39,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

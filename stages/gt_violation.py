@@ -1,7 +1,6 @@
 """DVC stage `gt_violation`: the ground-truth violation curve over all diffusion steps (paper Fig. 4-6)."""
 
 import argparse
-import json
 from pathlib import Path
 
 import pyarrow as pa
@@ -11,8 +10,8 @@ from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.generate import load_split
 from trajdiff.gt_violation import pick_points, plot_corruption, plot_curve, violation_curve
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_parquet
-from trajdiff.problems import Normaliser
-from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
+from trajdiff.models import load_normaliser
+from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
 from trajdiff.tracking import stage_run
 
 
@@ -25,7 +24,7 @@ def main() -> None:
     set_up(params)
     problem, cfg = problem_from(params, args.problem), params.gt_violation
     data, out = Path("data") / args.problem, Path("gt") / args.problem
-    norm = Normaliser.from_dict(json.loads((data / "normalisation.json").read_text()))
+    norm = load_normaliser(data, problem)
     x, p, _ = load_split(problem, data, "train")
     gen = torch.Generator().manual_seed(cfg.seed)
     idx = pick_points(len(x), cfg.n_points, gen)
@@ -58,4 +57,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

@@ -1,19 +1,17 @@
 """DVC stage `project`: the sampling-time arm <arm>_proj, each raw sample of <arm> projected onto V = 0."""
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 
 from trajdiff.arms import ARMS, refined
-from trajdiff.io import write_json, write_parquet
+from trajdiff.io import read_json, read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
 from trajdiff.sampler import samples_table
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
@@ -38,16 +36,16 @@ def main() -> None:
     n_problems, _ = sp.for_split(args.split)
     ids, p_all = evaluation_problems(
         problem,
-        pd.read_parquet(data / "problems.parquet"),
+        read_parquet(data / "problems.parquet"),
         args.split,
         n_problems,
         data_seed=params.generate[args.problem].seed,
         user="project",
     )
     p_by_id = dict(zip(ids, p_all))
-    raw = pd.read_parquet(samples_dir / f"{stem}.parquet")
-    raw_time = json.loads((timing_dir / f"{stem}.json").read_text())["sample_time_per_sample_s"]
-    norm = load_normaliser(data)
+    raw = read_parquet(samples_dir / f"{stem}.parquet")
+    raw_time = read_json(timing_dir / f"{stem}.json")["sample_time_per_sample_s"]
+    norm = load_normaliser(data, problem)
     with stage_run(
         "project",
         profile=params.profile,
@@ -99,4 +97,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

@@ -9,7 +9,7 @@ from pathlib import Path
 from trajdiff.arms import ARMS
 from trajdiff.generate import SPLIT_OFFSETS
 from trajdiff.io import write_json
-from trajdiff.runtime import load_params, problem_from, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import register_model, stage_run
 
 
@@ -46,4 +46,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

@@ -13,7 +13,7 @@ from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
-from trajdiff.runtime import load_params, problem_from, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
 
 logger = logging.getLogger(__name__)
@@ -201,4 +201,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

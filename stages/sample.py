@@ -3,14 +3,13 @@
 import argparse
 from pathlib import Path
 
-import pandas as pd
 import pyarrow as pa
 import torch
 
 from trajdiff.arms import ARMS
-from trajdiff.io import write_json, write_parquet
+from trajdiff.io import read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
-from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
 from trajdiff.sampler import model_samples, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
@@ -33,7 +32,7 @@ def main() -> None:
     data = Path("data") / args.problem
     ids, p = evaluation_problems(
         problem,
-        pd.read_parquet(data / "problems.parquet"),
+        read_parquet(data / "problems.parquet"),
         args.split,
         n_problems,
         data_seed=params.generate[args.problem].seed,
@@ -60,7 +59,7 @@ def main() -> None:
     ) as run:
         run.set_tags({"split": args.split})
         if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
-            norm = load_normaliser(data)
+            norm = load_normaliser(data, problem)
             tables = [
                 samples_table(
                     problem,
@@ -108,4 +107,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

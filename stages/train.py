@@ -12,7 +12,7 @@ from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_torch
 from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors, training_resume_key
-from trajdiff.runtime import load_params, problem_from, set_up, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
 from trajdiff.tracking import stage_run
 
 CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "grad_norm")
@@ -36,7 +36,7 @@ def main() -> None:
     key, name = f"{args.variant}-{args.seed}", f"{args.problem}-{args.variant}-{args.seed}"
     data, out = Path("data") / args.problem, Path("models") / args.problem / f"{args.variant}-{args.seed}.pt"
     ckpt = Path("checkpoints") / args.problem / f"{key}.pt"
-    norm = load_normaliser(data)
+    norm = load_normaliser(data, problem)
     x_tr, y_tr = split_tensors(problem, norm, data, "train")
     x_va, y_va = split_tensors(problem, norm, data, "val")
     loss_params = term.model_dump() if term is not None else {}
@@ -145,4 +145,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

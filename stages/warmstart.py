@@ -1,14 +1,13 @@
 """DVC stage `warmstart`: feed sampled candidates to the NLP solver and time the solves (paper Table 2)."""
 
 import argparse
-import json
 from pathlib import Path
 
 import pandas as pd
 
 from trajdiff.arms import present, sample_files
-from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, setup_logging, solver_spec
+from trajdiff.io import read_json, read_parquet, write_json, write_parquet
+from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging, solver_spec
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known, pick_starts, warm_start
 
@@ -27,14 +26,14 @@ def main() -> None:
     files = sample_files(present(params.variants), params.seeds)
     extra = ["raw_violation", "projection_steps"]  # the refine arms' own columns
     samples = pd.concat(
-        [pd.read_parquet(samples_dir / f"{f}.parquet").drop(columns=extra, errors="ignore") for f in files],
+        [read_parquet(samples_dir / f"{f}.parquet").drop(columns=extra, errors="ignore") for f in files],
         ignore_index=True,
     )
     starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples, order_seed=wp.order_seed)
     sample_time = {}  # (arm, seed) -> seconds per candidate: sampling, plus the projection of a refine arm
     for f in files:
         arm, _, seed = f.partition("-")
-        per_sample = json.loads((timing_dir / f"{f}.json").read_text())["sample_time_per_sample_s"]
+        per_sample = read_json(timing_dir / f"{f}.json")["sample_time_per_sample_s"]
         for s in [int(seed)] if seed else params.seeds:
             sample_time[(arm, s)] = per_sample
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
@@ -46,9 +45,9 @@ def main() -> None:
             problem,
             solver_spec(params, args.problem),
             starts,
-            pd.read_parquet(data / "problems.parquet"),
+            read_parquet(data / "problems.parquet"),
             sample_time,
-            best_known(pd.read_parquet(data / "attempts.parquet")),
+            best_known(read_parquet(data / "attempts.parquet")),
             workers=params.solver.workers,
             cluster=cluster_address(),
         )
@@ -67,4 +66,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

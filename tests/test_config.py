@@ -176,3 +176,28 @@ def test_per_problem_train_overrides_apply_to_their_problem_only():
     assert (train.for_problem("twocar").epochs, train.for_problem("twocar").batch_size) == (7, 16)
     assert train.for_problem("tabletop").model_dump() == train.model_dump()  # no overrides: the same params
     assert "per_problem" not in train.for_problem("twocar").model_dump()  # models record resolved values only
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda r: r.update(seeds=[0, 0, 1]), "  Value error, seeds must be unique, got [0, 0, 1]"),
+        (lambda r: r.update(problems=["tabeltop"]), "section 'problem' lacks entries for problems ['tabeltop'] (it"),
+        (lambda r: r["evaluate"].update(candidates_k=[0, 5]), "  evaluate: Value error, candidates_k must be >= 1"),
+    ],
+)
+def test_a_cross_section_error_is_short_and_does_not_dump_the_params(edit, needle):
+    """A rule checked on a whole section (or all params) names its keys; the section itself is not echoed back."""
+    raw = render_profile("smoke")
+    edit(raw)
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+    assert "<root>" not in str(err.value) and "(got {" not in str(err.value) and len(str(err.value)) < 200
+
+
+def test_a_params_file_that_is_not_yaml_is_named(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text("seeds: [0, 1\nproblems: tabletop\n")
+    with pytest.raises(ParamsError, match="not valid YAML: .*line 2"):
+        load_params(path)

@@ -180,3 +180,6 @@ def test_ddim_deterministic_and_progress(sch, tiny):
     assert torch.equal(a, b) and ticks[0] == (0, 10) and len(ticks) == 10
     with pytest.raises(ValueError):
         sample(tiny, sch, Y, generator=torch.Generator(), x_dim=9, sampler="euler")
+    K = sch.n_steps  # more DDIM steps than the schedule has would repeat steps (and cost K-fold)
+    with pytest.raises(ValueError, match=f"ddim_steps={K + 1} must be between 1 and the model's {K} diffusion steps"):
+        sample(tiny, sch, Y, generator=torch.Generator(), x_dim=9, sampler="ddim", ddim_steps=K + 1)

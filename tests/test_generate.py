@@ -127,6 +127,23 @@ def test_bad_params_stop_the_stage_with_the_key_named(tmp_path):
     assert not (proj / "data").exists()
 
 
+def test_a_corrupt_input_file_stops_a_stage_with_the_file_named(tmp_path):
+    """runtime.run_stage: a bad input file ends a stage with the message only (exit code 1), naming the file."""
+    proj = _project(tmp_path)
+    (proj / "data/tabletop").mkdir(parents=True)
+    (proj / "data/tabletop/normalisation.json").write_text('{"x_lo": [0.1,')
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "stages/gt_violation.py"), "--problem", "tabletop"],
+        cwd=proj,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 1
+    assert "data/tabletop/normalisation.json: not valid JSON" in out.stderr and "Traceback" not in out.stderr
+    assert not (proj / "gt").exists()
+
+
 def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
     from trajdiff.generate import DataError, load_split
 
@@ -134,7 +151,7 @@ def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
     problem = get_problem("tabletop")
     with pytest.raises(DataError, match="not found"):
         load_split(problem, tmp_path / "nothing", "train")
-    with pytest.raises(DataError, match="x_dim 81"):
+    with pytest.raises(DataError, match="solutions.parquet: solutions of dimension 161 .* x_dim 81"):
         load_split(get_problem("tabletop", n_steps=40), src, "train")
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -144,8 +161,11 @@ def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
     row = sols.index[sols.problem_id.isin(probs.problem_id[probs.split == "train"])][0]
     sols.at[row, "x"] = [float("nan")] * problem.x_dim
     sols.to_parquet(bad / "solutions.parquet")
-    with pytest.raises(DataError, match="non-finite"):
+    with pytest.raises(DataError, match=f"bad/solutions.parquet: x of row {row} .*: non-finite numbers \\(1 such"):
         load_split(problem, bad, "train")
     sols.drop(columns="x").to_parquet(bad / "solutions.parquet")
     with pytest.raises(DataError, match="lacks columns \\['x'\\]"):
+        load_split(problem, bad, "train")
+    (bad / "solutions.parquet").write_bytes(b"PAR1 cut short")
+    with pytest.raises(DataError, match="bad/solutions.parquet: not a readable Parquet file"):
         load_split(problem, bad, "train")

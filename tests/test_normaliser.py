@@ -260,3 +260,50 @@ def test_gt_violation_curve_evaluates_v_inside_the_physical_box(kind, small_data
     assert _in_box(norm, allx)
     # late steps are mostly noise: points sit on the box's faces, the physical box, not mean -+ std
     assert np.isclose(allx, norm.box_hi, rtol=0, atol=1e-9).any()
+
+
+def test_a_bad_normalisation_file_is_refused_naming_it(small_data, tmp_path):
+    from trajdiff.io import DataError
+    from trajdiff.models import load_normaliser
+
+    problem = get_problem("tabletop")
+    good = normalisation_from(problem, small_data["tabletop"]).to_dict()
+    (tmp_path / "normalisation.json").write_text(json.dumps(good))
+    assert load_normaliser(tmp_path, problem).to_dict() == good
+    y = problem.cond_dim
+    dims = f"x / condition bounds of shapes [(1,)] / [({y},)], expected ({problem.x_dim},) / ({y},) (tabletop"
+    for content, needle in [
+        ("{", "normalisation.json: not valid JSON"),
+        (json.dumps({"x_lo": good["x_lo"]}), "normalisation.json: lacks keys ['x_hi', 'y_lo', 'y_hi']"),
+        (json.dumps({**good, "x_lo": [0.0], "x_hi": [1.0]}), dims),
+        (json.dumps({**good, "x_hi": good["x_lo"]}), "normalisation.json: every bound must be finite, with lo < hi"),
+    ]:
+        (tmp_path / "normalisation.json").write_text(content)
+        with pytest.raises(DataError) as err:
+            load_normaliser(tmp_path, problem)
+        assert needle in str(err.value)
+    with pytest.raises(DataError, match="normalisation.json not found"):
+        load_normaliser(tmp_path / "nothing", problem)
+
+
+def test_train_solutions_outside_the_box_or_none_at_all_are_refused(small_data, tmp_path):
+    """split_tensors no longer clips train solutions silently: one far outside the box is named by problem_id."""
+    from trajdiff.io import DataError
+
+    problem, src, bad = get_problem("tabletop"), small_data["tabletop"], tmp_path / "bad"
+    shutil.copytree(src, bad)
+    norm = normalisation_from(problem, src)
+    split_tensors(problem, norm, src, "train")  # the generated data passes
+    sols, probs = pd.read_parquet(src / "solutions.parquet"), pd.read_parquet(src / "problems.parquet")
+    train = sols.problem_id.isin(probs.problem_id[probs.split == "train"])
+    row = sols.index[train][1]
+    x = np.array(sols.at[row, "x"])
+    x[3] = 3.0  # a control of 3 in a box of [-1, 1]
+    sols.at[row, "x"] = x.tolist()
+    sols.to_parquet(bad / "solutions.parquet")
+    pid = sols.problem_id[row]
+    with pytest.raises(DataError, match=rf"train solution of problem_id {pid} lies outside .* component 3 \(x = 3,"):
+        split_tensors(problem, norm, bad, "train")
+    sols[~train].to_parquet(bad / "solutions.parquet")
+    with pytest.raises(DataError, match="bad/solutions.parquet: no train solutions"):
+        split_tensors(problem, norm, bad, "train")

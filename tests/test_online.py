@@ -149,6 +149,18 @@ def test_cli_rejects_bad_counts_with_a_message(flag, value, capsys):
     assert f"argument {flag}: expected" in stderr and "Traceback" not in stderr
 
 
+def test_cli_names_a_file_that_is_not_a_model_and_a_run_that_does_not_exist(tmp_path, capsys):
+    from trajdiff.cli import main
+
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    (tmp_path / "solutions.parquet").write_bytes(b"PAR1" + bytes(64))
+    argv = ["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--png", ""]
+    assert main([*argv, "--model", str(tmp_path / "solutions.parquet")]) == 2
+    assert "solutions.parquet: refused to load: not a weights-only torch file" in capsys.readouterr().err
+    assert main([*argv, "--model", "runs:/0123456789abcdef/model/x.pt"]) == 2
+    assert "cannot download runs:/0123456789abcdef/model/x.pt" in capsys.readouterr().err
+
+
 def _uniform_starts(problem, n: int, seed: int = 0) -> np.ndarray:
     """The uniform candidates solve_online draws (model_path=None) with this seed."""
     return uniform_samples(problem, problem.normaliser(), 1, n, torch.Generator().manual_seed(seed))

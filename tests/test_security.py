@@ -85,3 +85,27 @@ def test_a_model_of_another_problem_or_size_is_refused_by_name(tmp_path):
         check_model_file(good, get_problem("tabletop", n_steps=40), "m.pt")
     with pytest.raises(IncompatibleModelError, match="lacks \\['ema'\\]"):
         check_model_file({k: v for k, v in good.items() if k != "ema"}, tabletop, "m.pt")
+
+
+def test_a_truncated_missing_or_foreign_file_is_refused_naming_it(tmp_path):
+    from trajdiff.diffusion.checkpoint import ModelFileError
+
+    save_checkpoint(tmp_path / "ck.pt", {"w": torch.ones(3)})
+    data = (tmp_path / "ck.pt").read_bytes()
+    (tmp_path / "ck.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelFileError, match="ck.pt: cannot be loaded: truncated or not a torch file"):
+        load_checkpoint(tmp_path / "ck.pt")
+    with pytest.raises(ModelFileError, match="nope.pt not found"):
+        load_checkpoint(tmp_path / "nope.pt")
+    (tmp_path / "data.parquet").write_bytes(b"PAR1" + bytes(64))
+    with pytest.raises(UnsafeModelFileError, match="data.parquet: refused to load"):
+        load_checkpoint(tmp_path / "data.parquet")
+
+
+def test_the_refusal_names_the_global_without_torchs_advice_to_load_unsafely(tmp_path):
+    path, marker = _crafted(tmp_path)
+    with pytest.raises(UnsafeModelFileError) as err:
+        load_checkpoint(path)
+    msg = str(err.value)
+    assert "Unsupported global: GLOBAL" in msg and "open" in msg
+    assert "weights_only` set to `False`" not in msg and len(msg) < 300 and not marker.exists()

@@ -23,6 +23,11 @@ def test_unreachable_server_fails_within_30_s_naming_the_uri(monkeypatch):
     assert "http://127.0.0.1:9 is unreachable" in str(err.value) and "MLFLOW_TRACKING_URI" in str(err.value)
 
 
+def test_a_model_uri_that_does_not_exist_is_named(tmp_path):
+    with pytest.raises(TrackingError, match="cannot download runs:/0123456789abcdef/model/x.pt from .*not found"):
+        tracking.download_model("runs:/0123456789abcdef/model/x.pt", tmp_path)
+
+
 def test_run_left_running_by_a_killed_stage_is_marked_failed():
     dead = subprocess.Popen(["true"])
     dead.wait()

@@ -52,34 +52,36 @@ def _solve(args) -> int:
     except ValueError as err:
         logger.error("%s", err)
         return 2
+    from .tracking import TrackingError, download_model, download_registered_weights
+
     model = None
-    if args.model and args.model != UNIFORM:
-        model = Path(args.model)
-        if args.model.startswith("runs:/"):
-            from .tracking import download_model
-
-            model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-        elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
-            from .tracking import download_registered_weights
-
-            model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-        if not model.exists():
-            logger.error("model file not found: %s", model)
-            return 2
-    result = solve_online(
-        problem,
-        p,
-        model_path=model,
-        n_samples=args.samples,
-        workers=args.workers,
-        guidance=args.guidance,
-        sampler=args.sampler,
-        ddim_steps=args.ddim_steps,
-        seed=args.seed,
-        precision=args.precision,
-        project_steps=args.project_steps,
-        project_lr=args.project_lr,
-    )
+    try:
+        if args.model and args.model != UNIFORM:
+            model = Path(args.model)
+            if args.model.startswith("runs:/"):
+                model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+            elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
+                model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+            if not model.exists():
+                logger.error("model file not found: %s", model)
+                return 2
+        result = solve_online(
+            problem,
+            p,
+            model_path=model,
+            n_samples=args.samples,
+            workers=args.workers,
+            guidance=args.guidance,
+            sampler=args.sampler,
+            ddim_steps=args.ddim_steps,
+            seed=args.seed,
+            precision=args.precision,
+            project_steps=args.project_steps,
+            project_lr=args.project_lr,
+        )
+    except (ValueError, TrackingError) as err:  # a bad model file or URI (named), or options the model cannot take
+        logger.error("%s", err)
+        return 2
     print(result.table())  # the command's result, on stdout
     if args.png:
         logger.info("wrote %s", plot_result(problem, p, result, Path(args.png)))

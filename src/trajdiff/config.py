@@ -280,13 +280,14 @@ class Params(_Strict):
                 raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
             if v not in self.loss:
                 raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
-        missing = [p for p in self.problems if p not in self.sampling.guidance]
-        if missing:
-            raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
         for section in ("problem", "generate", "sample_sizes", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:
-                raise ValueError(f"section '{section}' lacks entries for problems {missing}")
+                have = sorted(getattr(self, section))
+                raise ValueError(f"section '{section}' lacks entries for problems {missing} (it has {have})")
+        missing = [p for p in self.problems if p not in self.sampling.guidance]
+        if missing:
+            raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
         for p in self.problems:
             if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
                 raise ValueError(
@@ -307,9 +308,9 @@ def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             msg = f"unknown key; allowed here: {_allowed_keys(model, e['loc'][:-1])}"
-        elif "input" in e and e["type"] != "missing":
+        elif "input" in e and e["type"] != "missing" and not isinstance(e["input"], dict):  # not a whole section
             msg += f" (got {e['input']!r})"
-        lines.append(f"  {key}: {msg}")
+        lines.append(f"  {msg}" if key == "<root>" else f"  {key}: {msg}")  # a cross-section rule names its keys
     return "invalid params:\n" + "\n".join(lines)
 
 
@@ -335,7 +336,11 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     path = Path(path)
     if not path.exists():
         raise ParamsError(f"params file not found: {path}")
-    return validate(yaml.safe_load(path.read_text()) or {})
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ParamsError(f"not valid YAML: {' '.join(str(err).split())}") from None
+    return validate(raw or {})
 
 
 # ---- profiles -------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
-from .io import write_parquet
+from .io import DataError, read_parquet, write_parquet
 from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .solve import SolverSpec, solve_many
 
@@ -179,14 +179,10 @@ def generate(
     return metrics, timings
 
 
-class DataError(ValueError):
-    """A data file that does not hold what the generate stage writes (columns, dimensions, finite numbers)."""
-
-
 def _read_checked(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     if not path.exists():
         raise DataError(f"{path} not found (run the generate stage: dvc repro generate)")
-    df = pd.read_parquet(path)
+    df = read_parquet(path)
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise DataError(f"{path}: lacks columns {missing}")
@@ -213,11 +209,18 @@ def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray
     p = np.stack([p_by_id[i] for i in sols.problem_id]) if len(sols) else np.zeros((0, problem.param_dim))
     if x.shape[1] != problem.x_dim or p.shape[1] != problem.param_dim:
         raise DataError(
-            f"{data_dir}: solutions of dimension {x.shape[1]} / parameters {p.shape[1]}, but "
+            f"{data_dir}/solutions.parquet: solutions of dimension {x.shape[1]} / parameters {p.shape[1]}, but "
             f"{problem.name} with these options has x_dim {problem.x_dim} / param_dim {problem.param_dim}"
         )
-    if not (np.isfinite(x).all() and np.isfinite(p).all()):
-        raise DataError(f"{data_dir}: non-finite numbers in the {split} solutions or their parameters")
+    bad = ~(np.isfinite(x).all(1) & np.isfinite(p).all(1))
+    if bad.any():
+        row, pid = int(np.flatnonzero(bad)[0]), sols.problem_id.iloc[int(np.flatnonzero(bad)[0])]
+        where = (
+            f"solutions.parquet: x of row {sols.index[row]} (problem_id {pid}, split {split})"
+            if not np.isfinite(x[row]).all()
+            else f"problems.parquet: the parameters of problem_id {pid} (split {split})"
+        )
+        raise DataError(f"{data_dir}/{where}: non-finite numbers ({int(bad.sum())} such {split} solutions)")
     return x, p, sols.problem_id.to_numpy()
 
 

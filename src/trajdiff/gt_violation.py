@@ -94,6 +94,9 @@ def plot_curve(ax, curve: pd.DataFrame, *, title: str = "") -> None:
     ax.legend(fontsize=7)
 
 
+CORRUPTION_STEPS = (0, 10, 50, 100, 200, 350, 499)  # the steps drawn for a 500-step schedule
+
+
 def plot_corruption(
     fig,
     problem: Problem,
@@ -102,10 +105,16 @@ def plot_corruption(
     x0: np.ndarray,
     p: np.ndarray,
     *,
-    steps=(0, 10, 50, 100, 200, 350, 499),
+    steps=None,
     generator: torch.Generator,
 ) -> None:
-    """The paper's Figs. 5-6: one training trajectory at increasing noise, with its V."""
+    """The paper's Figs. 5-6: one training trajectory at increasing noise, with its V.
+
+    steps: the noise steps k drawn; None: CORRUPTION_STEPS of a 500-step schedule, scaled to this schedule's.
+    """
+    if steps is None:
+        last = schedule.n_steps - 1
+        steps = tuple(dict.fromkeys(round(k * last / 499) for k in CORRUPTION_STEPS))
     z0 = torch.as_tensor(norm.x_to_unit(x0[None]), dtype=torch.float32).expand(len(steps), -1)
     t = torch.as_tensor(steps)
     z_lo, z_hi = norm.unit_bounds(z0)

@@ -1,4 +1,4 @@
-"""Atomic writers: every output goes to a temporary name first, then is renamed into place."""
+"""Atomic writers (every output goes to a temporary name first, then is renamed into place) and checked readers."""
 
 from __future__ import annotations
 
@@ -10,6 +10,39 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+
+class InputError(ValueError):
+    """A bad input file (missing, corrupt, or not what the stage that writes it writes); the message names it."""
+
+
+class DataError(InputError):
+    """A data file that does not hold what the generate stage writes (columns, dimensions, finite numbers)."""
+
+
+def read_parquet(path: str | Path, columns=None):
+    """pandas.read_parquet, raising DataError that names the file when it is missing or not readable Parquet."""
+    import pandas as pd
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path} not found (run the stage that writes it: dvc repro)")
+    try:
+        return pd.read_parquet(path, columns=columns)
+    except (OSError, ValueError, pa.ArrowException) as err:
+        why = str(err).replace(f"Could not open Parquet input source '{path}': ", "")  # pyarrow names it too
+        raise DataError(f"{path}: not a readable Parquet file ({why})") from None
+
+
+def read_json(path: str | Path):
+    """json.loads of a file, raising DataError that names the file when it is missing or not valid JSON."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path} not found (run the stage that writes it: dvc repro)")
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DataError(f"{path}: not valid JSON ({err})") from None
 
 
 @contextmanager

@@ -8,7 +8,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
 
 from .config import ModelParams
@@ -16,7 +15,11 @@ from .diffusion.checkpoint import PACKAGE, load_checkpoint, resume_key, training
 from .diffusion.denoiser import build_denoiser
 from .diffusion.schedule import DDPMSchedule
 from .generate import load_split
+from .io import DataError, InputError, read_json, read_parquet
 from .problems import Normaliser, Problem
+from .problems.base import BOX_KEYS, X_KEYS
+
+BOX_TOL = 1e-3  # how far (normalised units) a train solution may lie outside the clip box: solver tolerance
 
 
 def build_model(problem: Problem, model: ModelParams) -> torch.nn.Module:
@@ -34,26 +37,65 @@ def build_model(problem: Problem, model: ModelParams) -> torch.nn.Module:
     return build_denoiser(kind="mlp", width=model.mlp_width, n_blocks=model.mlp_blocks, **common)
 
 
-def load_normaliser(data_dir: Path) -> Normaliser:
-    return Normaliser.from_dict(json.loads((Path(data_dir) / "normalisation.json").read_text()))
+def load_normaliser(data_dir: Path, problem: Problem | None = None) -> Normaliser:
+    """The generate stage's data_dir/normalisation.json.
+
+    Raises:
+        DataError: naming the file: missing, not JSON, lacking keys, non-finite or empty intervals, or (with
+            `problem`) x / condition dimensions other than the problem's.
+    """
+    path = Path(data_dir) / "normalisation.json"
+    d = read_json(path)
+    missing = [k for k in X_KEYS if not isinstance(d, dict) or k not in d]
+    if missing:
+        raise DataError(f"{path}: lacks keys {missing}")
+    try:
+        norm = Normaliser.from_dict(d)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: not a normaliser ({err})") from None
+    x_dim, y_dim = (problem.x_dim, problem.cond_dim) if problem else (np.size(norm.x_lo), np.size(norm.y_lo))
+    x_shapes = sorted({np.shape(getattr(norm, k)) for k in X_KEYS + BOX_KEYS if not k.startswith("y")})
+    y_shapes = sorted({np.shape(norm.y_lo), np.shape(norm.y_hi)})
+    if x_shapes != [(x_dim,)] or y_shapes != [(y_dim,)]:
+        raise DataError(
+            f"{path}: x / condition bounds of shapes {x_shapes} / {y_shapes}, expected ({x_dim},) / ({y_dim},)"
+            + (f" ({problem.name} with these options)" if problem else "")
+        )
+    lo_hi = [(norm.x_lo, norm.x_hi), (norm.y_lo, norm.y_hi), (norm.box_lo, norm.box_hi)]
+    if not all(np.isfinite(lo).all() and np.isfinite(hi).all() and (lo < hi).all() for lo, hi in lo_hi):
+        raise DataError(f"{path}: every bound must be finite, with lo < hi")
+    return norm
 
 
 def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(x normalised and clipped to the box [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions.
 
     The box is norm.unit_bounds(): [-1, 1] for the box normaliser, the physical box's image for the standard one.
+    The train split must have solutions, all inside the box (to BOX_TOL); val solutions are clipped.
+    Raises:
+        DataError: no train solutions, or a train solution outside the box, naming the file and problem_id.
     """
-    x, p, _ = load_split(problem, data_dir, split)
-    xu = np.clip(norm.x_to_unit(x), *norm.unit_bounds())
+    x, p, ids = load_split(problem, data_dir, split)
+    z, (z_lo, z_hi) = norm.x_to_unit(x), norm.unit_bounds()
+    if split == "train":
+        if not len(x):
+            raise DataError(f"{Path(data_dir) / 'solutions.parquet'}: no train solutions")
+        out = np.maximum(z_lo - z, z - z_hi)  # how far outside the box, per component
+        row, col = np.unravel_index(np.argmax(out), out.shape)
+        if out[row, col] > BOX_TOL:
+            raise DataError(
+                f"{Path(data_dir) / 'solutions.parquet'}: train solution of problem_id {ids[row]} lies outside the "
+                f"box of normalisation.json at component {col} (x = {x[row, col]:.4g}, box "
+                f"[{norm.box_lo[col]:.4g}, {norm.box_hi[col]:.4g}]; {int((out.max(1) > BOX_TOL).sum())} such rows)"
+            )
+    xu = np.clip(z, z_lo, z_hi)
     yu = norm.y_to_unit(problem.condition_features(p))
     return torch.as_tensor(xu, dtype=torch.float32), torch.as_tensor(yu, dtype=torch.float32)
 
 
 def load_mu_curve(gt_dir: Path) -> torch.Tensor:
     """mu_GT[t] of the gt_violation stage, [K] float32."""
-    return torch.as_tensor(
-        pd.read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy().copy(), dtype=torch.float32
-    )
+    return torch.as_tensor(read_parquet(Path(gt_dir) / "curve.parquet")["mean"].to_numpy().copy(), dtype=torch.float32)
 
 
 def config_hash(obj) -> str:
@@ -75,7 +117,7 @@ def training_resume_key(*, problem: Problem, config: dict, tensors, curve=None) 
     return resume_key(params=config_hash(config), data=tensors, curve=curve, code=training_code_sha256(extra))
 
 
-class IncompatibleModelError(ValueError):
+class IncompatibleModelError(InputError):
     """A model file that does not fit the problem it is asked to sample (another problem, size or format)."""
 
 

@@ -8,6 +8,7 @@ import torch
 
 from .config import Params, ParamsError
 from .config import load_params as _load_params
+from .io import InputError
 from .logs import setup_logging
 from .problems import Problem, get_problem
 from .solve import SolverSpec
@@ -19,6 +20,18 @@ def load_params(path: str = "params.yaml") -> Params:
         return _load_params(path)
     except ParamsError as err:
         raise SystemExit(f"{path}: {err}") from None
+
+
+def run_stage(main) -> None:
+    """Run a stage script's main(): a bad input file stops it with the message only (exit code 1), no traceback.
+
+    Args:
+        main: the stage's main function; it raises io.InputError (e.g. DataError) or ParamsError naming the file.
+    """
+    try:
+        main()
+    except (InputError, ParamsError) as err:
+        raise SystemExit(str(err)) from None
 
 
 def problem_from(params: Params, name: str) -> Problem:
@@ -77,6 +90,7 @@ __all__ = [
     "device",
     "load_params",
     "problem_from",
+    "run_stage",
     "set_threads",
     "set_up",
     "setup_logging",

@@ -327,10 +327,25 @@ def stage_run(
 
 
 def download_model(uri: str, dst: Path) -> Path:
-    """A model file from an MLflow artifact URI (runs:/<run_id>/model/<file>.pt) into dst."""
+    """A model file from an MLflow artifact URI (runs:/<run_id>/model/<file>.pt) into dst.
+
+    Raises:
+        TrackingError: the URI cannot be downloaded (no such run or file, or the store is unreachable).
+    """
+    return _download(uri, dst)
+
+
+def _download(uri: str, dst: Path) -> Path:
+    """mlflow.artifacts.download_artifacts of `uri` into dst; TrackingError naming the URI and store if it fails."""
     import mlflow.artifacts
 
-    return Path(mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri()))
+    try:
+        return Path(
+            mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri())
+        )
+    except Exception as err:  # MlflowException (no such run, model or alias) or the store's own errors
+        why = (str(err).splitlines() or [type(err).__name__])[0]
+        raise TrackingError(f"cannot download {uri} from {tracking_uri()}: {why}") from None
 
 
 # ---- models in the MLflow Model Registry ------------------------------------------------------
@@ -450,9 +465,7 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
 
 def download_registered_weights(uri: str, dst: Path) -> Path:
     """The weights-only .pt file of a registered model (models:/<name>@<alias> or models:/<name>/<version>)."""
-    import mlflow.artifacts
-
-    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri()))
+    local = _download(uri, dst)
     found = sorted((local / "artifacts").glob("*.pt"))
     if not found:
         raise TrackingError(f"{uri} holds no .pt weights under artifacts/ (not a trajdiff model)")

@@ -9,14 +9,18 @@ from pathlib import Path
 import torch
 
 from ..digests import file_sha256, sources_sha256, tensors_sha256
-from ..io import write_torch
+from ..io import InputError, write_torch
 
 PACKAGE = Path(__file__).resolve().parents[1]  # src/trajdiff
 TRAINING_CODE = ("diffusion", "models.py", "problems")  # the sources a trained model depends on (package-relative)
 KEY_PARTS = ("params", "data", "curve", "code")  # the parts of a resume key, in the order a warning names them
 
 
-class UnsafeModelFileError(ValueError):
+class ModelFileError(InputError):
+    """A checkpoint or model file that cannot be loaded (truncated, corrupt, or not a torch file)."""
+
+
+class UnsafeModelFileError(ModelFileError):
     """A checkpoint or model file holds more than dicts, lists, numbers and tensors (it could run code)."""
 
 
@@ -32,11 +36,20 @@ def load_checkpoint(path, *, map_location="cpu"):
     when loaded; a file that needs more (a crafted pickle, say) is refused, naming the file.
     Raises:
         UnsafeModelFileError: the file is not a weights-only torch file.
+        ModelFileError: the file is missing, truncated or corrupt.
     """
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise UnsafeModelFileError(f"{path}: refused to load: not a weights-only torch file ({err})") from None
+    except pickle.UnpicklingError as err:  # torch's text explains how to load it unsafely: keep only its reason
+        why = next((ln.split("error:", 1)[1] for ln in str(err).splitlines() if "WeightsUnpickler error:" in ln), "")
+        why = why.split(" Please use ")[0].strip()
+        why = f" ({why})" if why else ""
+        raise UnsafeModelFileError(f"{path}: refused to load: not a weights-only torch file{why}") from None
+    except FileNotFoundError:
+        raise ModelFileError(f"{path} not found") from None
+    except (OSError, EOFError, RuntimeError) as err:
+        why = str(err).split(". ")[0]
+        raise ModelFileError(f"{path}: cannot be loaded: truncated or not a torch file ({why})") from None
 
 
 def training_code_sha256(extra=()) -> str:
@@ -95,7 +108,8 @@ def discard_stale_checkpoint(path, key) -> bool:
     try:
         extra = load_checkpoint(path).get("extra_state") or {}
     except Exception as err:  # corrupt, truncated or unsafe: never block training on it
-        warnings.warn(f"discarding unreadable checkpoint {path}: {err}", stacklevel=2)
+        why = str(err) if str(path) in str(err) else f"{path}: {err}"  # our loader's errors name the file
+        warnings.warn(f"discarding unreadable checkpoint {why}", stacklevel=2)
         path.unlink()
         return False
     found = extra.get("resume_key") if isinstance(key, dict) else {"params": extra.get("config_hash")}

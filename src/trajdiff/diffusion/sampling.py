@@ -78,11 +78,15 @@ def sample(
         clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
     Returns:
         [B, D] samples clipped to the box.
+    Raises:
+        ValueError: an unknown sampler or prediction, or ddim_steps outside 1..K.
     """
     _check_prediction(prediction)
     if sampler not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
     B, dev, K = y.shape[0], y.device, schedule.n_steps
+    if sampler == "ddim" and not 1 <= ddim_steps <= K:
+        raise ValueError(f"ddim_steps={ddim_steps} must be between 1 and the model's {K} diffusion steps")
     model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
     if sampler == "ddpm":
