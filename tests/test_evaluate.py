@@ -332,3 +332,11 @@ def test_candidate_batches_by_hand():
     assert c["2"]["best_rel_objective_mean"] == pytest.approx(0.1) and c["2"]["at_best_rate"] == 0.0
     assert c["3"]["time_to_first_median"] == pytest.approx(3 * 0.01 + 0.2)
     assert c["3"]["best_rel_objective_mean"] == pytest.approx(0.0) and c["3"]["at_best_rate"] == 1.0
+
+
+def test_missing_sample_files_are_named(tmp_path):
+    from trajdiff.evaluate import load_samples
+    from trajdiff.io import DataError
+
+    with pytest.raises(DataError, match=r"missing sample files: \[.*constrained-0.parquet.*uniform.parquet"):
+        load_samples(tmp_path, [0])

@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 
 from . import arms
 from .arms import BASELINE, PRIMARY
+from .io import DataError
 from .problems import FEASIBLE_TOL
 
 BEST_KNOWN_TOL = 1e-3  # rel_objective below this counts as reaching the best known optimum
@@ -56,13 +57,13 @@ def load_samples(sample_dir: str | Path, seeds, *, methods=(*PRIMARY, BASELINE),
     Returns:
         the concatenated rows (method as plain str), arms in registry order.
     Raises:
-        FileNotFoundError: naming every missing file.
+        DataError: naming every missing file (a stage script then stops with the message only).
     """
     d = Path(sample_dir)
     paths = [d / f"{stem}.parquet" for stem in arms.sample_files(methods, seeds)]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        raise FileNotFoundError(f"missing sample files: {missing}")
+        raise DataError(f"missing sample files: {missing} (run their sample / project stages: dvc repro)")
     frames = [
         pq.read_table(p, columns=[c for c in pq.read_schema(p).names if with_x or c != "x"]).to_pandas() for p in paths
     ]
