@@ -92,6 +92,8 @@ def sample(
             and of the unguided chain's steps over the same last steps.
     Returns:
         [B, D] samples clipped to the box; with branch, the pair (unguided, guided).
+    Raises:
+        ValueError: an unknown sampler or prediction, ddim_steps outside 1..K, or guidance or branch with ddim.
     """
     _check_prediction(prediction)
     if sampler not in ("ddpm", "ddim"):
@@ -101,6 +103,8 @@ def sample(
     if branch and sampler != "ddpm":
         raise ValueError(f"branch needs the ddpm sampler, got sampler={sampler!r}")
     B, dev, K, branch_s, tail_s = y.shape[0], y.device, schedule.n_steps, 0.0, 0.0
+    if sampler == "ddim" and not 1 <= ddim_steps <= K:
+        raise ValueError(f"ddim_steps={ddim_steps} must be between 1 and the model's {K} diffusion steps")
     model = AutocastModel(model, precision, dev)
     x = _randn((B, x_dim), generator, dev)
     if sampler == "ddpm":
