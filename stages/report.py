@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.arms import ARMS, REFINED_PRIMARY, ordered, present, sample_files
+from trajdiff.arms import ARMS, REFINED_PRIMARY, guided, ordered, present, sample_files
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
@@ -58,16 +58,17 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
         problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed
     )
-    both = [a for a in (ARMS[REFINED_PRIMARY[0]].base, REFINED_PRIMARY[0]) if a in present(params.variants)]
-    if len(both) == 2:
-        figs[f"{label}: raw vs projected samples of the constrained model (seed {seed})"] = samples_figure(
-            problem,
-            load_samples(samples_dir, [seed], methods=both, with_x=True),
-            p_by_id,
-            figdir / f"{name}_projected_samples.png",
-            seed=seed,
-            rows=both,
-        )
+    for arm, what in ((REFINED_PRIMARY[0], "projected"), (guided("constrained").name, "guided")):
+        both = [a for a in (ARMS[arm].base, arm) if a in present(params.variants)]
+        if len(both) == 2:
+            figs[f"{label}: raw vs {what} samples of the constrained model (seed {seed})"] = samples_figure(
+                problem,
+                load_samples(samples_dir, [seed], methods=both, with_x=True),
+                p_by_id,
+                figdir / f"{name}_{what}_samples.png",
+                seed=seed,
+                rows=both,
+            )
     figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
         load_samples(samples_dir, params.seeds, methods=present(params.variants)),
         figdir / f"{name}_violation_cdf.png",

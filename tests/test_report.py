@@ -384,10 +384,11 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         "seed pairs favouring constrained",
         "## Beyond the paper: constraint handling at sampling time",
         "| Tabletop | Constr. Diff. + proj. |",
+        "| Tabletop | Constr. Diff. + guid. |",
         "(f) *constrained_proj beats uniform_proj",
     ):
         assert text in md
-    kinds = ("samples", "projected_samples", "violation_cdf", "solve_time_cdf")
+    kinds = ("samples", "projected_samples", "guided_samples", "violation_cdf", "solve_time_cdf")
     figs = [f"{n}_{kind}.png" for n in problems for kind in kinds] + ["gt_curves.png"]
     for f in figs:
         assert (tmp_path / "reports" / "figures" / f).stat().st_size > 0 and f"](figures/{f})" in md
