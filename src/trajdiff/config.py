@@ -292,6 +292,11 @@ class Params(_Strict):
                 raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
             if v not in self.loss:
                 raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
+        for section in ("problem", "generate", "sample_sizes", "warmstart"):
+            missing = [p for p in self.problems if p not in getattr(self, section)]
+            if missing:
+                have = sorted(getattr(self, section))
+                raise ValueError(f"section '{section}' lacks entries for problems {missing} (it has {have})")
         for key, names in (
             ("sampling.guidance", self.sampling.guidance),
             ("sampling.violation_guidance", self.sampling.violation_guidance),
@@ -307,11 +312,6 @@ class Params(_Strict):
                 )
             if g.last_steps and self.sampling.sampler != "ddpm":
                 raise ValueError(f"sampling.violation_guidance.{p} needs sampling.sampler: ddpm (the guided arms)")
-        for section in ("problem", "generate", "sample_sizes", "warmstart"):
-            missing = [p for p in self.problems if p not in getattr(self, section)]
-            if missing:
-                have = sorted(getattr(self, section))
-                raise ValueError(f"section '{section}' lacks entries for problems {missing} (it has {have})")
         for p in self.problems:
             if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
                 raise ValueError(
