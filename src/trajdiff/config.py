@@ -187,7 +187,8 @@ class SamplingParams(_Strict):
         min_length=1, description="CFG weight w per problem (paper: 4)"
     )
     violation_guidance: dict[str, ViolationGuidanceParams] = Field(
-        min_length=1, description="per problem: the guidance of the *_guided arms (sampled in the same pass)"
+        default_factory=dict,  # params.yaml must name every problem (Params checks); a bare SamplingParams may not
+        description="per problem: the guidance of the *_guided arms (sampled in the same pass)",
     )
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
