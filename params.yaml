@@ -51,8 +51,8 @@ loss:
 sampling:
   guidance: {tabletop: 4.0, twocar: 1.0}
   violation_guidance:
-    tabletop: {last_steps: 20, scale: 0.5, max_move: 0.05}
-    twocar: {last_steps: 20, scale: 0.5, max_move: 0.05}
+    tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}
+    twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50

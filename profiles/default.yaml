@@ -59,9 +59,9 @@ loss:                         # per trained arm: vanilla has no options; constra
 
 sampling:                     # guidance = the CFG weight w, per problem (a sweep of one leaves the other cached)
   guidance: {tabletop: 4.0, twocar: 1.0}   # twocar: w = 1 beat w = 4 on val (README: How the recipe was decided)
-  violation_guidance:         # the *_guided arms: grad-V guidance of the last reverse steps, in the same pass
-    tabletop: {last_steps: 20, scale: 0.5, max_move: 0.05}
-    twocar: {last_steps: 20, scale: 0.5, max_move: 0.05}
+  violation_guidance:         # the *_guided arms: grad-V guidance of the last reverse steps, in the same pass;
+    tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}   # chosen on val (README: violation guidance):
+    twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}     # the highest raw feasible ratio of the grid
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50
