@@ -6,14 +6,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.arms import ARMS, REFINED_PRIMARY, ordered, present, sample_files
+from trajdiff.arms import ARMS, REFINED_PRIMARY, guided, ordered, present, sample_files
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
-from trajdiff.runtime import load_params, problem_from, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
 
 logger = logging.getLogger(__name__)
@@ -58,16 +58,17 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
         problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed
     )
-    both = [a for a in (ARMS[REFINED_PRIMARY[0]].base, REFINED_PRIMARY[0]) if a in present(params.variants)]
-    if len(both) == 2:
-        figs[f"{label}: raw vs projected samples of the constrained model (seed {seed})"] = samples_figure(
-            problem,
-            load_samples(samples_dir, [seed], methods=both, with_x=True),
-            p_by_id,
-            figdir / f"{name}_projected_samples.png",
-            seed=seed,
-            rows=both,
-        )
+    for arm, what in ((REFINED_PRIMARY[0], "projected"), (guided("constrained").name, "guided")):
+        both = [a for a in (ARMS[arm].base, arm) if a in present(params.variants)]
+        if len(both) == 2:
+            figs[f"{label}: raw vs {what} samples of the constrained model (seed {seed})"] = samples_figure(
+                problem,
+                load_samples(samples_dir, [seed], methods=both, with_x=True),
+                p_by_id,
+                figdir / f"{name}_{what}_samples.png",
+                seed=seed,
+                rows=both,
+            )
     figs[f"{label}: CDF of the violation of raw samples"] = violation_cdf_figure(
         load_samples(samples_dir, params.seeds, methods=present(params.variants)),
         figdir / f"{name}_violation_cdf.png",
@@ -95,10 +96,10 @@ def sampling_summary(params, name: str, t1: dict) -> dict:
     """The sampling-time arms of one problem: Table 1 rows, objective of feasible samples, cost, claims (e)-(g)."""
     timing = Path("metrics/sample") / "test" / name
     cost = {}
-    for arm in [a for a in present(params.variants) if ARMS[a].source == "refine"]:
+    for arm in [a for a in present(params.variants) if ARMS[a].sampling_time]:
         stems = sample_files([arm], params.seeds)
         recs = [json.loads((timing / f"{s}.json").read_text()) for s in stems if (timing / f"{s}.json").exists()]
-        keys = ("projection_time_per_sample_s", "projection_cost_ratio", "tf_rel_change_mean", "control_rms_change")
+        keys = ("extra_time_per_sample_s", "extra_cost_ratio", "tf_rel_change_mean", "control_rms_change")
         cost[arm] = {
             k: (sum(r[k] for r in recs) / len(recs) if recs and all(r.get(k) is not None for r in recs) else None)
             for k in keys
@@ -201,4 +202,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_stage(main)

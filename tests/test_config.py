@@ -101,7 +101,7 @@ def test_unknown_profile_and_missing_file(tmp_path):
 @pytest.mark.parametrize(
     "guidance, needle",
     [
-        ({"tabletop": 4.0}, "sampling.guidance lacks a CFG weight for problems ['twocar']"),
+        ({"tabletop": 4.0}, "sampling.guidance lacks an entry for problems ['twocar']"),
         ({"tabletop": 4.0, "twocar": 1.0, "tablettop": 2.0}, "unknown problems ['tablettop']"),
         ({"tabletop": 4.0, "twocar": float("inf")}, "sampling.guidance.twocar: Input should be a finite number"),
         ({"tabletop": -1.0, "twocar": 1.0}, "sampling.guidance.tabletop: Input should be greater than or equal to 0"),
@@ -110,6 +110,29 @@ def test_unknown_profile_and_missing_file(tmp_path):
 def test_guidance_is_one_finite_weight_per_problem(guidance, needle):
     raw = render_profile("smoke")
     raw["sampling"]["guidance"] = guidance
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+
+
+G = {"last_steps": 20, "scale": 0.5, "max_move": 0.05}
+
+
+@pytest.mark.parametrize(
+    "vg, sampler, needle",
+    [
+        ({"tabletop": G}, "ddpm", "sampling.violation_guidance lacks an entry for problems ['twocar']"),
+        ({"tabletop": G, "twocar": G, "car": G}, "ddpm", "sampling.violation_guidance has unknown problems ['car']"),
+        ({"tabletop": G, "twocar": {**G, "last_steps": 501}}, "ddpm", "twocar.last_steps=501 exceeds model.diff"),
+        ({"tabletop": G, "twocar": {**G, "max_move": 0}}, "ddpm", "twocar.max_move: Input should be greater than 0"),
+        ({"tabletop": G, "twocar": {**G, "scale": float("nan")}}, "ddpm", "twocar.scale: Input should be a finite"),
+        ({"tabletop": G, "twocar": {**G, "last_steps": True}}, "ddpm", "last_steps: Value error, expected a number"),
+        ({"tabletop": G, "twocar": G}, "ddim", "sampling.violation_guidance.tabletop needs sampling.sampler: ddpm"),
+    ],
+)
+def test_violation_guidance_per_problem_is_validated(vg, sampler, needle):
+    raw = render_profile("smoke")
+    raw["sampling"]["violation_guidance"], raw["sampling"]["sampler"] = vg, sampler
     with pytest.raises(ParamsError) as err:
         validate(raw)
     assert needle in str(err.value)
@@ -176,3 +199,28 @@ def test_per_problem_train_overrides_apply_to_their_problem_only():
     assert (train.for_problem("twocar").epochs, train.for_problem("twocar").batch_size) == (7, 16)
     assert train.for_problem("tabletop").model_dump() == train.model_dump()  # no overrides: the same params
     assert "per_problem" not in train.for_problem("twocar").model_dump()  # models record resolved values only
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda r: r.update(seeds=[0, 0, 1]), "  Value error, seeds must be unique, got [0, 0, 1]"),
+        (lambda r: r.update(problems=["tabeltop"]), "section 'problem' lacks entries for problems ['tabeltop'] (it"),
+        (lambda r: r["evaluate"].update(candidates_k=[0, 5]), "  evaluate: Value error, candidates_k must be >= 1"),
+    ],
+)
+def test_a_cross_section_error_is_short_and_does_not_dump_the_params(edit, needle):
+    """A rule checked on a whole section (or all params) names its keys; the section itself is not echoed back."""
+    raw = render_profile("smoke")
+    edit(raw)
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert needle in str(err.value)
+    assert "<root>" not in str(err.value) and "(got {" not in str(err.value) and len(str(err.value)) < 200
+
+
+def test_a_params_file_that_is_not_yaml_is_named(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text("seeds: [0, 1\nproblems: tabletop\n")
+    with pytest.raises(ParamsError, match="not valid YAML: .*line 2"):
+        load_params(path)

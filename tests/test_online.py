@@ -136,6 +136,9 @@ def test_make_params_two_car_obstacle_on_a_car_start():
         ("--project-lr", "0"),
         ("--project-lr", "-0.1"),
         ("--project-lr", "inf"),
+        ("--guide-steps", "-2"),
+        ("--guide-scale", "0"),
+        ("--guide-max-move", "nan"),
     ],
 )
 def test_cli_rejects_bad_counts_with_a_message(flag, value, capsys):
@@ -147,6 +150,18 @@ def test_cli_rejects_bad_counts_with_a_message(flag, value, capsys):
     assert err.value.code == 2
     stderr = capsys.readouterr().err
     assert f"argument {flag}: expected" in stderr and "Traceback" not in stderr
+
+
+def test_cli_names_a_file_that_is_not_a_model_and_a_run_that_does_not_exist(tmp_path, capsys):
+    from trajdiff.cli import main
+
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    (tmp_path / "solutions.parquet").write_bytes(b"PAR1" + bytes(64))
+    argv = ["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--png", ""]
+    assert main([*argv, "--model", str(tmp_path / "solutions.parquet")]) == 2
+    assert "solutions.parquet: refused to load: not a weights-only torch file" in capsys.readouterr().err
+    assert main([*argv, "--model", "runs:/0123456789abcdef/model/x.pt"]) == 2
+    assert "cannot download runs:/0123456789abcdef/model/x.pt" in capsys.readouterr().err
 
 
 def _uniform_starts(problem, n: int, seed: int = 0) -> np.ndarray:
@@ -211,3 +226,15 @@ def test_cli_prints_the_feasibility_before_any_solve(capsys):
     out = capsys.readouterr().out
     assert re.search(r"before any solve: [0-2]/2 candidates feasible .* \(300 Adam steps at most, lr 0.03", out)
     assert "distinct optima from" in out
+
+
+@pytest.mark.parametrize("extra", [[], ["--model", "some.pt", "--sampler", "ddim"]])
+def test_cli_refuses_guidance_without_a_model_or_with_ddim(extra, tmp_path, caplog):
+    from trajdiff.cli import main
+
+    if extra:
+        (tmp_path / "some.pt").write_bytes(b"")
+        extra = ["--model", str(tmp_path / "some.pt"), *extra[2:]]
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    code = main(["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--guide-steps", "20", *extra])
+    assert code == 2 and "--guide-steps needs a model" in caplog.text

@@ -52,34 +52,46 @@ def _solve(args) -> int:
     except ValueError as err:
         logger.error("%s", err)
         return 2
+    from .tracking import TrackingError, download_model, download_registered_weights
+
     model = None
-    if args.model and args.model != UNIFORM:
-        model = Path(args.model)
-        if args.model.startswith("runs:/"):
-            from .tracking import download_model
-
-            model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-        elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
-            from .tracking import download_registered_weights
-
-            model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-        if not model.exists():
-            logger.error("model file not found: %s", model)
+    try:
+        if args.model and args.model != UNIFORM:
+            model = Path(args.model)
+            if args.model.startswith("runs:/"):
+                model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+            elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
+                model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+            if not model.exists():
+                logger.error("model file not found: %s", model)
+                return 2
+        if args.guide_steps > 0 and (model is None or args.sampler != "ddpm"):
+            logger.error(
+                "--guide-steps needs a model (--model) and the ddpm sampler; got --model %s --sampler %s",
+                args.model,
+                args.sampler,
+            )
             return 2
-    result = solve_online(
-        problem,
-        p,
-        model_path=model,
-        n_samples=args.samples,
-        workers=args.workers,
-        guidance=args.guidance,
-        sampler=args.sampler,
-        ddim_steps=args.ddim_steps,
-        seed=args.seed,
-        precision=args.precision,
-        project_steps=args.project_steps,
-        project_lr=args.project_lr,
-    )
+        result = solve_online(
+            problem,
+            p,
+            model_path=model,
+            n_samples=args.samples,
+            workers=args.workers,
+            guidance=args.guidance,
+            sampler=args.sampler,
+            ddim_steps=args.ddim_steps,
+            seed=args.seed,
+            precision=args.precision,
+            project_steps=args.project_steps,
+            project_lr=args.project_lr,
+            guide={"last_steps": args.guide_steps, "scale": args.guide_scale, "max_move": args.guide_max_move}
+            if args.guide_steps
+            else None,
+        )
+    except (ValueError, TrackingError) as err:  # a bad model file or URI (named), or options the model cannot take
+        logger.error("%s", err)
+        return 2
     print(result.table())  # the command's result, on stdout
     if args.png:
         logger.info("wrote %s", plot_result(problem, p, result, Path(args.png)))
@@ -125,6 +137,19 @@ def main(argv=None) -> int:
     )
     s.add_argument(
         "--project-lr", type=_positive_float, default=0.03, help="projection Adam step size (> 0; the pipeline: 0.03)"
+    )
+    s.add_argument(
+        "--guide-steps",
+        type=_nonnegative_int,
+        default=0,
+        metavar="K",
+        help="violation guidance in the last K reverse steps (ddpm; 0 = none; trajdiff.diffusion.guidance)",
+    )
+    s.add_argument(
+        "--guide-scale", type=_positive_float, default=1.0, help="guidance move rms per step, in units of sigma_t"
+    )
+    s.add_argument(
+        "--guide-max-move", type=_positive_float, default=0.05, help="guidance move bound per component and step"
     )
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")

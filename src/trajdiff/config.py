@@ -174,9 +174,21 @@ class NoLossOptions(_Strict):
     """loss.<arm> of an arm trained with the plain diffusion loss: {}."""
 
 
+class ViolationGuidanceParams(_Strict):
+    """Gradient guidance by V in the last reverse steps (the *_guided arms; diffusion.guidance.ViolationGuidance)."""
+
+    last_steps: int = Field(ge=0, description="guided final reverse steps k (0: the guided arms equal the raw ones)")
+    scale: float = Field(ge=0, le=100, description="each step's move rms, in units of the step's noise std sigma_t")
+    max_move: float = Field(gt=0, le=2, description="bound on one component's move in one step (normalised units)")
+
+
 class SamplingParams(_Strict):
     guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(
         min_length=1, description="CFG weight w per problem (paper: 4)"
+    )
+    violation_guidance: dict[str, ViolationGuidanceParams] = Field(
+        default_factory=dict,  # params.yaml must name every problem (Params checks); a bare SamplingParams may not
+        description="per problem: the guidance of the *_guided arms (sampled in the same pass)",
     )
     rescale: float = Field(ge=0, le=1)
     sampler: Literal["ddpm", "ddim"]
@@ -269,6 +281,7 @@ class Params(_Strict):
         known = set(self.problems) | set(self.problem)  # a profile may configure problems it does not run
         for key, names in (
             ("sampling.guidance", self.sampling.guidance),
+            ("sampling.violation_guidance", self.sampling.violation_guidance),
             ("train.per_problem", self.train.per_problem),
         ):
             unknown = sorted(set(names) - known)
@@ -280,13 +293,26 @@ class Params(_Strict):
                 raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
             if v not in self.loss:
                 raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
-        missing = [p for p in self.problems if p not in self.sampling.guidance]
-        if missing:
-            raise ValueError(f"sampling.guidance lacks a CFG weight for problems {missing}")
         for section in ("problem", "generate", "sample_sizes", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:
-                raise ValueError(f"section '{section}' lacks entries for problems {missing}")
+                have = sorted(getattr(self, section))
+                raise ValueError(f"section '{section}' lacks entries for problems {missing} (it has {have})")
+        for key, names in (
+            ("sampling.guidance", self.sampling.guidance),
+            ("sampling.violation_guidance", self.sampling.violation_guidance),
+        ):
+            missing = [p for p in self.problems if p not in names]
+            if missing:
+                raise ValueError(f"{key} lacks an entry for problems {missing}")
+        for p, g in self.sampling.violation_guidance.items():
+            if g.last_steps > self.model.diffusion_steps:
+                raise ValueError(
+                    f"sampling.violation_guidance.{p}.last_steps={g.last_steps} exceeds model.diffusion_steps="
+                    f"{self.model.diffusion_steps}"
+                )
+            if g.last_steps and self.sampling.sampler != "ddpm":
+                raise ValueError(f"sampling.violation_guidance.{p} needs sampling.sampler: ddpm (the guided arms)")
         for p in self.problems:
             if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
                 raise ValueError(
@@ -307,9 +333,9 @@ def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
             msg = f"unknown key; allowed here: {_allowed_keys(model, e['loc'][:-1])}"
-        elif "input" in e and e["type"] != "missing":
+        elif "input" in e and e["type"] != "missing" and not isinstance(e["input"], dict):  # not a whole section
             msg += f" (got {e['input']!r})"
-        lines.append(f"  {key}: {msg}")
+        lines.append(f"  {msg}" if key == "<root>" else f"  {key}: {msg}")  # a cross-section rule names its keys
     return "invalid params:\n" + "\n".join(lines)
 
 
@@ -335,7 +361,11 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     path = Path(path)
     if not path.exists():
         raise ParamsError(f"params file not found: {path}")
-    return validate(yaml.safe_load(path.read_text()) or {})
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ParamsError(f"not valid YAML: {' '.join(str(err).split())}") from None
+    return validate(raw or {})
 
 
 # ---- profiles -------------------------------------------------------------------------------
