@@ -34,6 +34,7 @@ def _dint_params() -> dict:
     raw["sample_sizes"] = {"dint": {"n_test_problems": 3, "n_samples": 2, "n_val_problems": 4, "n_val_samples": 2}}
     raw["warmstart"] = {"dint": {"n_problems": 2, "n_samples": 2, "order_seed": 0}}
     raw["sampling"]["guidance"] = {"dint": 1.0}
+    raw["sampling"]["violation_guidance"] = {"dint": {"last_steps": 5, "scale": 0.5, "max_move": 0.05}}
     raw["train"]["per_problem"] = {}  # the profile's overrides name problems this project does not have
     return raw
 
@@ -96,6 +97,13 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
     ):
         assert f"Running stage '{stage}'" in log
     t1 = json.loads((proj / "tables/val/dint/table1.json").read_text())["table1"]
-    assert set(t1) == {"constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"}
+    raw_arms = {"constrained", "vanilla", "uniform"}
+    assert set(t1) == raw_arms | {
+        "constrained_proj",
+        "vanilla_proj",
+        "uniform_proj",
+        "constrained_guided",
+        "vanilla_guided",
+    }
     assert all(d["pooled"]["n"] == 4 * 2 and math.isfinite(d["pooled"]["mean"]) for d in t1.values())
     assert (proj / "models/dint/constrained-0.pt").exists()
