@@ -67,6 +67,6 @@ class ViolationGuidance:
             z = x0_hat.detach().double().requires_grad_(True)
             (g,) = torch.autograd.grad(self.violation_fn(z, y.double()).sum(), z)
         rms = g.pow(2).mean(dim=1, keepdim=True).sqrt()
-        direction = torch.where(rms > 0, g / torch.where(rms > 0, rms, torch.ones_like(rms)), torch.zeros_like(g))
+        direction = g / rms.clamp_min(torch.finfo(g.dtype).tiny)  # rms == 0 only where g == 0: no move there
         move = (self.scale * sigma.double() * direction).clamp(-self.max_move, self.max_move)
         return move.to(x0_hat.dtype)
