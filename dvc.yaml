@@ -246,8 +246,7 @@ stages:
         - problem.${item}
       outs:
         - tables/test/${item}/warmstart.parquet
-      metrics:
-        - metrics/warmstart/${item}.json:
+        - metrics/warmstart/${item}.json:    # per method: convergence and median total time (MLflow has it too)
             cache: false
 
   evaluate:                   # Table 1 of one split, two-level paired bootstraps
@@ -302,10 +301,14 @@ stages:
       - evaluate
       - solver.method
       - projection
+      - sampling.violation_guidance
     outs:
       - reports/report.md
       - reports/figures
       - reports/summary.json:
+          cache: false
+    metrics:                  # Table 2's headline beside Table 1's (metrics/headline/<split>/<problem>.json)
+      - metrics/headline/table2.json:
           cache: false
 
 plots:
@@ -319,10 +322,10 @@ plots:
       template: linear
       x: level
       y:
-        tables/val/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
-        tables/val/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
-        tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
-        tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj]
+        tables/val/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
+        tables/val/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
+        tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
+        tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
   - reports/figures
   # the training curves (plots/train/*.csv of the train stage), one plot per loss column and problem; the
   # violation terms are zero for vanilla models, so only the constrained ones are drawn; `dvc plots diff` overlays

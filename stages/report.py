@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from trajdiff.arms import ARMS, REFINED_PRIMARY, guided, ordered, present, sample_files
+from trajdiff.arms import ARMS, PRIMARY, REFINED_PRIMARY, guided, ordered, present, sample_files
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
@@ -141,6 +141,20 @@ def headline(summary: dict, problems) -> dict:
     return out
 
 
+def guidance_text(params, problems) -> str:
+    """The violation guidance's params per problem, as the report states them."""
+    g = params.sampling.violation_guidance
+    return "; ".join(
+        f"{p}: last {g[p].last_steps} steps, scale {g[p].scale}, max move {g[p].max_move}" for p in problems if p in g
+    )
+
+
+def table2_headline(summary: dict, problems) -> dict:
+    """Table 2's headline for `dvc exp show` (metrics/headline/table2.json): the median total time (sampling per
+    sample + solve, over converged solves) of the two primary arms per problem; the rest is in the report."""
+    return {p: {m: ((summary[p].get(m) or {}).get("table2") or {}).get("time_median") for m in PRIMARY} for p in problems}
+
+
 def main() -> None:
     setup_logging()
     params = load_params()
@@ -173,6 +187,7 @@ def main() -> None:
                 curves, figdir / "gt_curves.png"
             )
         write_json(summary, out / "summary.json")
+        write_json(table2_headline(summary, problems), Path("metrics/headline/table2.json"))
         rel = {cap: Path(path).relative_to(out).as_posix() for cap, path in figures.items()}
         extra = "\n".join(
             [
@@ -181,9 +196,12 @@ def main() -> None:
                 f"Each raw sample moved by terminal projection (Adam on V in the normalised box, "
                 f"{params.projection.steps} steps at most, lr {params.projection.lr}; `trajdiff.projection`), before "
                 "any NLP solve: the arms *+ proj.* (a 2 × 2 design of training-time term × projection, plus "
-                "projection of uniform guesses, the optimiser alone). The t_f gap is t_f / best known − 1 over the "
-                "feasible samples; the extra cost is the projection's wall time per sample, beside the sampling's. "
-                "Their warm starts are in Table 2. Verdicts use the two-level paired bootstrap.",
+                "projection of uniform guesses, the optimiser alone). The arms *+ guid.* instead move the mean of "
+                "the last reverse steps against ∇V of the predicted clean sample (`diffusion.guidance`; "
+                f"{guidance_text(params, problems)}), sampled in the same pass as the unguided samples. The t_f "
+                "gap is t_f / best known − 1 over the feasible samples; the extra cost is the method's wall time per "
+                "sample, beside the sampling's. Their warm starts are in Table 2. Verdicts use the two-level paired "
+                "bootstrap.",
                 "",
                 markdown_sampling(summary, problems),
             ]

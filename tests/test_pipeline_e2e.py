@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+import yaml
 from conftest import BIN
 from conftest import run_cmd as _run
 
@@ -105,7 +106,8 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     assert "lam1" in show
     metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]
     leaves = {f"{f}:{k}" for f, d in metrics.items() for k in _leaves(d["data"])}
-    assert 0 < len(leaves) < 60  # what `dvc exp show` has as metric columns
+    n_problems = len(yaml.safe_load((proj / "params.yaml").read_text())["problems"])
+    assert 0 < len(leaves) < 60 * n_problems / 2  # `dvc exp show`'s metric columns: < 60 with the default's 2
     assert "metrics/headline/val/tabletop.json:delta.q25.lo" in leaves
     from mlflow.tracking import MlflowClient
 

@@ -315,6 +315,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         head = json.loads((tmp_path / "metrics/headline" / split / f"{name}.json").read_text())
         assert set(head) == {"constrained", "vanilla", "delta", "refined_feasible_permille"}
         assert set(head["delta"]) == {"q25", "feasible_permille"}
+        assert set(head["delta"]["q25"]) == {"lo", "hi"}  # the estimate is the arms' difference beside it
         assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
         q = pd.read_csv(out / "violation_log10_quantiles.csv")
         assert list(q.columns) == ["level", *ALL_ARMS] and q.level.iloc[-1] == 1.0
@@ -338,6 +339,8 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         }
         and summary["profile"] == "smoke"
     )
+    t2_head = json.loads((tmp_path / "metrics/headline/table2.json").read_text())
+    assert t2_head == {p: {m: summary[p][m]["table2"]["time_median"] for m in ("constrained", "vanilla")} for p in problems}
     for name in problems:
         assert set(summary[name]) == set(ALL_ARMS)
         for d in [summary[name][m] for m in ("constrained", "vanilla", "uniform")]:  # the arms with warm starts
@@ -385,6 +388,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         "## Beyond the paper: constraint handling at sampling time",
         "| Tabletop | Constr. Diff. + proj. |",
         "| Tabletop | Constr. Diff. + guid. |",
+        "The arms *+ guid.* instead move the mean",
         "(f) *constrained_proj beats uniform_proj",
     ):
         assert text in md
