@@ -1,10 +1,12 @@
-"""Time to the first feasible candidate before any solve of `trajdiff solve --project-steps` (issue #11: < 0.1 s).
+"""Time to the first feasible candidate before any solve of `trajdiff solve` with a projection or a guidance (#11).
 
 Calls trajdiff.online.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
 ones, and prints one JSON line of medians: sampling (model loading included), projection, their sum, the
 candidates feasible straight after the projection and the time to the first feasible solve.
 
     .venv/bin/python benchmarks/online_first_feasible.py --model uniform --samples 16 --project-steps 300
+    .venv/bin/python benchmarks/online_first_feasible.py --model models/tabletop/constrained-0.pt --project-steps 0 \
+        --guide-steps 50 --guide-scale 1.0     # the default profile's tabletop guidance, ddpm sampling
 """
 
 import argparse
@@ -27,6 +29,9 @@ def main() -> None:
     ap.add_argument("--ddim-steps", type=int, default=50)
     ap.add_argument("--project-steps", type=int, default=300)
     ap.add_argument("--project-lr", type=float, default=0.03)
+    ap.add_argument("--guide-steps", type=int, default=0, help="violation guidance of the last k steps (0: none)")
+    ap.add_argument("--guide-scale", type=float, default=1.0)
+    ap.add_argument("--guide-max-move", type=float, default=0.05)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
@@ -46,6 +51,9 @@ def main() -> None:
             threads=args.threads,
             project_steps=args.project_steps,
             project_lr=args.project_lr,
+            guide={"last_steps": args.guide_steps, "scale": args.guide_scale, "max_move": args.guide_max_move}
+            if args.guide_steps
+            else None,
         )
         runs.append(res)
     runs = runs[1:]

@@ -152,7 +152,9 @@ def guidance_text(params, problems) -> str:
 def table2_headline(summary: dict, problems) -> dict:
     """Table 2's headline for `dvc exp show` (metrics/headline/table2.json): the median total time (sampling per
     sample + solve, over converged solves) of the two primary arms per problem; the rest is in the report."""
-    return {p: {m: ((summary[p].get(m) or {}).get("table2") or {}).get("time_median") for m in PRIMARY} for p in problems}
+    return {
+        p: {m: ((summary[p].get(m) or {}).get("table2") or {}).get("time_median") for m in PRIMARY} for p in problems
+    }
 
 
 def main() -> None:

@@ -52,6 +52,24 @@ def test_solve_online_from_a_trained_model(project):
     assert 0 < res.time_to_first_feasible_s <= res.total_s
 
 
+@pytest.mark.slow
+def test_solve_online_with_guidance_reports_feasibility_before_any_solve(project):
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    guide = {"last_steps": 5, "scale": 1.0, "max_move": 0.05}
+    model = project["dir"] / "models/tabletop/constrained-0.pt"
+    res = solve_online(problem, p, model_path=model, n_samples=4, guide=guide)
+    with torch.no_grad():
+        v = problem.violation(torch.as_tensor(res.candidates), torch.as_tensor(np.repeat(p[None], 4, 0))).numpy()
+    np.testing.assert_allclose(res.candidate_violation, v, rtol=1e-12)
+    n_ok = int((v < FEASIBLE_TOL).sum())
+    assert res.guide == guide and res.n_feasible_before_solve == n_ok and res.project_steps == 0
+    assert f"before any solve: {n_ok}/4 candidates feasible (V < 0.001) after the guidance (last 5 steps" in res.table()
+    assert (res.time_to_first_feasible_candidate_s == pytest.approx(res.sample_s)) if n_ok else True
+    plain = solve_online(problem, p, model_path=model, n_samples=4)  # no guidance: the raw samples are not checked
+    assert plain.guide is None and plain.n_feasible_before_solve is None and "before any solve" not in plain.table()
+
+
 def test_cli_solves_from_uniform_starts_and_rejects_bad_input(tmp_path):
     exe = str(BIN / "trajdiff")
     obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])

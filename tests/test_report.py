@@ -340,7 +340,9 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         and summary["profile"] == "smoke"
     )
     t2_head = json.loads((tmp_path / "metrics/headline/table2.json").read_text())
-    assert t2_head == {p: {m: summary[p][m]["table2"]["time_median"] for m in ("constrained", "vanilla")} for p in problems}
+    assert t2_head == {
+        p: {m: summary[p][m]["table2"]["time_median"] for m in ("constrained", "vanilla")} for p in problems
+    }
     for name in problems:
         assert set(summary[name]) == set(ALL_ARMS)
         for d in [summary[name][m] for m in ("constrained", "vanilla", "uniform")]:  # the arms with warm starts

@@ -42,10 +42,12 @@ class OnlineResult:
         candidates: the starts handed to the solver, physical [n_candidates, D] (projected when project_steps > 0).
         project_steps, project_lr: the terminal projection's Adam steps (0: none) and step size.
         project_s: wall seconds of the projection (0.0 without one).
-        candidate_violation: V of each candidate straight after the projection [n_candidates] (None without one).
-        n_feasible_before_solve: candidates with V < FEASIBLE_TOL straight after the projection (None without one).
+        guide: the violation guidance the model's sampling used ({"last_steps", "scale", "max_move"}), or None.
+        candidate_violation: V of each candidate before any solve [n_candidates], with a projection or a guidance
+            (None without either: the raw samples are not checked).
+        n_feasible_before_solve: candidates with V < FEASIBLE_TOL before any solve (None without either).
         time_to_first_feasible_candidate_s: sampling + projection wall seconds when any candidate is feasible
-            before any solve (the projection is batched: all candidates are ready at once), else None.
+            before any solve (sampling and projection are batched: all candidates are ready at once), else None.
     """
 
     optima: list[Optimum]
@@ -58,6 +60,7 @@ class OnlineResult:
     project_steps: int = 0
     project_lr: float | None = None
     project_s: float = 0.0
+    guide: dict | None = None
     candidate_violation: np.ndarray | None = field(repr=False, default=None)
     n_feasible_before_solve: int | None = None
     time_to_first_feasible_candidate_s: float | None = None
@@ -67,12 +70,19 @@ class OnlineResult:
         lines = [f"{'#':>3s} {'t_f (objective)':>16s} {'violation':>10s} {'found after s':>14s}"]
         for i, o in enumerate(self.optima):
             lines.append(f"{i:3d} {o.objective:16.4f} {o.violation:10.2e} {o.found_after_s:14.3f}")
-        if self.project_steps > 0:
-            ready = self.time_to_first_feasible_candidate_s
+        if self.n_feasible_before_solve is not None:
+            ready, steps = self.time_to_first_feasible_candidate_s, []
+            if self.guide:
+                g = self.guide
+                steps.append(f"the guidance (last {g['last_steps']} steps, scale {g['scale']:g})")
+            if self.project_steps > 0:
+                steps.append(
+                    f"the projection ({self.project_steps} Adam steps at most, lr {self.project_lr:g}, "
+                    f"{self.project_s:.3f} s)"
+                )
             lines.append(
                 f"before any solve: {self.n_feasible_before_solve}/{self.n_candidates} candidates feasible "
-                f"(V < {FEASIBLE_TOL:g}) after the projection ({self.project_steps} Adam steps at most, "
-                f"lr {self.project_lr:g}, {self.project_s:.3f} s); first feasible candidate after "
+                f"(V < {FEASIBLE_TOL:g}) after {' and '.join(steps)}; first feasible candidate after "
                 + ("none" if ready is None else f"{ready:.3f} s (sampling + projection)")
             )
         first = "none" if self.time_to_first_feasible_s is None else f"{self.time_to_first_feasible_s:.3f} s"
@@ -222,10 +232,18 @@ def solve_online(
     n_conv = sum(1 for _, r in found if r.success)
     optima.sort(key=lambda o: o.objective)
     result = OnlineResult(optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0)
+    guided = model_path is not None and bool(guide) and guide.get("last_steps", 0) > 0
     if proj is not None:
-        n_ok = int((proj.violation < FEASIBLE_TOL).sum())
         result.project_steps, result.project_lr, result.project_s = project_steps, project_lr, project_s
-        result.candidate_violation, result.n_feasible_before_solve = proj.violation, n_ok
+    if proj is not None or guided:
+        if proj is not None:
+            v = proj.violation
+        else:
+            with torch.no_grad():
+                v = problem.violation(torch.as_tensor(x0), torch.as_tensor(np.repeat(p[None], len(x0), 0))).numpy()
+        n_ok = int((v < FEASIBLE_TOL).sum())
+        result.guide = dict(guide) if guided else None
+        result.candidate_violation, result.n_feasible_before_solve = v, n_ok
         result.time_to_first_feasible_candidate_s = sample_s + project_s if n_ok else None
     return result
 
