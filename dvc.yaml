@@ -197,6 +197,37 @@ stages:
       - metrics/sample/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.json:
           cache: false
 
+  project_guided:             # both sampling-time methods, <arm>_guided_proj: the projection of each guided sample
+    matrix:
+      problem: ${problems}
+      variant: ${variants}
+      seed: ${seeds}
+      split: [val, test]
+    cmd: >-
+      python stages/project.py --problem ${item.problem} --arm ${item.variant}_guided --seed ${item.seed}
+      --split ${item.split}
+    deps:
+      - stages/project.py
+      - src/trajdiff/projection.py
+      - src/trajdiff/models.py            # load_normaliser
+      - src/trajdiff/sampler.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json
+      - samples/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.json
+    params:
+      - projection
+      - sample_sizes.${item.problem}
+      - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
+    outs:
+      - samples/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
+          cache: false
+
   project_uniform:
     matrix:
       problem: ${problems}

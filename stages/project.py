@@ -1,4 +1,4 @@
-"""DVC stage `project`: the sampling-time arm <arm>_proj, each raw sample of <arm> projected onto V = 0."""
+"""DVC stage `project`: the sampling-time arm <arm>_proj, each sample of <arm> (raw or guided) projected onto V = 0."""
 
 import argparse
 from pathlib import Path
@@ -44,7 +44,8 @@ def main() -> None:
     )
     p_by_id = dict(zip(ids, p_all))
     raw = read_parquet(samples_dir / f"{stem}.parquet")
-    raw_time = read_json(timing_dir / f"{stem}.json")["sample_time_per_sample_s"]
+    raw_timing = read_json(timing_dir / f"{stem}.json")
+    raw_time = raw_timing["sample_time_per_sample_s"]
     norm = load_normaliser(data, problem)
     with stage_run(
         "project",
@@ -79,12 +80,16 @@ def main() -> None:
         write_parquet(table, samples_dir / f"{out_stem}.parquet")
         dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
         per_sample = res.wall_s / max(len(x0), 1)
+        # A base arm that is itself sampling-time (a guided arm) brings its own extra time on top of the unguided
+        # sampling: the extra cost of this arm is both methods', against the unguided sampling time per sample.
+        base_extra = raw_timing.get("extra_time_per_sample_s") or 0.0
+        extra, plain_time = base_extra + per_sample, raw_time - base_extra
         metrics = {
             "sample_time_per_sample_s": raw_time + per_sample,  # what a user pays per candidate: sampling + S
             "projection_time_per_sample_s": per_sample,
             "projection_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
-            "extra_time_per_sample_s": per_sample,  # the names every sampling-time arm shares (the report's)
-            "extra_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
+            "extra_time_per_sample_s": extra,  # the names every sampling-time arm shares (the report's)
+            "extra_cost_ratio": extra / plain_time if plain_time > 0 else None,
             "n": int(len(x0)),
             "feasible_permille_raw": float((raw.violation.to_numpy() < FEASIBLE_TOL).mean() * 1000),
             "feasible_permille": float((res.violation < FEASIBLE_TOL).mean() * 1000),

@@ -16,7 +16,16 @@ def test_present_arms_in_registry_order_with_their_refine_arms():
         "uniform_proj",
         "constrained_guided",
         "vanilla_guided",
+        "constrained_guided_proj",
+        "vanilla_guided_proj",
     ]
+    assert [arms.root(a) for a in ("constrained_guided_proj", "vanilla_proj", "uniform_proj", "vanilla")] == [
+        "constrained",
+        "vanilla",
+        "uniform",
+        "vanilla",
+    ]
+    assert arms.get_arm("constrained_guided_proj").seeded and arms.get_arm("vanilla_guided_proj").sampling_time
     assert arms.sample_files(["uniform_proj", "vanilla", "constrained_proj"], [0, 2]) == [
         "vanilla-0",
         "vanilla-2",

@@ -23,6 +23,7 @@ STAGES = (
     "project@tabletop-constrained-0-val",
     "project@tabletop-vanilla-0-test",
     "project_uniform@tabletop-test",
+    "project_guided@tabletop-constrained-0-test",
     "evaluate@tabletop-val",
     "evaluate@tabletop-test",
     "warmstart@tabletop",
@@ -37,7 +38,8 @@ def test_dvc_repro_runs_every_stage(project):
     proj = project["dir"]
     summary = json.loads((proj / "reports/summary.json").read_text())
     every_arm = ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj")
-    for method in every_arm + ("constrained_guided", "vanilla_guided"):
+    guided_arms = ("constrained_guided", "vanilla_guided", "constrained_guided_proj", "vanilla_guided_proj")
+    for method in every_arm + guided_arms:
         t1 = summary["tabletop"][method]["table1"]
         assert t1["n"] == 3 * 2 and math.isfinite(t1["mean"])
         assert summary["val"]["tabletop"]["table1"][method]["pooled"]["n"] == 4 * 1  # val: its own count
@@ -50,6 +52,9 @@ def test_dvc_repro_runs_every_stage(project):
     assert guided["table2"]["n"] > 0 and summary["sampling"]["tabletop"]["cost"]["constrained_guided"]
     cost = json.loads((proj / "metrics/sample/test/tabletop/constrained_guided-0.json").read_text())
     assert cost["extra_time_per_sample_s"] is not None and cost["n"] == 3 * 2
+    both = json.loads((proj / "metrics/sample/test/tabletop/constrained_guided_proj-0.json").read_text())
+    assert both["extra_time_per_sample_s"] == cost["extra_time_per_sample_s"] + both["projection_time_per_sample_s"]
+    assert summary["tabletop"]["constrained_guided_proj"]["table2"]["n"] > 0
     md = (proj / "reports/report.md").read_text()
     assert "Claims" in md and "How the recipe was decided" in md
     again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])

@@ -93,6 +93,7 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
         "sample_uniform@dint-val",
         "project@dint-constrained-0-val",
         "project_uniform@dint-val",
+        "project_guided@dint-constrained-0-val",
         "evaluate@dint-val",
     ):
         assert f"Running stage '{stage}'" in log
@@ -104,6 +105,8 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
         "uniform_proj",
         "constrained_guided",
         "vanilla_guided",
+        "constrained_guided_proj",
+        "vanilla_guided_proj",
     }
     assert all(d["pooled"]["n"] == 4 * 2 and math.isfinite(d["pooled"]["mean"]) for d in t1.values())
     assert (proj / "models/dint/constrained-0.pt").exists()

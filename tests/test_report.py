@@ -165,6 +165,8 @@ ALL_ARMS = (
     "uniform_proj",
     "constrained_guided",
     "vanilla_guided",
+    "constrained_guided_proj",
+    "vanilla_guided_proj",
 )
 
 
@@ -188,6 +190,8 @@ def _fake_project(root: Path, params: dict) -> None:
             ("uniform_proj", 1e-2, 0.5),
             ("constrained_guided", 1e-3, 0.7),
             ("vanilla_guided", 1e-2, 0.6),
+            ("constrained_guided_proj", 1e-5, 0.95),
+            ("vanilla_guided_proj", 1e-4, 0.85),
         )
         for (method, scale, p0), split in itertools.product(arms_v, ("val", "test")):
             seeded = method not in ("uniform", "uniform_proj")
@@ -301,6 +305,11 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "constrained_guided_vs_constrained",
             "constrained_guided_vs_constrained_proj",
             "vanilla_guided_vs_vanilla",
+            "constrained_guided_proj_vs_uniform_proj",
+            "constrained_guided_proj_vs_vanilla_guided_proj",
+            "constrained_guided_proj_vs_constrained_proj",
+            "constrained_guided_proj_vs_constrained_guided",
+            "vanilla_guided_proj_vs_vanilla_guided",
         }
         assert t1["refined"]["constrained_proj_vs_constrained"]["feasible_permille"]["estimate"] > 0
         assert t1["objective"]["constrained_proj"]["n_feasible_scored"] > 0
@@ -317,6 +326,8 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert set(head["delta"]) == {"q25", "feasible_permille"}
         assert set(head["delta"]["q25"]) == {"lo", "hi"}  # the estimate is the arms' difference beside it
         assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
+        refined_head = {"constrained_proj", "uniform_proj", "constrained_guided", "constrained_guided_proj"}
+        assert set(head["refined_feasible_permille"]) == refined_head  # not those built on vanilla
         q = pd.read_csv(out / "violation_log10_quantiles.csv")
         assert list(q.columns) == ["level", *ALL_ARMS] and q.level.iloc[-1] == 1.0
         assert (q.drop(columns="level").diff().iloc[1:] >= 0).all().all()  # quantiles rise with the level

@@ -93,10 +93,17 @@ def guided(base: str) -> Arm:
 
 
 def present(variants) -> list[str]:
-    """The arms a run has: its trained variants, the baseline, the refine arm of each and the guided arm of each
-    trained one, in registry order."""
+    """The arms a run has: its trained variants, the baseline, the refine arm of each, the guided arm of each
+    trained one and the refine arm of each guided one, in registry order."""
     raw = [*variants, BASELINE]
-    return ordered(raw + [refined(a).name for a in raw] + [guided(a).name for a in variants])
+    guided_arms = [guided(a).name for a in variants]
+    return ordered(raw + [refined(a).name for a in raw] + guided_arms + [refined(a).name for a in guided_arms])
+
+
+def root(name: str) -> str:
+    """The arm whose candidates this one starts from, following `base` to a model or uniform arm."""
+    arm = get_arm(name)
+    return root(arm.base) if arm.base else arm.name
 
 
 def sample_files(names, seeds) -> list[str]:
@@ -157,6 +164,27 @@ register_arm(
 )
 register_arm(
     Arm("vanilla_guided", "Diffusion + guid.", "tab:olive", "guided", base="vanilla", compare_with=("vanilla",))
+)
+# Both sampling-time methods: the guided samples, then the terminal projection (the project stage on a guided arm).
+register_arm(
+    Arm(
+        "constrained_guided_proj",
+        "Constr. Diff. + guid. + proj.",
+        "tab:pink",
+        "refine",
+        base="constrained_guided",
+        compare_with=("uniform_proj", "vanilla_guided_proj", "constrained_proj", "constrained_guided"),
+    )
+)
+register_arm(
+    Arm(
+        "vanilla_guided_proj",
+        "Diffusion + guid. + proj.",
+        "tab:green",
+        "refine",
+        base="vanilla_guided",
+        compare_with=("vanilla_guided",),
+    )
 )
 
 # The paper's central comparison: claims (a), (b), (d) and the headline metric.

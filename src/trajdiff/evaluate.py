@@ -382,16 +382,21 @@ def table1_frame(t1: dict) -> pd.DataFrame:
 
 
 def headline(t1: dict, boot: dict) -> dict:
-    """The few numbers an experiment comparison needs: per arm q25 and feasible ratio, and the two-level
-    constrained - vanilla intervals (metrics/headline/<split>/<problem>.json, the stage's declared metric).
+    """The few numbers an experiment comparison needs: q25 and feasible ratio of constrained and vanilla, the
+    two-level constrained - vanilla intervals and the feasible ratio of the sampling-time arms not built on vanilla
+    (metrics/headline/<split>/<problem>.json, the stage's declared metric).
 
-    The intervals keep only their bounds: the estimate is the difference of the two arms' columns beside them,
-    so `dvc exp show` stays under 60 metric columns with two problems (issue #13).
+    The intervals keep only their bounds (the estimate is the difference of the two arms' columns beside them), so
+    `dvc exp show` stays under 60 metric columns with two problems (issue #13); the rest is in table1.json.
     """
     out = {m: {k: d["pooled"][k] for k in ("q25", "feasible_permille")} for m, d in t1.items() if m in PRIMARY}
     out["delta"] = {s: {k: b[k] for k in ("lo", "hi")} for s, b in boot.items()}
-    refine = {m: d["pooled"]["feasible_permille"] for m, d in t1.items() if arms.get_arm(m).sampling_time}
-    if refine:  # the sampling-time arms: their feasible ratio only (dvc exp show stays readable)
+    refine = {
+        m: d["pooled"]["feasible_permille"]
+        for m, d in t1.items()
+        if arms.get_arm(m).sampling_time and arms.root(m) != PRIMARY[1]
+    }
+    if refine:  # the sampling-time arms but those of vanilla: their feasible ratio only (dvc exp show stays readable)
         out["refined_feasible_permille"] = refine
     return out
 
