@@ -200,10 +200,11 @@ def main() -> None:
                 "any NLP solve: the arms *+ proj.* (a 2 × 2 design of training-time term × projection, plus "
                 "projection of uniform guesses, the optimiser alone). The arms *+ guid.* instead move the mean of "
                 "the last reverse steps against ∇V of the predicted clean sample (`diffusion.guidance`; "
-                f"{guidance_text(params, problems)}), sampled in the same pass as the unguided samples. The t_f "
-                "gap is t_f / best known − 1 over the feasible samples; the extra cost is the method's wall time per "
-                "sample, beside the sampling's. Their warm starts are in Table 2. Verdicts use the two-level paired "
-                "bootstrap.",
+                f"{guidance_text(params, problems)}), sampled in the same pass as the unguided samples; the arms "
+                "*+ guid. + proj.* project the guided samples (both methods; their moves are measured from the guided "
+                "samples). The t_f gap is t_f / best known − 1 over the feasible samples; the extra cost is the "
+                "methods' wall time per sample, beside the unguided sampling's. Their warm starts are in Table 2. "
+                "Verdicts use the two-level paired bootstrap.",
                 "",
                 markdown_sampling(summary, problems),
             ]
