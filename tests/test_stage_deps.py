@@ -67,6 +67,7 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         "sample_uniform",
         "project",
         "project_uniform",
+        "project_guided",
         "evaluate",
         "warmstart",
         "report",
