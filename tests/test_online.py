@@ -65,7 +65,8 @@ def test_solve_online_with_guidance_reports_feasibility_before_any_solve(project
     n_ok = int((v < FEASIBLE_TOL).sum())
     assert res.guide == guide and res.n_feasible_before_solve == n_ok and res.project_steps == 0
     assert f"before any solve: {n_ok}/4 candidates feasible (V < 0.001) after the guidance (last 5 steps" in res.table()
-    assert (res.time_to_first_feasible_candidate_s == pytest.approx(res.sample_s)) if n_ok else True
+    if n_ok:  # no projection: the candidates are ready when the sampling ends
+        assert res.time_to_first_feasible_candidate_s == pytest.approx(res.sample_s)
     plain = solve_online(problem, p, model_path=model, n_samples=4)  # no guidance: the raw samples are not checked
     assert plain.guide is None and plain.n_feasible_before_solve is None and "before any solve" not in plain.table()
 
