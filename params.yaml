@@ -36,7 +36,7 @@ train:
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
-  precision: fp32
+  precision: bf16
   ema_decay: 0.995
   p_uncond: 0.1
   log_every: 25
@@ -49,7 +49,7 @@ loss:
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
 sampling:
-  guidance: {tabletop: 4.0, twocar: 1.0}
+  guidance: {tabletop: 4.0, twocar: 0.0}
   violation_guidance:
     tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}
     twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}
@@ -59,7 +59,7 @@ sampling:
   use_ema: true
   batch_size: 2000
   seed: 0
-  precision: fp32
+  precision: bf16
 projection: {steps: 300, lr: 0.03, batch_size: 8192}
 sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm")
     ap.add_argument("--ddim-steps", type=int, default=50)
+    ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     ap.add_argument("--project-steps", type=int, default=300)
     ap.add_argument("--project-lr", type=float, default=0.03)
     ap.add_argument("--guide-steps", type=int, default=0, help="violation guidance of the last k steps (0: none)")
@@ -47,6 +48,7 @@ def main() -> None:
             n_samples=args.samples,
             sampler=args.sampler,
             ddim_steps=args.ddim_steps,
+            precision=args.precision,
             seed=seed,
             threads=args.threads,
             project_steps=args.project_steps,

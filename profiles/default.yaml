@@ -36,7 +36,7 @@ train:
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
-  precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast
+  precision: bf16             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast; bf16: decided on val
   ema_decay: 0.995
   p_uncond: 0.1
   log_every: 25
@@ -58,7 +58,7 @@ loss:                         # per trained arm: vanilla has no options; constra
     guide_rescale: 0.7
 
 sampling:                     # guidance = the CFG weight w, per problem (a sweep of one leaves the other cached)
-  guidance: {tabletop: 4.0, twocar: 1.0}   # twocar: w = 1 beat w = 4 on val (README: How the recipe was decided)
+  guidance: {tabletop: 4.0, twocar: 0.0}   # twocar: w = 0 beat w = 0.5, 1, 2 and 4 on val (README: How the recipe was decided)
   violation_guidance:         # the *_guided arms: grad-V guidance of the last reverse steps, in the same pass;
     tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}   # chosen on val (README: violation guidance):
     twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}     # the highest raw feasible ratio of the grid
@@ -68,7 +68,8 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   use_ema: true
   batch_size: 2000
   seed: 0
-  precision: fp32
+  precision: bf16             # bf16 autocast of the denoiser: 0.37x fp32's time per sample on this CPU (AMX), and
+                              # on val (12 models) the same Table 1 numbers within seed spread (README: sampling)
 
 projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
   steps: 300                  # chosen on val (3 seeds): constrained_proj 951 permille tabletop, 1000 two-car

@@ -5,13 +5,13 @@ generate:
 solver: {workers: 16}
 gt_violation: {n_points: 128, n_draws: 100}
 model: {denoiser: unet, prediction: eps, base_width: 128, mults: [4, 4, 8]}
-train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant, per_problem: {twocar: {epochs: 200}}}   # the authors: constant lr
+train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant, precision: fp32, per_problem: {twocar: {epochs: 200}}}   # the authors: constant lr, fp32
 sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 10}
   twocar: {n_test_problems: 500, n_samples: 10, n_val_problems: 500, n_val_samples: 10}
 warmstart:                      # the paper used 20 problems; ours >= 100 (spec §6)
   tabletop: {n_problems: 100, n_samples: 10}
   twocar: {n_problems: 100, n_samples: 10}
-sampling: {guidance: {tabletop: 4.0, twocar: 4.0}}   # the paper's w for both problems
+sampling: {guidance: {tabletop: 4.0, twocar: 4.0}, precision: fp32}   # the paper's w for both problems; fp32 as the paper
 loss:
   constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5 default); default.yaml uses per_sample

@@ -1,0 +1,104 @@
+"""Probe of the sampling precision (fp32 against bf16 autocast of the denoiser) and of the CFG weight, on val problems.
+
+For each trained model of the DVC workspace (`models/<problem>/<arm>-<seed>.pt`) it draws the pipeline's val samples
+(sample_sizes.P.n_val_problems x n_val_samples, the sample stage's val noise stream) at each precision and CFG
+weight w, the raw and the violation-guided arm from one pass (sampler.model_sample_pair), all from the same
+generator seed, and prints one JSON line per (model, w, precision, arm): feasible per mille, V mean, q25 and median,
+the wall time per sample and its ratio to fp32's at the same w, measured in one run. bf16 runs the network only
+under autocast (diffusion.precision); the reverse step, V and its gradient stay fp32/fp64. On a CPU with AMX the
+bf16 matmuls are several times faster. A probe decides, so it reads val only (spec §6).
+
+    .venv/bin/python benchmarks/precision_probe.py --problem twocar --models constrained-0 vanilla-0 --threads 2
+    .venv/bin/python benchmarks/precision_probe.py --problem twocar --precisions bf16 --cfg-weights 0 0.5 1 2
+"""
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from trajdiff.models import load_trained
+from trajdiff.problems import FEASIBLE_TOL
+from trajdiff.runtime import load_params, problem_from, set_threads
+from trajdiff.sampler import model_sample_pair
+from trajdiff.splits import evaluation_problems
+
+VAL_STREAM = 7_919  # stages/sample.py: the val noise stream of model seed s is sampling.seed * 1_000_003 + s + 7_919
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--problem", default="tabletop")
+    ap.add_argument("--models", nargs="+", default=["constrained-0"], help="model files <arm>-<seed> under models/P")
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument("--cfg-weights", nargs="+", type=float, help="CFG weights w (default: sampling.guidance.P)")
+    ap.add_argument("--n-problems", type=int, help="val problems (default: sample_sizes.P.n_val_problems)")
+    ap.add_argument("--n-samples", type=int, help="samples per problem (default: sample_sizes.P.n_val_samples)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", help="append the JSON lines to this file")
+    args = ap.parse_args()
+    params = load_params()
+    set_threads(args.threads)
+    problem, sp, cfg = problem_from(params, args.problem), params.sample_sizes[args.problem], params.sampling
+    n_problems, n_samples = args.n_problems or sp.n_val_problems, args.n_samples or sp.n_val_samples
+    ids, p = evaluation_problems(
+        problem,
+        pd.read_parquet(Path("data") / args.problem / "problems.parquet"),
+        "val",
+        n_problems,
+        data_seed=params.generate[args.problem].seed,
+        user="precision_probe",
+    )
+    pr = torch.as_tensor(np.repeat(p, n_samples, 0))
+    for name in args.models:
+        model, schedule, norm, config = load_trained(
+            Path("models") / args.problem / f"{name}.pt", problem, use_ema=cfg.use_ema
+        )
+        seed, fp32_s = int(name.rsplit("-", 1)[1]), {}  # fp32_s[w]: fp32's time per sample at w
+        for w, precision in itertools.product(args.cfg_weights or [cfg.guidance[args.problem]], args.precisions):
+            x, x_guided, per_sample, extra = model_sample_pair(
+                problem,
+                model,
+                schedule,
+                norm,
+                p,
+                n_samples=n_samples,
+                prediction=config["model"]["prediction"],
+                cfg=cfg.model_copy(update={"precision": precision, "guidance": {**cfg.guidance, args.problem: w}}),
+                generator=torch.Generator().manual_seed(cfg.seed * 1_000_003 + seed + VAL_STREAM),
+                guide=cfg.violation_guidance[args.problem].model_dump(),
+                progress=False,
+            )
+            if precision == "fp32":
+                fp32_s[w] = per_sample
+            for arm, xs, s in (("raw", x, per_sample), ("guided", x_guided, per_sample + extra)):
+                with torch.no_grad():
+                    v = problem.violation(torch.as_tensor(xs), pr).numpy()
+                row = {
+                    "problem": args.problem,
+                    "split": "val",
+                    "model": name,
+                    "cfg_weight": w,
+                    "precision": precision,
+                    "arm": arm,
+                    "n": len(v),
+                    "feasible_permille": 1000 * float((v < FEASIBLE_TOL).mean()),
+                    "v_mean": float(v.mean()),
+                    "v_q25": float(np.quantile(v, 0.25)),
+                    "v_median": float(np.median(v)),
+                    "s_per_sample": s,
+                    "time_vs_fp32": s / fp32_s[w] if w in fp32_s and arm == "raw" else None,
+                    "threads": args.threads,
+                }
+                print(json.dumps(row), flush=True)
+                if args.out:
+                    with open(args.out, "a") as f:
+                        f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
