@@ -1,10 +1,13 @@
 """Time to the first feasible candidate before any solve of `trajdiff solve` with a projection or a guidance (#11).
 
 Calls trajdiff.online.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
-ones, and prints one JSON line of medians: sampling (model loading included), projection, their sum, the
-candidates feasible straight after the projection and the time to the first feasible solve.
+ones, and prints one JSON line of medians: model loading (0 with --preload), sampling (loading included),
+projection, their sum, the candidates feasible straight after the projection and the time to the first feasible
+solve.
 
     .venv/bin/python benchmarks/online_first_feasible.py --model uniform --samples 16 --project-steps 300
+    .venv/bin/python benchmarks/online_first_feasible.py --model models/tabletop/constrained-0.pt --preload \
+        --sampler ddim --ddim-steps 10 --project-steps 300   # the model loaded once, as a server would
     .venv/bin/python benchmarks/online_first_feasible.py --model models/tabletop/constrained-0.pt --project-steps 0 \
         --guide-steps 50 --guide-scale 1.0     # the default profile's tabletop guidance, ddpm sampling
 """
@@ -15,7 +18,7 @@ import statistics
 
 import torch
 
-from trajdiff.online import make_params, solve_online
+from trajdiff.online import LoadedModel, make_params, solve_online
 from trajdiff.problems import get_problem
 
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
@@ -33,18 +36,24 @@ def main() -> None:
     ap.add_argument("--guide-steps", type=int, default=0, help="violation guidance of the last k steps (0: none)")
     ap.add_argument("--guide-scale", type=float, default=1.0)
     ap.add_argument("--guide-max-move", type=float, default=0.05)
+    ap.add_argument(
+        "--preload", action="store_true", help="load the model once (online.LoadedModel), not in every timed call"
+    )
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     problem = get_problem("tabletop")
     p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    model = None if args.model == "uniform" else args.model
+    if model is not None and args.preload:
+        model = LoadedModel.load(model, problem)
     runs = []
     for seed in range(args.repeats + 1):  # seed 0: warm-up, not counted
         res = solve_online(
             problem,
             p,
-            model_path=None if args.model == "uniform" else args.model,
+            model_path=model,
             n_samples=args.samples,
             sampler=args.sampler,
             ddim_steps=args.ddim_steps,
@@ -64,6 +73,7 @@ def main() -> None:
         json.dumps(
             {
                 **vars(args),
+                "load_s": med([r.load_s for r in runs]),
                 "sample_s": med([r.sample_s for r in runs]),
                 "project_s": med([r.project_s for r in runs]),
                 "sample_plus_project_s": med([r.sample_s + r.project_s for r in runs]),

@@ -37,7 +37,7 @@ def test_paper_profile_has_the_papers_sizes():
 @pytest.mark.parametrize(
     "path, value, needle",
     [
-        (("train", "lrr"), 1.0, "train.lrr: unknown key; allowed here: ['batch_size'"),
+        (("train", "lrr"), 1.0, "train.lrr: unknown key (did you mean 'lr'?); allowed here: ['batch_size'"),
         (
             ("loss", "constrained", "mu_mode"),
             "mean",
@@ -158,6 +158,21 @@ def test_values_that_used_to_pass_silently_are_errors(path, value, needle):
     test_bad_params_name_the_key_and_what_is_allowed(path, value, needle)
 
 
+def test_a_message_that_names_the_bad_value_does_not_repeat_it():
+    raw = render_profile("smoke")
+    raw["train"]["epochs"] = True
+    with pytest.raises(ParamsError) as err:
+        validate(raw)
+    assert str(err.value).count("got True") == 1, str(err.value)
+
+
+def test_an_unknown_key_gets_the_closest_allowed_one():
+    raw = render_profile("smoke")
+    raw["sampleing"] = raw.pop("sampling")
+    with pytest.raises(ParamsError, match=r"sampleing: unknown key \(did you mean 'sampling'\?\); allowed here"):
+        validate(raw)
+
+
 @pytest.mark.parametrize(
     "edit, needle",
     [
@@ -222,5 +237,5 @@ def test_a_cross_section_error_is_short_and_does_not_dump_the_params(edit, needl
 def test_a_params_file_that_is_not_yaml_is_named(tmp_path):
     path = tmp_path / "params.yaml"
     path.write_text("seeds: [0, 1\nproblems: tabletop\n")
-    with pytest.raises(ParamsError, match="not valid YAML: .*line 2"):
+    with pytest.raises(ParamsError, match="^not valid YAML at line 2, column 9: expected ',' or ']', but got ':'$"):
         load_params(path)

@@ -340,3 +340,20 @@ def test_missing_sample_files_are_named(tmp_path):
 
     with pytest.raises(DataError, match=r"missing sample files: \[.*constrained-0.parquet.*uniform.parquet"):
         load_samples(tmp_path, [0])
+
+
+def test_a_corrupt_sample_file_is_named_and_the_x_column_is_left_out(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from trajdiff.evaluate import load_samples
+    from trajdiff.io import DataError
+
+    row = {"problem_id": [0], "method": ["uniform"], "model_seed": [0], "sample_idx": [0], "x": [[1.0, 2.0]]}
+    pq.write_table(pa.table({**row, "violation": [0.5]}), tmp_path / "uniform.parquet")
+    df = load_samples(tmp_path, [0], methods=("uniform",))
+    assert "x" not in df and df.violation.tolist() == [0.5]
+    assert load_samples(tmp_path, [0], methods=("uniform",), with_x=True).x.iloc[0].tolist() == [1.0, 2.0]
+    (tmp_path / "uniform.parquet").write_bytes(b"PAR1 not really parquet")
+    with pytest.raises(DataError, match=r"uniform.parquet: not a readable Parquet file"):
+        load_samples(tmp_path, [0], methods=("uniform",))

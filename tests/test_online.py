@@ -50,6 +50,19 @@ def test_solve_online_from_a_trained_model(project):
     objectives = [o.objective for o in res.optima]
     assert objectives == sorted(objectives) and len(set(np.round(objectives, 3))) == len(objectives)
     assert 0 < res.time_to_first_feasible_s <= res.total_s
+    assert 0 < res.load_s < res.sample_s
+
+
+@pytest.mark.slow
+def test_a_loaded_model_gives_the_same_candidates_without_loading(project):
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    path = project["dir"] / "models/tabletop/constrained-0.pt"
+    kw = dict(n_samples=3, sampler="ddim", ddim_steps=5, seed=1, project_steps=10)
+    loaded = online.LoadedModel.load(path, problem)
+    cold, warm = solve_online(problem, p, model_path=path, **kw), solve_online(problem, p, model_path=loaded, **kw)
+    np.testing.assert_array_equal(warm.candidates, cold.candidates)
+    assert cold.load_s > 0 and warm.load_s == 0.0 and "model loading 0.000 s" in warm.table()
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import difflib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -332,9 +333,11 @@ def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
         key = ".".join(str(part) for part in e["loc"]) or "<root>"
         msg = e["msg"]
         if e["type"] == "extra_forbidden":
-            msg = f"unknown key; allowed here: {_allowed_keys(model, e['loc'][:-1])}"
+            allowed = _allowed_keys(model, e["loc"][:-1])
+            close = difflib.get_close_matches(str(e["loc"][-1]), allowed, n=1)
+            msg = f"unknown key{f' (did you mean {close[0]!r}?)' if close else ''}; allowed here: {allowed}"
         elif "input" in e and e["type"] != "missing" and not isinstance(e["input"], dict):  # not a whole section
-            msg += f" (got {e['input']!r})"
+            msg += "" if f"got {e['input']!r}" in msg else f" (got {e['input']!r})"  # our validators name it
         lines.append(f"  {msg}" if key == "<root>" else f"  {key}: {msg}")  # a cross-section rule names its keys
     return "invalid params:\n" + "\n".join(lines)
 
@@ -364,6 +367,9 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     try:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
+        mark, problem = getattr(err, "problem_mark", None), getattr(err, "problem", None)
+        if mark is not None and problem:  # the place and the problem, not the parser's whole story
+            raise ParamsError(f"not valid YAML at line {mark.line + 1}, column {mark.column + 1}: {problem}") from None
         raise ParamsError(f"not valid YAML: {' '.join(str(err).split())}") from None
     return validate(raw or {})
 

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 
 from . import arms
 from .arms import BASELINE, PRIMARY
-from .io import DataError
+from .io import DataError, read_parquet
 from .problems import FEASIBLE_TOL
 
 BEST_KNOWN_TOL = 1e-3  # rel_objective below this counts as reaching the best known optimum
@@ -64,9 +63,7 @@ def load_samples(sample_dir: str | Path, seeds, *, methods=(*PRIMARY, BASELINE),
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise DataError(f"missing sample files: {missing} (run their sample / project stages: dvc repro)")
-    frames = [
-        pq.read_table(p, columns=[c for c in pq.read_schema(p).names if with_x or c != "x"]).to_pandas() for p in paths
-    ]
+    frames = [read_parquet(p, exclude=() if with_x else ("x",)) for p in paths]  # a corrupt file: DataError
     out = pd.concat(frames, ignore_index=True)
     return out.assign(method=out.method.astype(str))
 

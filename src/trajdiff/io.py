@@ -20,14 +20,17 @@ class DataError(InputError):
     """A data file that does not hold what the generate stage writes (columns, dimensions, finite numbers)."""
 
 
-def read_parquet(path: str | Path, columns=None):
-    """pandas.read_parquet, raising DataError that names the file when it is missing or not readable Parquet."""
+def read_parquet(path: str | Path, columns=None, *, exclude=()):
+    """pandas.read_parquet (without the `exclude` columns), raising DataError that names the file when it is missing
+    or not readable Parquet."""
     import pandas as pd
 
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path} not found (run the stage that writes it: dvc repro)")
     try:
+        if exclude:
+            columns = [c for c in (columns or pq.read_schema(path).names) if c not in exclude]
         return pd.read_parquet(path, columns=columns)
     except (OSError, ValueError, pa.ArrowException) as err:
         why = str(err).replace(f"Could not open Parquet input source '{path}': ", "")  # pyarrow names it too

@@ -12,8 +12,9 @@ import numpy as np
 import torch
 
 from .config import SamplingParams
+from .diffusion.schedule import DDPMSchedule
 from .models import load_trained
-from .problems import FEASIBLE_TOL, Problem, get_problem
+from .problems import FEASIBLE_TOL, Normaliser, Problem, get_problem
 from .projection import project
 from .sampler import model_samples, uniform_samples
 from .solve import SolverSpec, _init_worker, _solve_chunk
@@ -37,6 +38,7 @@ class OnlineResult:
         optima: the distinct feasible local optima, best objective first.
         n_candidates: candidates sampled (and solved from); n_converged: solves that converged.
         sample_s: wall seconds of the sampling (model loading included).
+        load_s: wall seconds of loading the model file, part of sample_s (0.0 for uniform guesses or a LoadedModel).
         total_s: wall seconds of the whole call.
         time_to_first_feasible_s: wall seconds to the first feasible *solve* (None: none).
         candidates: the starts handed to the solver, physical [n_candidates, D] (projected when project_steps > 0).
@@ -57,6 +59,7 @@ class OnlineResult:
     total_s: float
     time_to_first_feasible_s: float | None
     candidates: np.ndarray = field(repr=False, default=None)
+    load_s: float = 0.0
     project_steps: int = 0
     project_lr: float | None = None
     project_s: float = 0.0
@@ -88,9 +91,25 @@ class OnlineResult:
         first = "none" if self.time_to_first_feasible_s is None else f"{self.time_to_first_feasible_s:.3f} s"
         lines.append(
             f"{len(self.optima)} distinct optima from {self.n_converged}/{self.n_candidates} converged starts; "
-            f"sampling {self.sample_s:.3f} s, first feasible after {first}, total {self.total_s:.3f} s"
+            f"sampling {self.sample_s:.3f} s (model loading {self.load_s:.3f} s), first feasible after {first}, "
+            f"total {self.total_s:.3f} s"
         )
         return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A train-stage model loaded once, for many solve_online calls (a server or a robot loop) without reloading."""
+
+    model: torch.nn.Module
+    schedule: DDPMSchedule
+    norm: Normaliser
+    config: dict
+
+    @classmethod
+    def load(cls, path, problem: Problem, *, use_ema: bool = True) -> LoadedModel:
+        """models.load_trained of a model file; raises what it raises (a wrong problem, an unsafe file)."""
+        return cls(*load_trained(Path(path), problem, use_ema=use_ema))
 
 
 def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
@@ -121,7 +140,7 @@ def solve_online(
     problem: Problem,
     p: np.ndarray,
     *,
-    model_path: Path | None,
+    model_path: Path | LoadedModel | None,
     n_samples: int = 16,
     workers: int = 1,
     guidance: float = 4.0,
@@ -146,7 +165,8 @@ def solve_online(
 
     Args:
         problem: the problem; p: the instance's parameters [P] (see make_params).
-        model_path: a train-stage model file, or None for uniform guesses.
+        model_path: a train-stage model file, a LoadedModel (no loading in the call: load_s == 0; its weights are
+            the ones it was loaded with, whatever use_ema says), or None for uniform guesses.
         n_samples: candidates; workers: solver processes; guidance, sampler, ddim_steps, use_ema, seed,
             precision: the sampling (see SamplingParams); threads: torch intra-op threads.
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
@@ -155,7 +175,7 @@ def solve_online(
         guide: violation guidance of the last reverse steps, {"last_steps", "scale", "max_move"} (a model and the
             ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
     Returns:
-        OnlineResult; its times are wall seconds from the call's start.
+        OnlineResult; its times are wall seconds from the call's start (model loading included).
     Raises:
         ValueError: project_steps < 0 or project_lr not a positive number.
     """
@@ -165,13 +185,19 @@ def solve_online(
         )
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    gen = torch.Generator().manual_seed(seed)
+    gen, load_s = torch.Generator().manual_seed(seed), 0.0
     if model_path is None:
         norm = problem.normaliser()
         x0 = uniform_samples(problem, norm, 1, n_samples, gen)
         sample_s = time.perf_counter() - t0
     else:
-        model, schedule, norm, config = load_trained(Path(model_path), problem, use_ema=use_ema)
+        loaded = (
+            model_path
+            if isinstance(model_path, LoadedModel)
+            else LoadedModel.load(model_path, problem, use_ema=use_ema)
+        )
+        model, schedule, norm, config = loaded.model, loaded.schedule, loaded.norm, loaded.config
+        load_s = 0.0 if loaded is model_path else time.perf_counter() - t0
         cfg = SamplingParams(
             guidance={problem.name: guidance},
             rescale=0.0,
@@ -231,7 +257,9 @@ def solve_online(
                 optima.append(Optimum(r.x, float(r.x[0]), v, when))
     n_conv = sum(1 for _, r in found if r.success)
     optima.sort(key=lambda o: o.objective)
-    result = OnlineResult(optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0)
+    result = OnlineResult(
+        optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0, load_s=load_s
+    )
     guided = model_path is not None and bool(guide) and guide.get("last_steps", 0) > 0
     if proj is not None:
         result.project_steps, result.project_lr, result.project_s = project_steps, project_lr, project_s
