@@ -3,6 +3,7 @@
 import shutil
 import subprocess
 import time
+import warnings
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -87,10 +88,12 @@ def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path)
     model_file = project["dir"] / "models/tabletop/constrained-0.pt"
     problem = get_problem("tabletop")
     _, p = problem.sample_instances(2, 1_000_000)
-    with stage_run("register", profile="smoke", params={}) as run:
+    with stage_run("register", profile="smoke", params={}) as run, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         info = register_model(
             run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p, tags={"seed": 0}
         )
+    assert not [w for w in caught if "integer column" in str(w.message)]  # the signature is declared, not inferred
     assert info["model_uri"] == "models:/t-tabletop-constrained@seed-0" and info["version"] == 1
     loaded = mlflow.pyfunc.load_model(info["model_uri"])
     got = loaded.predict(

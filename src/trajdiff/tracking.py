@@ -431,14 +431,20 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
     import mlflow
     import numpy as np
     import pandas as pd
-    from mlflow.models import infer_signature
+    from mlflow.models import ModelSignature
+    from mlflow.types import ColSpec, ParamSchema, ParamSpec, Schema
 
     example = pd.DataFrame(np.asarray(example_p, float), columns=[f"p{i}" for i in range(np.shape(example_p)[1])])
     mlflow.set_tracking_uri(tracking_uri())
     with mlflow.start_run(run_id=run.run_id):
         sampler = _sampler_model_class()()
-        out_example = pd.DataFrame({"row": [0], "sample_idx": [0], "x0": [0.0]})
-        signature = infer_signature(example, out_example, params={"n_samples": 10, "seed": 0, "guidance": 4.0})
+        signature = ModelSignature(  # declared, not inferred: inference warns about the int columns on every call
+            inputs=Schema([ColSpec("double", c) for c in example.columns]),
+            outputs=Schema([ColSpec("long", "row"), ColSpec("long", "sample_idx"), ColSpec("double", "x0")]),
+            params=ParamSchema(
+                [ParamSpec("n_samples", "long", 10), ParamSpec("seed", "long", 0), ParamSpec("guidance", "double", 4.0)]
+            ),
+        )
         info = mlflow.pyfunc.log_model(
             name="pyfunc",
             python_model=sampler,
