@@ -36,7 +36,7 @@ train:
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
-  precision: bf16
+  precision: fp32
   ema_decay: 0.995
   p_uncond: 0.1
   log_every: 25

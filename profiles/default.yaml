@@ -36,7 +36,8 @@ train:
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
-  precision: bf16             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast; bf16: decided on val
+  precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast; bf16 failed on val
+                              # (tabletop vanilla 54 vs 65 permille feasible; README: How the recipe was decided)
   ema_decay: 0.995
   p_uncond: 0.1
   log_every: 25
