@@ -2,8 +2,8 @@
 
 Calls trajdiff.online.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
 ones, and prints one JSON line of medians: model loading (0 with --preload), sampling (loading included),
-projection, their sum, the candidates feasible straight after the projection and the time to the first feasible
-solve.
+projection, their sum, the candidates feasible straight after the projection, the time to the first feasible
+solve, and per call the lowest t_f of a feasible candidate (before any solve) and of the optima (after the solves).
 
     .venv/bin/python benchmarks/online_first_feasible.py --model uniform --samples 16 --project-steps 300
     .venv/bin/python benchmarks/online_first_feasible.py --model models/tabletop/constrained-0.pt --preload \
@@ -19,9 +19,16 @@ import statistics
 import torch
 
 from trajdiff.online import LoadedModel, make_params, solve_online
-from trajdiff.problems import get_problem
+from trajdiff.problems import FEASIBLE_TOL, get_problem
 
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
+
+
+def best_feasible_candidate_tf(res) -> float | None:
+    """The lowest t_f (the objective) among the candidates feasible before any solve, or None."""
+    if res.candidate_violation is None or not (res.candidate_violation < FEASIBLE_TOL).any():
+        return None
+    return float(res.candidates[res.candidate_violation < FEASIBLE_TOL, 0].min())
 
 
 def main() -> None:
@@ -80,6 +87,8 @@ def main() -> None:
                 "n_feasible_before_solve": [r.n_feasible_before_solve for r in runs],
                 "time_to_first_feasible_candidate_s": [r.time_to_first_feasible_candidate_s for r in runs],
                 "time_to_first_feasible_solve_s": [r.time_to_first_feasible_s for r in runs],
+                "best_feasible_candidate_tf": [best_feasible_candidate_tf(r) for r in runs],  # before any solve
+                "best_optimum_tf": [r.optima[0].objective if r.optima else None for r in runs],  # after the solves
             }
         )
     )
