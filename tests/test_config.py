@@ -169,8 +169,11 @@ def test_a_message_that_names_the_bad_value_does_not_repeat_it():
 def test_an_unknown_key_gets_the_closest_allowed_one():
     raw = render_profile("smoke")
     raw["sampleing"] = raw.pop("sampling")
-    with pytest.raises(ParamsError, match=r"sampleing: unknown key \(did you mean 'sampling'\?\); allowed here"):
+    with pytest.raises(ParamsError) as err:
         validate(raw)
+    lines = str(err.value).splitlines()
+    assert lines[1].startswith("  sampleing: unknown key (did you mean 'sampling', which is missing?); allowed here")
+    assert len(lines) == 2  # no separate "sampling: Field required"
 
 
 @pytest.mark.parametrize(

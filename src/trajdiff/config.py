@@ -328,14 +328,23 @@ class Params(_Strict):
 
 
 def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
-    lines = []
-    for e in err.errors():
+    lines, errors = [], err.errors()
+    closest = {}  # loc of an unknown key -> loc of the allowed key it is closest to (a likely typo)
+    for e in errors:
+        if e["type"] == "extra_forbidden":
+            close = difflib.get_close_matches(str(e["loc"][-1]), _allowed_keys(model, e["loc"][:-1]), n=1)
+            if close:
+                closest[tuple(e["loc"])] = (*e["loc"][:-1], close[0])
+    typos = set(closest.values()) & {tuple(e["loc"]) for e in errors if e["type"] == "missing"}
+    for e in errors:
         key = ".".join(str(part) for part in e["loc"]) or "<root>"
         msg = e["msg"]
+        if tuple(e["loc"]) in typos:  # missing, and misspelt next to it: the unknown key's line says both
+            continue
         if e["type"] == "extra_forbidden":
-            allowed = _allowed_keys(model, e["loc"][:-1])
-            close = difflib.get_close_matches(str(e["loc"][-1]), allowed, n=1)
-            msg = f"unknown key{f' (did you mean {close[0]!r}?)' if close else ''}; allowed here: {allowed}"
+            near = closest.get(tuple(e["loc"]))
+            hint = f" (did you mean {near[-1]!r}{', which is missing' if near in typos else ''}?)" if near else ""
+            msg = f"unknown key{hint}; allowed here: {_allowed_keys(model, e['loc'][:-1])}"
         elif "input" in e and e["type"] != "missing" and not isinstance(e["input"], dict):  # not a whole section
             msg += "" if f"got {e['input']!r}" in msg else f" (got {e['input']!r})"  # our validators name it
         lines.append(f"  {msg}" if key == "<root>" else f"  {key}: {msg}")  # a cross-section rule names its keys
