@@ -60,7 +60,12 @@ sampling:
   batch_size: 2000
   seed: 0
   precision: bf16
-projection: {steps: 300, lr: 0.03, batch_size: 8192}
+projection:
+  steps: 300
+  per_problem:
+    twocar: {steps: 100}
+  lr: 0.03
+  batch_size: 8192
 sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

@@ -27,7 +27,8 @@ def main() -> None:
     args = ap.parse_args()
     params = load_params()
     set_up(params)
-    problem, cfg, sp = problem_from(params, args.problem), params.projection, params.sample_sizes[args.problem]
+    problem, sp = problem_from(params, args.problem), params.sample_sizes[args.problem]
+    cfg = params.projection.for_problem(args.problem)  # projection.per_problem.<problem> applied
     base, out_arm = ARMS[args.arm], refined(args.arm)
     stem = f"{args.arm}-{args.seed}" if base.seeded else args.arm
     out_stem = f"{out_arm.name}-{args.seed}" if base.seeded else out_arm.name

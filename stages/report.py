@@ -157,6 +157,12 @@ def table2_headline(summary: dict, problems) -> dict:
     }
 
 
+def projection_text(params, problems) -> str:
+    """The projection's steps and lr per problem, e.g. 'tabletop 300 steps at most, lr 0.03; twocar 100 ...'."""
+    cfgs = {name: params.projection.for_problem(name) for name in problems}
+    return "; ".join(f"{name} {c.steps} steps at most, lr {c.lr}" for name, c in cfgs.items())
+
+
 def main() -> None:
     setup_logging()
     params = load_params()
@@ -196,7 +202,7 @@ def main() -> None:
                 "## Beyond the paper: constraint handling at sampling time",
                 "",
                 f"Each raw sample moved by terminal projection (Adam on V in the normalised box, "
-                f"{params.projection.steps} steps at most, lr {params.projection.lr}; `trajdiff.projection`), before "
+                f"{projection_text(params, problems)}; `trajdiff.projection`), before "
                 "any NLP solve: the arms *+ proj.* (a 2 × 2 design of training-time term × projection, plus "
                 "projection of uniform guesses, the optimiser alone). The arms *+ guid.* instead move the mean of "
                 "the last reverse steps against ∇V of the predicted clean sample (`diffusion.guidance`; "

@@ -242,3 +242,21 @@ def test_a_params_file_that_is_not_yaml_is_named(tmp_path):
     path.write_text("seeds: [0, 1\nproblems: tabletop\n")
     with pytest.raises(ParamsError, match="^not valid YAML at line 2, column 9: expected ',' or ']', but got ':'$"):
         load_params(path)
+
+
+def test_projection_per_problem_overrides_one_problem_and_is_checked():
+    raw = render_profile("smoke")
+    raw["projection"]["per_problem"] = {"twocar": {"steps": 100}}
+    params = validate(raw)
+    assert params.projection.for_problem("twocar").steps == 100
+    assert params.projection.for_problem("tabletop").steps == raw["projection"]["steps"]
+    assert params.projection.for_problem("twocar").lr == raw["projection"]["lr"]
+    for bad, needle in (
+        ({"twocar": {"steps": -1}}, "per_problem.twocar.steps: Input should be greater than or equal to 0"),
+        ({"twocar": {"stepz": 1}}, "per_problem.twocar.stepz: Extra inputs are not permitted"),
+        ({"tablettop": {"steps": 1}}, "projection.per_problem has unknown problems ['tablettop']"),
+    ):
+        raw["projection"]["per_problem"] = bad
+        with pytest.raises(ParamsError) as err:
+            validate(raw)
+        assert needle in str(err.value), str(err.value)

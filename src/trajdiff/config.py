@@ -206,6 +206,28 @@ class ProjectionParams(_Strict):
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
     lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised space (the box [-1, 1] by default)")
     batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
+    per_problem: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="overrides of the keys above for one problem, e.g. {twocar: {steps: 100}}"
+    )
+
+    @model_validator(mode="after")
+    def _valid_overrides(self):
+        for name, overrides in self.per_problem.items():
+            if "per_problem" in overrides:
+                raise ValueError(f"per_problem.{name}: cannot nest per_problem")
+            try:
+                self.for_problem(name)
+            except ValidationError as err:
+                raise ValueError(
+                    "; ".join(f"per_problem.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
+                ) from None
+        return self
+
+    def for_problem(self, name: str) -> ProjectionParams:
+        """These params with the overrides of problem `name` applied (what its *_proj arms use)."""
+        return ProjectionParams.model_validate(
+            {**self.model_dump(exclude={"per_problem"}), **self.per_problem.get(name, {})}
+        )
 
 
 class EvaluateParams(_Strict):
@@ -284,6 +306,7 @@ class Params(_Strict):
             ("sampling.guidance", self.sampling.guidance),
             ("sampling.violation_guidance", self.sampling.violation_guidance),
             ("train.per_problem", self.train.per_problem),
+            ("projection.per_problem", self.projection.per_problem),
         ):
             unknown = sorted(set(names) - known)
             if unknown:
