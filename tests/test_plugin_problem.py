@@ -36,6 +36,7 @@ def _dint_params() -> dict:
     raw["sampling"]["guidance"] = {"dint": 1.0}
     raw["sampling"]["violation_guidance"] = {"dint": {"last_steps": 5, "scale": 0.5, "max_move": 0.05}}
     raw["train"]["per_problem"] = {}  # the profile's overrides name problems this project does not have
+    raw["projection"]["per_problem"] = {}
     return raw
 
 
