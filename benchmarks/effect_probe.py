@@ -11,12 +11,12 @@ A probe decides, so it never reads the test problems (spec §6): `--split test` 
 
 import argparse
 import itertools
-import json
 import time
 from pathlib import Path
 
 import pandas as pd
 import torch
+from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
@@ -161,10 +161,7 @@ def main() -> None:
                     **violation_stats(t.violation.to_numpy()),
                     "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")},
                 }
-                print(json.dumps(row), flush=True)
-                if args.out:
-                    with open(args.out, "a") as f:
-                        f.write(json.dumps(row) + "\n")
+                emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -14,13 +14,13 @@ one run), guidance's extra cost as a ratio, and projection. A probe decides, so 
 
 import argparse
 import itertools
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
@@ -122,10 +122,7 @@ def main() -> None:
                     "wall_s": time.perf_counter() - t0,
                     "threads": args.threads,
                 }
-                print(json.dumps(row), flush=True)
-                if args.out:
-                    with open(args.out, "a") as f:
-                        f.write(json.dumps(row) + "\n")
+                emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -14,12 +14,12 @@ bf16 matmuls are several times faster. A probe decides, so it reads val only (sp
 
 import argparse
 import itertools
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
@@ -94,10 +94,7 @@ def main() -> None:
                     "time_vs_fp32": s / fp32_s[w] if w in fp32_s and arm == "raw" else None,
                     "threads": args.threads,
                 }
-                print(json.dumps(row), flush=True)
-                if args.out:
-                    with open(args.out, "a") as f:
-                        f.write(json.dumps(row) + "\n")
+                emit(row, args.out)
 
 
 if __name__ == "__main__":

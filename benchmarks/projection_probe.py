@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_normaliser
 from trajdiff.problems import FEASIBLE_TOL
@@ -80,10 +81,7 @@ def main() -> None:
                     "sampling_s_per_sample": t_sample,
                     "threads": args.threads,
                 }
-                print(json.dumps(row), flush=True)
-                if args.out:
-                    with open(args.out, "a") as f:
-                        f.write(json.dumps(row) + "\n")
+                emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -112,7 +112,30 @@ class ModelParams(_Strict):
     null_token: Literal["learned", "zeros"]
 
 
-class TrainParams(_Strict):
+class _PerProblem(_Strict):
+    """A section whose `per_problem` field overrides its other keys for one problem (for_problem)."""
+
+    per_problem: dict[str, dict[str, Any]]
+
+    @model_validator(mode="after")
+    def _valid_overrides(self):
+        for name, overrides in self.per_problem.items():
+            if "per_problem" in overrides:
+                raise ValueError(f"per_problem.{name}: cannot nest per_problem")
+            try:
+                self.for_problem(name)
+            except ValidationError as err:
+                raise ValueError(
+                    "; ".join(f"per_problem.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
+                ) from None
+        return self
+
+    def for_problem(self, name: str):
+        """These params with the overrides of problem `name` applied (what that problem's stages use)."""
+        return type(self).model_validate({**self.model_dump(exclude={"per_problem"}), **self.per_problem.get(name, {})})
+
+
+class TrainParams(_PerProblem):
     epochs: int = Field(ge=1)
     batch_size: int = Field(ge=2)
     lr: float = Field(gt=0, lt=1)
@@ -132,23 +155,6 @@ class TrainParams(_Strict):
         exclude=True,
         description="overrides of the keys above for one problem, e.g. {twocar: {epochs: 660}}",
     )
-
-    @model_validator(mode="after")
-    def _valid_overrides(self):
-        for name, overrides in self.per_problem.items():
-            if "per_problem" in overrides:
-                raise ValueError(f"per_problem.{name}: cannot nest per_problem")
-            try:
-                TrainParams.model_validate({**self.model_dump(), **overrides})
-            except ValidationError as err:
-                raise ValueError(
-                    "; ".join(f"per_problem.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
-                ) from None
-        return self
-
-    def for_problem(self, name: str) -> TrainParams:
-        """These params with the overrides of problem `name` applied (what its models are trained with)."""
-        return TrainParams.model_validate({**self.model_dump(), **self.per_problem.get(name, {})})
 
 
 class RuntimeParams(_Strict):
@@ -200,7 +206,7 @@ class SamplingParams(_Strict):
     precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
 
 
-class ProjectionParams(_Strict):
+class ProjectionParams(_PerProblem):
     """Sampling-time terminal projection (the *_proj arms): Adam on V in the normalised box, per sample."""
 
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
@@ -209,25 +215,6 @@ class ProjectionParams(_Strict):
     per_problem: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="overrides of the keys above for one problem, e.g. {twocar: {steps: 100}}"
     )
-
-    @model_validator(mode="after")
-    def _valid_overrides(self):
-        for name, overrides in self.per_problem.items():
-            if "per_problem" in overrides:
-                raise ValueError(f"per_problem.{name}: cannot nest per_problem")
-            try:
-                self.for_problem(name)
-            except ValidationError as err:
-                raise ValueError(
-                    "; ".join(f"per_problem.{name}.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors())
-                ) from None
-        return self
-
-    def for_problem(self, name: str) -> ProjectionParams:
-        """These params with the overrides of problem `name` applied (what its *_proj arms use)."""
-        return ProjectionParams.model_validate(
-            {**self.model_dump(exclude={"per_problem"}), **self.per_problem.get(name, {})}
-        )
 
 
 class EvaluateParams(_Strict):
