@@ -24,10 +24,8 @@ from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchm
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.sampler import model_sample_pair
+from trajdiff.sampler import model_sample_pair, noise_stream
 from trajdiff.splits import evaluation_problems
-
-VAL_STREAM = 7_919  # stages/sample.py: the val noise stream of model seed s is sampling.seed * 1_000_003 + s + 7_919
 
 
 def main() -> None:
@@ -69,7 +67,7 @@ def main() -> None:
                 n_samples=n_samples,
                 prediction=config["model"]["prediction"],
                 cfg=cfg.model_copy(update={"precision": precision, "guidance": {**cfg.guidance, args.problem: w}}),
-                generator=torch.Generator().manual_seed(cfg.seed * 1_000_003 + seed + VAL_STREAM),
+                generator=noise_stream(cfg.seed, seed, "val"),  # the sample stage's val stream
                 guide=cfg.violation_guidance[args.problem].model_dump(),
                 progress=False,
             )

@@ -5,18 +5,15 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import torch
 
 from trajdiff.arms import ARMS, guided
 from trajdiff.io import read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
-from trajdiff.sampler import model_sample_pair, samples_table, uniform_samples
+from trajdiff.sampler import model_sample_pair, noise_stream, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
-
-SPLIT_STREAM = {"test": 0, "val": 1}  # val draws its noise from another stream than test
 
 
 def main() -> None:
@@ -42,7 +39,7 @@ def main() -> None:
     )
     seed = args.seed if trained else 0
     name = f"{args.method}-{seed}" if trained else args.method
-    stream = lambda s: torch.Generator().manual_seed(cfg.seed * 1_000_003 + s + 7_919 * SPLIT_STREAM[args.split])  # noqa: E731
+    stream = lambda s: noise_stream(cfg.seed, s, args.split)  # noqa: E731
     stage_params = {
         "sampling": cfg.model_dump(),
         "sample_sizes": sp.model_dump(),

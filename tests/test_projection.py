@@ -72,3 +72,43 @@ def test_feasible_samples_stay_bit_identical_in_mixed_batches_and_in_the_stage_t
     table = samples_table(problem, res.x, pm, ids, n_samples=1, method="m_proj", model_seed=0)
     raw = samples_table(problem, xm, pm, ids, n_samples=1, method="m_proj", model_seed=0)
     assert table.take(kept).equals(raw.take(kept))
+
+
+def _adam_one_at_a_time(problem, norm, x, p, *, steps, lr, stop_below):
+    """Reference: each sample alone with torch.optim.Adam, clipped to the box, stopped once V < stop_below."""
+    z_lo, z_hi = (torch.as_tensor(b) for b in norm.unit_bounds())
+    out, taken = [], []
+    for xi, pi in zip(torch.as_tensor(x), torch.as_tensor(p)):
+        z = torch.clamp(norm.x_to_unit(xi[None]), z_lo, z_hi).requires_grad_(True)
+        opt, k = torch.optim.Adam([z], lr=lr), 0
+        for _ in range(steps):
+            opt.zero_grad()
+            v = problem.violation(norm.x_from_unit(z), pi[None]).sum()
+            if v.item() < stop_below:
+                break
+            v.backward()
+            opt.step()
+            k += 1
+            with torch.no_grad():
+                z.clamp_(z_lo, z_hi)
+        out.append(xi.numpy() if k == 0 else norm.x_from_unit(z.detach())[0].numpy())
+        taken.append(k)
+    return np.stack(out), np.array(taken)
+
+
+@pytest.mark.parametrize("name", ["tabletop", "twocar"])
+def test_the_compacted_batch_matches_adam_run_on_each_sample_alone(name, small_data):
+    """The batch drops samples as they stop; each one's path is that of torch.optim.Adam on it alone."""
+    problem = get_problem(name)
+    norm = normalisation_from(problem, small_data[name])
+    x, p, _ = load_split(problem, small_data[name], "train")
+    rng = np.random.default_rng(3)
+    # Optima with a little noise stop at different steps; two untouched optima stop at step 0.
+    z = np.clip(norm.x_to_unit(x[:10]) + rng.normal(0, 0.05, size=(10, problem.x_dim)), -1, 1)
+    xs = np.concatenate([norm.x_from_unit(z), x[10:12]])
+    ps = p[:12]
+    res = project(problem, norm, xs, ps, steps=60, lr=0.01, batch_size=5)
+    ref_x, ref_taken = _adam_one_at_a_time(problem, norm, xs, ps, steps=60, lr=0.01, stop_below=1e-4)
+    np.testing.assert_array_equal(res.steps_taken, ref_taken)
+    assert len(set(ref_taken.tolist())) >= 3  # samples stopped at different steps: the compaction was exercised
+    np.testing.assert_allclose(res.x, ref_x, rtol=1e-9, atol=1e-11)

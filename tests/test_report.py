@@ -120,16 +120,17 @@ def test_markdown_tables_hold_the_paper_numbers():
                     "n": 10,
                     "n_converged": 5,
                     "converged_rate": 0.5,
-                    "time_mean": 40.0,
-                    "time_std": 1.0,
-                    "time_q25": 30.0,
-                    "time_median": 35.0,
+                    "time_mean": 0.02069,
+                    "time_std": 0.0022,
+                    "time_q25": 0.01944,
+                    "time_median": 0.020655,
                 }
             }
         },
         ["twocar"],
     )
-    assert "| Two-car | Uniform | ours | 40.00 ± 1.00 | 30.00 | 35.00 | 5/10 (50 %) |" in md2
+    # ours to 0.1 ms, the paper's as printed
+    assert "| Two-car | Uniform | ours | 0.0207 ± 0.0022 | 0.0194 | 0.0207 | 5/10 (50 %) |" in md2
     assert "46.17 ± 20.63" in md2 and "43.54" in md2
     for name in ("tabletop", "twocar"):  # each built-in problem carries the paper's numbers of both tables
         assert set(paper_table(name, 1)) == set(paper_table(name, 2)) == {"constrained", "vanilla", "uniform"}

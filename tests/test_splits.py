@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from trajdiff.generate import instances_table, split_instances
 from trajdiff.problems import get_problem
@@ -71,3 +72,16 @@ def test_warm_start_order_interleaves_every_method_over_the_whole_order():
     again = pick_starts(samples.sample(frac=1, random_state=1), n_problems=100, n_samples=10, order_seed=0)
     pd.testing.assert_frame_equal(starts, again)  # a function of the rows, not their order
     assert not starts.equals(pick_starts(samples, n_problems=100, n_samples=10, order_seed=1))
+
+
+def test_noise_streams_are_apart_per_split_and_seed_and_follow_the_documented_seed():
+    from trajdiff.sampler import noise_stream
+
+    draw = lambda g: torch.rand(4, generator=g)  # noqa: E731
+    # the sample stage's seed: sampling.seed * 1_000_003 + model seed + 7_919 * (0 for test, 1 for val)
+    assert torch.equal(draw(noise_stream(3, 2, "val")), draw(torch.Generator().manual_seed(3 * 1_000_003 + 2 + 7_919)))
+    assert torch.equal(draw(noise_stream(3, 2, "test")), draw(torch.Generator().manual_seed(3 * 1_000_003 + 2)))
+    firsts = {float(draw(noise_stream(0, s, split))[0]) for s in range(3) for split in ("val", "test")}
+    assert len(firsts) == 6
+    with pytest.raises(ValueError, match="split must be one of"):
+        noise_stream(0, 0, "train")

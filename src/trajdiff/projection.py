@@ -79,30 +79,41 @@ def project(
 
 
 def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
-    """One batch of project(): numpy (x [B, D], V [B], steps taken [B])."""
+    """One batch of project(): numpy (x [B, D], V [B], steps taken [B]).
+
+    Only the samples still above stop_below are evaluated: a stopped sample never moves again (its z and V are
+    fixed), so the active rows are compacted out of the batch as they stop, and every active row has taken the same
+    number of steps k. Each row's arithmetic is the same as in a full-batch loop, so the result is too.
+    """
     if steps == 0:
         with torch.no_grad():
             v = problem.violation(x, p)
         return x.numpy(), v.numpy(), np.zeros(len(x), np.int64)
     z_lo, z_hi = norm.unit_bounds(x)
     z = torch.clamp(norm.x_to_unit(x), z_lo, z_hi)
-    m, s = torch.zeros_like(z), torch.zeros_like(z)
     taken = torch.zeros(len(z), dtype=torch.int64)
+    rows = torch.arange(len(z))  # the active rows of z, and their state below
+    za, pa = z.clone(), p
+    m, s = torch.zeros_like(z), torch.zeros_like(z)
     b1, b2 = betas
-    for _ in range(steps):
-        z.requires_grad_(True)
-        v = problem.violation(norm.x_from_unit(z), p)
-        (g,) = torch.autograd.grad(v.sum(), z)
-        z = z.detach()
-        active = (v.detach() >= stop_below)[:, None]
-        if not active.any():
-            break
-        m = torch.where(active, b1 * m + (1 - b1) * g, m)
-        s = torch.where(active, b2 * s + (1 - b2) * g * g, s)
-        taken += active[:, 0].long()
-        k = taken.clamp(min=1)[:, None].double()
-        step = lr * (m / (1 - b1**k)) / ((s / (1 - b2**k)).sqrt() + eps)
-        z = torch.where(active, torch.clamp(z - step, z_lo, z_hi), z)
+    for k in range(1, steps + 1):
+        za.requires_grad_(True)
+        v = problem.violation(norm.x_from_unit(za), pa)
+        (g,) = torch.autograd.grad(v.sum(), za)
+        za = za.detach()
+        keep = v.detach() >= stop_below
+        if not keep.all():  # these rows stop here: write them back and drop them
+            z[rows[~keep]] = za[~keep]
+            rows, za, pa, g, m, s = rows[keep], za[keep], pa[keep], g[keep], m[keep], s[keep]
+            if len(rows) == 0:
+                break
+        m = b1 * m + (1 - b1) * g  # Adam's first and second moments (Kingma & Ba, 2015, Alg. 1)
+        s = b2 * s + (1 - b2) * g * g
+        taken[rows] = k
+        kk = torch.full((len(rows), 1), k, dtype=torch.float64)
+        step = lr * (m / (1 - b1**kk)) / ((s / (1 - b2**kk)).sqrt() + eps)  # bias-corrected step
+        za = torch.clamp(za - step, z_lo, z_hi)
+    z[rows] = za
     x_out = norm.x_from_unit(z)
     # Samples that never moved keep their exact input (clamping and the affine round trip are not exact).
     x_out = torch.where((taken == 0)[:, None], x, x_out)

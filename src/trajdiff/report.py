@@ -34,8 +34,8 @@ def num(x, digits: int = 2) -> str:
     return f"{x:.1e}" if 0 < abs(x) < 0.5 * 10**-digits else f"{x:.{digits}f}"
 
 
-def _pm(d: dict, mean: str, std: str) -> str:
-    return f"{num(d.get(mean))} ± {num(d.get(std))}" if d else "—"
+def _pm(d: dict, mean: str, std: str, digits: int = 2) -> str:
+    return f"{num(d.get(mean), digits)} ± {num(d.get(std), digits)}" if d else "—"
 
 
 def markdown_table1(t1: dict, problems) -> str:
@@ -117,11 +117,12 @@ def markdown_table2(t2: dict, problems) -> str:
                 if ours.get("n")
                 else "—"
             )
-            for src, d, c in (("ours", ours, conv), ("paper", paper, "n/r")):
+            # Ours to 0.1 ms (the arms differ by milliseconds); the paper's as it prints them.
+            for src, d, c, dg in (("ours", ours, conv, 4), ("paper", paper, "n/r", 2)):
                 rows.append(
                     f"| {problem_label(p)} | {arms.label(m)} | {src} | "
-                    f"{_pm(d, 'time_mean', 'time_std')} | {num(d.get('time_q25'))} | "
-                    f"{num(d.get('time_median'))} | {c} |"
+                    f"{_pm(d, 'time_mean', 'time_std', dg)} | {num(d.get('time_q25'), dg)} | "
+                    f"{num(d.get('time_median'), dg)} | {c} |"
                 )
     return "\n".join(rows)
 

@@ -119,6 +119,18 @@ def _batches(
     )
 
 
+SPLIT_STREAM = {"test": 0, "val": 1}  # val draws its noise from another stream than test
+
+
+def noise_stream(sampling_seed: int, model_seed: int, split: str) -> torch.Generator:
+    """The generator of one (model seed, split)'s sampling noise: seed sampling_seed * 1_000_003 + model_seed +
+    7_919 * SPLIT_STREAM[split], so val and test draw apart and every seed has its own stream (the sample stage's;
+    a val probe that calls it draws exactly the pipeline's val samples)."""
+    if split not in SPLIT_STREAM:
+        raise ValueError(f"split must be one of {sorted(SPLIT_STREAM)}, got {split!r}")
+    return torch.Generator().manual_seed(sampling_seed * 1_000_003 + model_seed + 7_919 * SPLIT_STREAM[split])
+
+
 def uniform_samples(
     problem: Problem, norm: Normaliser, n_problems: int, n_samples: int, generator: torch.Generator
 ) -> np.ndarray:
