@@ -63,7 +63,7 @@ sampling:
 projection:
   steps: 300
   per_problem:
-    twocar: {steps: 100}
+    twocar: {steps: 200}
   lr: 0.03
   batch_size: 8192
 sample_sizes:

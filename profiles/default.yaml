@@ -74,8 +74,8 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
 
 projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
   steps: 300                  # chosen on val (3 seeds): constrained_proj 951 permille tabletop, 1000 two-car
-  per_problem:                # two-car: 100 steps, val 998 / 998 / 997 permille at 0.34x the bf16 sampling (300: 1.0x)
-    twocar: {steps: 100}
+  per_problem:                # two-car: 200 steps, val 999 / 999 / 1000 permille (100: 998 / 998 / 997) at 0.11-0.14x
+    twocar: {steps: 200}       # the bf16 sampling (session 9's compacting projection; README, How the recipe was decided)
   lr: 0.03
   batch_size: 8192
 

@@ -83,7 +83,8 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
 
     Only the samples still above stop_below are evaluated: a stopped sample never moves again (its z and V are
     fixed), so the active rows are compacted out of the batch as they stop, and every active row has taken the same
-    number of steps k. Each row's arithmetic is the same as in a full-batch loop, so the result is too.
+    number of steps k. Each row follows the same Adam path as in a full-batch loop; the vectorised kernels may round
+    a row differently at another batch size (measured: x within 1e-13, the same steps taken).
     """
     if steps == 0:
         with torch.no_grad():

@@ -288,7 +288,7 @@ def claims(
     med = {m: (t2.get(m) or {}).get("time_median") for m in (A, B, U)}
     few = [m for m in med if (t2.get(m) or {}).get("n_converged", 0) < MIN_CONVERGED]
     few_text = f" — too few converged warm starts (< {MIN_CONVERGED}) for {', '.join(few)}" if few else ""
-    medians = "median total time: " + ", ".join(f"{m} {num(med[m])} s" for m in med)
+    medians = "median total time: " + ", ".join(f"{m} {num(med[m], 4)} s" for m in med)
     if not t2:
         out["c"] = out["d"] = ("inconclusive", "no warm-start results")
     elif few:
@@ -317,7 +317,7 @@ def claims(
         ci_rel = max(abs(b["lo"]), abs(b["hi"])) / lo_med if b and b.get("lo") is not None else float("inf")
         verdict = "not supported" if rel > SIMILAR_TOL else "supported" if ci_rel <= SIMILAR_TOL else "inconclusive"
         text = (
-            f"medians constrained {num(med[A])} s vs vanilla {num(med[B])} s differ by "
+            f"medians constrained {num(med[A], 4)} s vs vanilla {num(med[B], 4)} s differ by "
             f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
             f"{num(100 * ci_rel, 1)} %"
             + ("" if b is None else f"; {_ci_text(b, ' s')}")
