@@ -17,13 +17,13 @@ from pathlib import Path
 import pandas as pd
 import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from stage_loss import stage_loss  # benchmarks/stage_loss.py
 
-from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.evaluate import violation_stats
 from trajdiff.generate import params_from_table
-from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
+from trajdiff.models import build_model, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
 from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
@@ -109,14 +109,15 @@ def main() -> None:
             constrained = term is not None
             torch.manual_seed(seed)
             model = build_model(problem, mp)
-            loss = HybridLoss.from_params(
+            loss = stage_loss(
+                problem,
+                norm,
                 schedule,
+                x_tr,
                 prediction=mp.prediction,
                 p_uncond=tp.p_uncond,
                 term=term,
-                violation_fn=problem.model_violation(norm) if constrained else None,
-                mu_curve=load_mu_curve(Path("gt") / args.problem) if constrained else None,
-                clip=norm.unit_bounds(x_tr),
+                gt_dir=Path("gt") / args.problem,
             )
             t0 = time.perf_counter()
             trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr), tp, seed=seed)

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from stage_loss import stage_loss  # benchmarks/stage_loss.py (scripts run from benchmarks/ on sys.path)
 
-from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
-from trajdiff.models import build_model, load_mu_curve, load_normaliser, split_tensors
+from trajdiff.models import build_model, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
 
 IMPLEMENTATIONS = {"loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
@@ -35,14 +35,15 @@ def make_trainer(params, name: str, variant: str, adam: dict) -> Trainer:
     torch.manual_seed(0)
     model = build_model(problem, mp)
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    loss = HybridLoss.from_params(
+    loss = stage_loss(
+        problem,
+        norm,
         schedule,
+        x_tr,
         prediction=mp.prediction,
         p_uncond=tp.p_uncond,
         term=term,
-        violation_fn=problem.model_violation(norm) if term else None,
-        mu_curve=load_mu_curve(Path("gt") / name) if term else None,
-        clip=norm.unit_bounds(x_tr),
+        gt_dir=Path("gt") / name,
     )
     trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr, x_va, y_va), tp, seed=0)
     trainer.opt = torch.optim.Adam(model.parameters(), lr=tp.lr, **adam)
