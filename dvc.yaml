@@ -48,67 +48,61 @@ stages:
             y: mean
             cache: false
 
-  train:                      # one model per (problem, trained arm, seed); the arm's loss is params loss.<arm>
-    matrix:
-      problem: ${problems}
-      variant: ${variants}
-      seed: ${seeds}
-    cmd: python stages/train.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
-    deps:
-      - stages/train.py
-      - src/trajdiff/diffusion
-      - src/trajdiff/models.py
-      - src/trajdiff/problems
-      - data/${item.problem}
-      - gt/${item.problem}/curve.parquet
-    params:
-      - model
-      - train
-      - loss.${item.variant}
-      - runtime
-      - problem.${item.problem}
-    outs:
-      - models/${item.problem}/${item.variant}-${item.seed}.pt
-      - plots/train/${item.problem}-${item.variant}-${item.seed}.png
-      - metrics/train/${item.problem}-${item.variant}-${item.seed}.json:
-          cache: false
-    plots:
-      - plots/train/${item.problem}-${item.variant}-${item.seed}.csv:
-          x: step
-          y: l_diff
-          cache: false
+  train:                      # every (trained arm, seed) model of a problem; the arm's loss is params loss.<arm>
+    foreach: ${problems}
+    do:
+      cmd: python stages/train.py --problem ${item}
+      deps:
+        - stages/train.py
+        - src/trajdiff/training.py
+        - src/trajdiff/diffusion
+        - src/trajdiff/models.py
+        - src/trajdiff/problems
+        - data/${item}
+        - gt/${item}/curve.parquet
+      params:
+        - model
+        - train
+        - loss
+        - variants
+        - seeds
+        - runtime
+        - problem.${item}
+      outs:
+        - models/${item}            # <variant>-<seed>.pt
+        - plots/train/${item}       # <variant>-<seed>.png: the loss curves
+        - metrics/train/${item}:    # <variant>-<seed>.json (steps, wall time, final losses) and .csv (loss curve)
+            cache: false
 
-  register:                   # each model into the MLflow Model Registry (the .pt file stays the source of truth)
-    matrix:
-      problem: ${problems}
-      variant: ${variants}
-      seed: ${seeds}
-    cmd: python stages/register.py --problem ${item.problem} --variant ${item.variant} --seed ${item.seed}
-    deps:
-      - stages/register.py
-      - src/trajdiff/tracking.py
-      - src/trajdiff/models.py
-      - src/trajdiff/sampler.py
-      - models/${item.problem}/${item.variant}-${item.seed}.pt
-    params:
-      - generate.${item.problem}.seed
-      - profile
-    outs:
-      - metrics/register/${item.problem}-${item.variant}-${item.seed}.json:   # name, version, alias, run
-          cache: false
+  register:                   # the problem's models into the MLflow Model Registry (the .pt files stay the source of truth)
+    foreach: ${problems}
+    do:
+      cmd: python stages/register.py --problem ${item}
+      deps:
+        - stages/register.py
+        - src/trajdiff/tracking.py
+        - src/trajdiff/models.py
+        - src/trajdiff/sampler.py
+        - models/${item}
+      params:
+        - generate.${item}.seed
+        - profile
+        - variants
+        - seeds
+      outs:
+        - metrics/register/${item}.json:   # per model: name, version, alias, run
+            cache: false
 
-  sample:                     # split val decides recipes; split test is reported (spec §6)
-    matrix:
+  sample:                     # both splits (val decides recipes, test is reported: spec §6); per split the raw arm,
+    matrix:                   # its guided arm (same pass) and the projection of each (the <arm>_proj arms)
       problem: ${problems}
       variant: ${variants}
       seed: ${seeds}
-      split: [val, test]
-    cmd: >-
-      python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
-      --split ${item.split}
+    cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
     deps:
       - stages/sample.py
       - src/trajdiff/sampler.py
+      - src/trajdiff/projection.py
       - src/trajdiff/splits.py
       - src/trajdiff/diffusion/sampling.py
       - src/trajdiff/diffusion/guidance.py    # the *_guided arms
@@ -120,6 +114,7 @@ stages:
       - src/trajdiff/models.py
       - src/trajdiff/problems
       - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json   # the projection runs' MLflow inputs
       - models/${item.problem}/${item.variant}-${item.seed}.pt
     params:
       - sampling.guidance.${item.problem}
@@ -131,129 +126,72 @@ stages:
       - sampling.batch_size
       - sampling.seed
       - sampling.precision
-      - sample_sizes.${item.problem}
-      - generate.${item.problem}.seed
-      - problem.${item.problem}
-      - runtime
-    outs:
-      - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
-          cache: false
-      - samples/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.parquet   # the same pass, guided
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.json:
-          cache: false
-
-  sample_uniform:
-    matrix:
-      problem: ${problems}
-      split: [val, test]
-    cmd: python stages/sample.py --problem ${item.problem} --method uniform --split ${item.split}
-    deps:
-      - stages/sample.py
-      - src/trajdiff/sampler.py
-      - src/trajdiff/splits.py
-      - src/trajdiff/problems
-      - data/${item.problem}/problems.parquet
-      - data/${item.problem}/normalisation.json
-    params:
-      - sampling.seed
-      - seeds
-      - sample_sizes.${item.problem}
-      - generate.${item.problem}.seed
-      - problem.${item.problem}
-    outs:
-      - samples/${item.split}/${item.problem}/uniform.parquet
-      - metrics/sample/${item.split}/${item.problem}/uniform.json:
-          cache: false
-
-  project:                    # the sampling-time arms <arm>_proj: terminal projection of each raw sample
-    matrix:
-      problem: ${problems}
-      variant: ${variants}
-      seed: ${seeds}
-      split: [val, test]
-    cmd: >-
-      python stages/project.py --problem ${item.problem} --arm ${item.variant} --seed ${item.seed}
-      --split ${item.split}
-    deps:
-      - stages/project.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/models.py            # load_normaliser
-      - src/trajdiff/sampler.py
-      - src/trajdiff/splits.py
-      - src/trajdiff/problems
-      - data/${item.problem}/problems.parquet
-      - data/${item.problem}/normalisation.json
-      - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json
-    params:
       - projection
       - sample_sizes.${item.problem}
       - generate.${item.problem}.seed
       - problem.${item.problem}
       - runtime
     outs:
-      - samples/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.parquet
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.json:
+      - samples/val/${item.problem}/${item.variant}-${item.seed}.parquet
+      - metrics/sample/val/${item.problem}/${item.variant}-${item.seed}.json:
+          cache: false
+      - samples/val/${item.problem}/${item.variant}_guided-${item.seed}.parquet
+      - metrics/sample/val/${item.problem}/${item.variant}_guided-${item.seed}.json:
+          cache: false
+      - samples/val/${item.problem}/${item.variant}_proj-${item.seed}.parquet
+      - metrics/sample/val/${item.problem}/${item.variant}_proj-${item.seed}.json:
+          cache: false
+      - samples/val/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
+      - metrics/sample/val/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
+          cache: false
+      - samples/test/${item.problem}/${item.variant}-${item.seed}.parquet
+      - metrics/sample/test/${item.problem}/${item.variant}-${item.seed}.json:
+          cache: false
+      - samples/test/${item.problem}/${item.variant}_guided-${item.seed}.parquet
+      - metrics/sample/test/${item.problem}/${item.variant}_guided-${item.seed}.json:
+          cache: false
+      - samples/test/${item.problem}/${item.variant}_proj-${item.seed}.parquet
+      - metrics/sample/test/${item.problem}/${item.variant}_proj-${item.seed}.json:
+          cache: false
+      - samples/test/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
+      - metrics/sample/test/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
           cache: false
 
-  project_guided:             # both sampling-time methods, <arm>_guided_proj: the projection of each guided sample
-    matrix:
-      problem: ${problems}
-      variant: ${variants}
-      seed: ${seeds}
-      split: [val, test]
-    cmd: >-
-      python stages/project.py --problem ${item.problem} --arm ${item.variant}_guided --seed ${item.seed}
-      --split ${item.split}
-    deps:
-      - stages/project.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/models.py            # load_normaliser
-      - src/trajdiff/sampler.py
-      - src/trajdiff/splits.py
-      - src/trajdiff/problems
-      - data/${item.problem}/problems.parquet
-      - data/${item.problem}/normalisation.json
-      - samples/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.parquet
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.json
-    params:
-      - projection
-      - sample_sizes.${item.problem}
-      - generate.${item.problem}.seed
-      - problem.${item.problem}
-      - runtime
-    outs:
-      - samples/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
-      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
-          cache: false
-
-  project_uniform:
-    matrix:
-      problem: ${problems}
-      split: [val, test]
-    cmd: python stages/project.py --problem ${item.problem} --arm uniform --split ${item.split}
-    deps:
-      - stages/project.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/models.py            # load_normaliser
-      - src/trajdiff/sampler.py
-      - src/trajdiff/splits.py
-      - src/trajdiff/problems
-      - data/${item.problem}/problems.parquet
-      - data/${item.problem}/normalisation.json
-      - samples/${item.split}/${item.problem}/uniform.parquet
-      - metrics/sample/${item.split}/${item.problem}/uniform.json
-    params:
-      - projection
-      - sample_sizes.${item.problem}
-      - generate.${item.problem}.seed
-      - problem.${item.problem}
-      - runtime
-    outs:
-      - samples/${item.split}/${item.problem}/uniform_proj.parquet
-      - metrics/sample/${item.split}/${item.problem}/uniform_proj.json:
-          cache: false
+  sample_uniform:             # the uniform baseline and its projection (uniform_proj), both splits
+    foreach: ${problems}
+    do:
+      cmd: python stages/sample.py --problem ${item} --method uniform
+      deps:
+        - stages/sample.py
+        - src/trajdiff/sampler.py
+        - src/trajdiff/projection.py
+        - src/trajdiff/splits.py
+        - src/trajdiff/arms.py
+        - src/trajdiff/models.py            # load_normaliser
+        - src/trajdiff/problems
+        - data/${item}/problems.parquet
+        - data/${item}/normalisation.json
+      params:
+        - sampling.seed
+        - seeds
+        - projection
+        - sample_sizes.${item}
+        - generate.${item}.seed
+        - problem.${item}
+        - runtime
+      outs:
+        - samples/val/${item}/uniform.parquet
+        - metrics/sample/val/${item}/uniform.json:
+            cache: false
+        - samples/val/${item}/uniform_proj.parquet
+        - metrics/sample/val/${item}/uniform_proj.json:
+            cache: false
+        - samples/test/${item}/uniform.parquet
+        - metrics/sample/test/${item}/uniform.json:
+            cache: false
+        - samples/test/${item}/uniform_proj.parquet
+        - metrics/sample/test/${item}/uniform_proj.json:
+            cache: false
 
   warmstart:                  # Table 2: test problems, all methods' solves interleaved
     foreach: ${problems}
@@ -365,104 +303,104 @@ plots:
       template: linear
       x: step
       y:
-        plots/train/tabletop-vanilla-0.csv: loss
-        plots/train/tabletop-vanilla-1.csv: loss
-        plots/train/tabletop-vanilla-2.csv: loss
-        plots/train/tabletop-constrained-0.csv: loss
-        plots/train/tabletop-constrained-1.csv: loss
-        plots/train/tabletop-constrained-2.csv: loss
+        metrics/train/tabletop/vanilla-0.csv: loss
+        metrics/train/tabletop/vanilla-1.csv: loss
+        metrics/train/tabletop/vanilla-2.csv: loss
+        metrics/train/tabletop/constrained-0.csv: loss
+        metrics/train/tabletop/constrained-1.csv: loss
+        metrics/train/tabletop/constrained-2.csv: loss
   - train_l_diff_tabletop:
       template: linear
       x: step
       y:
-        plots/train/tabletop-vanilla-0.csv: l_diff
-        plots/train/tabletop-vanilla-1.csv: l_diff
-        plots/train/tabletop-vanilla-2.csv: l_diff
-        plots/train/tabletop-constrained-0.csv: l_diff
-        plots/train/tabletop-constrained-1.csv: l_diff
-        plots/train/tabletop-constrained-2.csv: l_diff
+        metrics/train/tabletop/vanilla-0.csv: l_diff
+        metrics/train/tabletop/vanilla-1.csv: l_diff
+        metrics/train/tabletop/vanilla-2.csv: l_diff
+        metrics/train/tabletop/constrained-0.csv: l_diff
+        metrics/train/tabletop/constrained-1.csv: l_diff
+        metrics/train/tabletop/constrained-2.csv: l_diff
   - train_l_vio_tabletop:
       template: linear
       x: step
       y:
-        plots/train/tabletop-constrained-0.csv: l_vio
-        plots/train/tabletop-constrained-1.csv: l_vio
-        plots/train/tabletop-constrained-2.csv: l_vio
+        metrics/train/tabletop/constrained-0.csv: l_vio
+        metrics/train/tabletop/constrained-1.csv: l_vio
+        metrics/train/tabletop/constrained-2.csv: l_vio
   - train_ratio_mean_tabletop:
       template: linear
       x: step
       y:
-        plots/train/tabletop-constrained-0.csv: ratio_mean
-        plots/train/tabletop-constrained-1.csv: ratio_mean
-        plots/train/tabletop-constrained-2.csv: ratio_mean
+        metrics/train/tabletop/constrained-0.csv: ratio_mean
+        metrics/train/tabletop/constrained-1.csv: ratio_mean
+        metrics/train/tabletop/constrained-2.csv: ratio_mean
   - train_floor_frac_tabletop:
       template: linear
       x: step
       y:
-        plots/train/tabletop-constrained-0.csv: floor_frac
-        plots/train/tabletop-constrained-1.csv: floor_frac
-        plots/train/tabletop-constrained-2.csv: floor_frac
+        metrics/train/tabletop/constrained-0.csv: floor_frac
+        metrics/train/tabletop/constrained-1.csv: floor_frac
+        metrics/train/tabletop/constrained-2.csv: floor_frac
   - train_grad_norm_tabletop:
       template: linear
       x: step
       y:
-        plots/train/tabletop-vanilla-0.csv: grad_norm
-        plots/train/tabletop-vanilla-1.csv: grad_norm
-        plots/train/tabletop-vanilla-2.csv: grad_norm
-        plots/train/tabletop-constrained-0.csv: grad_norm
-        plots/train/tabletop-constrained-1.csv: grad_norm
-        plots/train/tabletop-constrained-2.csv: grad_norm
+        metrics/train/tabletop/vanilla-0.csv: grad_norm
+        metrics/train/tabletop/vanilla-1.csv: grad_norm
+        metrics/train/tabletop/vanilla-2.csv: grad_norm
+        metrics/train/tabletop/constrained-0.csv: grad_norm
+        metrics/train/tabletop/constrained-1.csv: grad_norm
+        metrics/train/tabletop/constrained-2.csv: grad_norm
   - train_loss_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-vanilla-0.csv: loss
-        plots/train/twocar-vanilla-1.csv: loss
-        plots/train/twocar-vanilla-2.csv: loss
-        plots/train/twocar-constrained-0.csv: loss
-        plots/train/twocar-constrained-1.csv: loss
-        plots/train/twocar-constrained-2.csv: loss
+        metrics/train/twocar/vanilla-0.csv: loss
+        metrics/train/twocar/vanilla-1.csv: loss
+        metrics/train/twocar/vanilla-2.csv: loss
+        metrics/train/twocar/constrained-0.csv: loss
+        metrics/train/twocar/constrained-1.csv: loss
+        metrics/train/twocar/constrained-2.csv: loss
   - train_l_diff_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-vanilla-0.csv: l_diff
-        plots/train/twocar-vanilla-1.csv: l_diff
-        plots/train/twocar-vanilla-2.csv: l_diff
-        plots/train/twocar-constrained-0.csv: l_diff
-        plots/train/twocar-constrained-1.csv: l_diff
-        plots/train/twocar-constrained-2.csv: l_diff
+        metrics/train/twocar/vanilla-0.csv: l_diff
+        metrics/train/twocar/vanilla-1.csv: l_diff
+        metrics/train/twocar/vanilla-2.csv: l_diff
+        metrics/train/twocar/constrained-0.csv: l_diff
+        metrics/train/twocar/constrained-1.csv: l_diff
+        metrics/train/twocar/constrained-2.csv: l_diff
   - train_l_vio_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-constrained-0.csv: l_vio
-        plots/train/twocar-constrained-1.csv: l_vio
-        plots/train/twocar-constrained-2.csv: l_vio
+        metrics/train/twocar/constrained-0.csv: l_vio
+        metrics/train/twocar/constrained-1.csv: l_vio
+        metrics/train/twocar/constrained-2.csv: l_vio
   - train_ratio_mean_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-constrained-0.csv: ratio_mean
-        plots/train/twocar-constrained-1.csv: ratio_mean
-        plots/train/twocar-constrained-2.csv: ratio_mean
+        metrics/train/twocar/constrained-0.csv: ratio_mean
+        metrics/train/twocar/constrained-1.csv: ratio_mean
+        metrics/train/twocar/constrained-2.csv: ratio_mean
   - train_floor_frac_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-constrained-0.csv: floor_frac
-        plots/train/twocar-constrained-1.csv: floor_frac
-        plots/train/twocar-constrained-2.csv: floor_frac
+        metrics/train/twocar/constrained-0.csv: floor_frac
+        metrics/train/twocar/constrained-1.csv: floor_frac
+        metrics/train/twocar/constrained-2.csv: floor_frac
   - train_grad_norm_twocar:
       template: linear
       x: step
       y:
-        plots/train/twocar-vanilla-0.csv: grad_norm
-        plots/train/twocar-vanilla-1.csv: grad_norm
-        plots/train/twocar-vanilla-2.csv: grad_norm
-        plots/train/twocar-constrained-0.csv: grad_norm
-        plots/train/twocar-constrained-1.csv: grad_norm
-        plots/train/twocar-constrained-2.csv: grad_norm
+        metrics/train/twocar/vanilla-0.csv: grad_norm
+        metrics/train/twocar/vanilla-1.csv: grad_norm
+        metrics/train/twocar/vanilla-2.csv: grad_norm
+        metrics/train/twocar/constrained-0.csv: grad_norm
+        metrics/train/twocar/constrained-1.csv: grad_norm
+        metrics/train/twocar/constrained-2.csv: grad_norm
 
 # The trained models in DVC's model registry (`dvc artifacts get . tabletop-constrained-seed0`). DVC has no foreach
 # or matrix for artifacts (a name may interpolate ${...}, but one entry is one artifact), so these are the models of

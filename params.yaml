@@ -3,7 +3,7 @@ profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]
 seeds: [0, 1, 2]
-runtime: {threads: 2, device: auto}
+runtime: {threads: 2, device: auto, train_workers: 2}
 problem:
   tabletop:
     n_steps: 80
@@ -43,7 +43,7 @@ train:
   val_every: 20
   checkpoint_every_epochs: 20
   per_problem:
-    twocar: {epochs: 660}
+    twocar: {epochs: 500, precision: bf16}
 loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
@@ -74,5 +74,13 @@ evaluate:
   seed: 0
   candidates_k: [1, 5, 10]
 warmstart:
-  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0}
-  twocar: {n_problems: 100, n_samples: 10, order_seed: 0}
+  tabletop:
+    n_problems: 100
+    n_samples: 10
+    order_seed: 0
+    arms: &id001 [constrained, vanilla, uniform, constrained_proj, vanilla_proj, uniform_proj]
+  twocar:
+    n_problems: 100
+    n_samples: 10
+    order_seed: 0
+    arms: *id001

@@ -24,13 +24,11 @@ from trajdiff.config import render_profile  # noqa: E402
 
 PY = sys.executable
 MODEL = "models/tabletop/vanilla-0.pt"
-TRAIN = ["stages/train.py", "--problem", "tabletop", "--variant", "vanilla", "--seed", "0"]
-TRAIN_C = ["stages/train.py", "--problem", "tabletop", "--variant", "constrained", "--seed", "0"]
+TRAIN = ["stages/train.py", "--problem", "tabletop"]  # every (arm, seed) model of the problem
 GENERATE = ["stages/generate.py", "--problem", "tabletop"]
 GT = ["stages/gt_violation.py", "--problem", "tabletop"]
-SAMPLE = ["stages/sample.py", "--problem", "tabletop", "--method", "vanilla", "--seed", "0", "--split", "val"]
-UNIFORM = ["stages/sample.py", "--problem", "tabletop", "--method", "uniform", "--split", "val"]
-PROJECT = ["stages/project.py", "--problem", "tabletop", "--arm", "vanilla", "--seed", "0", "--split", "val"]
+SAMPLE = ["stages/sample.py", "--problem", "tabletop", "--method", "vanilla", "--seed", "0"]  # and its projection
+UNIFORM = ["stages/sample.py", "--problem", "tabletop", "--method", "uniform"]
 EVALUATE = ["stages/evaluate.py", "--problem", "tabletop", "--split", "val"]
 GOAL = ["--goal", "9", "9"]
 OBSTACLES = ["--obstacle", "6.5", "6.5", "0.6", "--obstacle", "7.5", "5.2", "0.5", "--obstacle", "5.3", "7.6", "0.4"]
@@ -181,7 +179,7 @@ CASES = [
     Case(P, "train.epochs: true", TRAIN, "epochs", param("train.epochs", True)),
     Case(P, "generate.tabletop.dedupe_tol: .inf", GENERATE, "dedupe_tol",
          param("generate.tabletop.dedupe_tol", float("inf"))),
-    Case(P, "loss.constrained.lam: .inf", TRAIN_C, "lam", param("loss.constrained.lam", float("inf"))),
+    Case(P, "loss.constrained.lam: .inf", TRAIN, "lam", param("loss.constrained.lam", float("inf"))),
     Case(P, "problems: [tabletop, tabletop]", GENERATE, "problems", param("problems", ["tabletop", "tabletop"])),
     Case(P, "problems: [tabeltop] (typo)", GENERATE, "tabeltop", param("problems", ["tabeltop"])),
     Case(P, "variants: [vanila] (typo)", TRAIN, "vanila", param("variants", ["vanila"])),
@@ -200,7 +198,7 @@ CASES = [
     Case(P, "sampling.sampler: ddim2", SAMPLE, "sampler", param("sampling.sampler", "ddim2")),
     Case(P, "train.precision: fp8", TRAIN, "precision", param("train.precision", "fp8")),
     Case(P, "runtime.threads: 0", TRAIN, "threads", param("runtime.threads", 0)),
-    Case(P, "projection.steps: -1", PROJECT, "projection.steps", param("projection.steps", -1)),
+    Case(P, "projection.steps: -1", SAMPLE, "projection.steps", param("projection.steps", -1)),
     Case(P, "evaluate.candidates_k: [0, 5]", EVALUATE, "candidates_k", param("evaluate.candidates_k", [0, 5])),
     Case(P, "warmstart n_problems > n_test_problems", UNIFORM, "n_problems",
          param("warmstart.tabletop.n_problems", 9)),
@@ -246,7 +244,7 @@ CASES = [
          "checkpoints/tabletop/.vanilla-0.pt.tmp-4242"),
     Case(F, "checkpoint of other params", TRAIN, "discarding checkpoint", stale_checkpoint, "recover", TRAIN_OUTS,
          CKPT),
-    Case(F, "samples parquet truncated", PROJECT, "vanilla-0.parquet",
+    Case(F, "samples parquet truncated", EVALUATE, "vanilla-0.parquet",
          truncate("samples/val/tabletop/vanilla-0.parquet")),
     # 18 bad `trajdiff solve` arguments
     Case(S, "--goal 20 20 (off the table)", SOLVE + ["--goal", "20", "20"] + OBSTACLES + OBST4, "goal"),

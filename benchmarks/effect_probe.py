@@ -17,7 +17,6 @@ from pathlib import Path
 import pandas as pd
 import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
-from stage_loss import stage_loss  # benchmarks/stage_loss.py
 
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
@@ -27,6 +26,7 @@ from trajdiff.models import build_model, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
 from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
+from trajdiff.training import build_loss
 
 
 def main() -> None:
@@ -109,7 +109,7 @@ def main() -> None:
             constrained = term is not None
             torch.manual_seed(seed)
             model = build_model(problem, mp)
-            loss = stage_loss(
+            loss = build_loss(
                 problem,
                 norm,
                 schedule,

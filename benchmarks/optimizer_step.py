@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from stage_loss import stage_loss  # benchmarks/stage_loss.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData, Trainer
 from trajdiff.models import build_model, load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
+from trajdiff.training import build_loss
 
 IMPLEMENTATIONS = {"loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
 
@@ -35,7 +35,7 @@ def make_trainer(params, name: str, variant: str, adam: dict) -> Trainer:
     torch.manual_seed(0)
     model = build_model(problem, mp)
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    loss = stage_loss(
+    loss = build_loss(
         problem,
         norm,
         schedule,

@@ -3,7 +3,9 @@ profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); uniform is always sampled
 seeds: [0, 1, 2]
-runtime: {threads: 2, device: auto}   # torch threads of every stage; device auto = CUDA when present
+runtime: {threads: 2, device: auto, train_workers: 2}   # torch threads of every stage; device auto = CUDA when
+                              # present; the train stage trains 2 models at once, 1 thread each (1.25-1.32x the
+                              # throughput of one model on 2 threads on this 2-CPU machine: README)
 
 problem:                      # the problem definitions (spec §2, §3)
   tabletop: {n_steps: 80, radius_range: [0.3, 1.0]}
@@ -43,8 +45,8 @@ train:
   log_every: 25
   val_every: 20
   checkpoint_every_epochs: 20
-  per_problem:                # overrides for one problem; two-car: 3x the epochs (its models underfit:
-    twocar: {epochs: 660}     # README, How the recipe was decided)
+  per_problem:                # overrides for one problem; two-car: bf16 (it passed the val rule on the two-car)
+    twocar: {epochs: 500, precision: bf16}   # and 2.3x the epochs: what the 60-min budget leaves (README)
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
@@ -86,5 +88,8 @@ sample_sizes:                 # Table 1 on test; the same statistics on val prob
 evaluate: {bootstrap: 2000, seed: 0, candidates_k: [1, 5, 10]}
 
 warmstart:                    # Table 2: test problems x samples per seed, all methods' solves interleaved
-  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0}
-  twocar: {n_problems: 100, n_samples: 10, order_seed: 0}
+  # the arms of the 2 x 2 design of the chosen sampling-time method (the projection) and the paper's three; the
+  # guided arms stay in Table 1 (their solves would cost 4 of the 10 minutes of this stage)
+  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform,
+      constrained_proj, vanilla_proj, uniform_proj]}
+  twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}

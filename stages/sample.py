@@ -1,4 +1,8 @@
-"""DVC stage `sample`: candidate solutions for unseen val or test problems, from a model or uniform."""
+"""DVC stage `sample`: candidate solutions for the unseen val and test problems, from a model or uniform.
+
+One process per model (or for uniform) draws both splits: the raw arm, its guided arm (a model's, from the same
+pass) and the projection of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
+"""
 
 import argparse
 from pathlib import Path
@@ -6,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from trajdiff.arms import ARMS, guided
+from trajdiff.arms import ARMS, guided, refined
 from trajdiff.io import read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
+from trajdiff.projection import project_table
 from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
 from trajdiff.sampler import model_sample_pair, noise_stream, samples_table, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
@@ -20,43 +25,58 @@ def main() -> None:
     setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
-    ap.add_argument("--method", required=True, choices=list(ARMS), help="the arm (trajdiff.arms)")
+    ap.add_argument(
+        "--method", required=True, choices=[a for a, arm in ARMS.items() if arm.source in ("model", "uniform")]
+    )
     ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for an arm without a model)")
-    ap.add_argument("--split", required=True, choices=EVAL_SPLITS)
     args = ap.parse_args()
     params = load_params()
     dev, trained = set_up(params), ARMS[args.method].trained
-    problem, cfg, sp = problem_from(params, args.problem), params.sampling, params.sample_sizes[args.problem]
-    n_problems, n_samples = sp.for_split(args.split)
-    data = Path("data") / args.problem
+    problem = problem_from(params, args.problem)
+    seed = args.seed if trained else 0
+    name = f"{args.method}-{seed}" if trained else args.method
+    model = None
+    if trained:
+        model = load_trained(
+            Path("models") / args.problem / f"{name}.pt", problem, use_ema=params.sampling.use_ema, device=dev
+        )
+    for split in EVAL_SPLITS:
+        sample_split(params, problem, args.method, seed, name, split, dev, model)
+
+
+def sample_split(params, problem, method, seed, name, split, dev, model) -> None:
+    """One split: the raw (and guided) samples, then their projections, each arm with its own MLflow run."""
+    cfg, sp, trained = params.sampling, params.sample_sizes[problem.name], ARMS[method].trained
+    n_problems, n_samples = sp.for_split(split)
+    data, out = Path("data") / problem.name, Path("samples") / split / problem.name
+    timing_dir = Path("metrics/sample") / split / problem.name
     ids, p = evaluation_problems(
         problem,
         read_parquet(data / "problems.parquet"),
-        args.split,
+        split,
         n_problems,
-        data_seed=params.generate[args.problem].seed,
+        data_seed=params.generate[problem.name].seed,
         user="sample",
     )
-    seed = args.seed if trained else 0
-    name = f"{args.method}-{seed}" if trained else args.method
-    stream = lambda s: noise_stream(cfg.seed, s, args.split)  # noqa: E731
+    stream = lambda s: noise_stream(cfg.seed, s, split)  # noqa: E731
     stage_params = {
         "sampling": cfg.model_dump(),
         "sample_sizes": sp.model_dump(),
         "seeds": list(params.seeds),
-        "split": args.split,
+        "split": split,
     }
+    raw_tables = {}  # arm -> (samples table, its metrics): the bases of the projected arms
     with stage_run(
         "sample",
         profile=params.profile,
         params=stage_params,
-        problem=args.problem,
-        variant=args.method,
+        problem=problem.name,
+        variant=method,
         seed=seed if trained else "",
         inputs=[data / "problems.parquet"]
-        + ([Path("models") / args.problem / f"{name}.pt"] if trained else [data / "normalisation.json"]),
+        + ([Path("models") / problem.name / f"{name}.pt"] if trained else [data / "normalisation.json"]),
     ) as run:
-        run.set_tags({"split": args.split})
+        run.set_tags({"split": split})
         if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
             norm = load_normaliser(data, problem)
             tables = [
@@ -66,19 +86,17 @@ def main() -> None:
                     p,
                     ids,
                     n_samples=n_samples,
-                    method=args.method,
+                    method=method,
                     model_seed=s,
                 )
                 for s in params.seeds
             ]
             table, per_sample = pa.concat_tables(tables), 0.0
         else:
-            model, schedule, norm, config = load_trained(
-                Path("models") / args.problem / f"{name}.pt", problem, use_ema=cfg.use_ema, device=dev
-            )
+            net, schedule, norm, config = model
             x, x_guided, per_sample, extra = model_sample_pair(  # the raw and the guided arm from one pass
                 problem,
-                model,
+                net,
                 schedule,
                 norm,
                 p,
@@ -86,50 +104,93 @@ def main() -> None:
                 prediction=config["model"]["prediction"],
                 cfg=cfg,
                 generator=stream(seed),
-                guide=cfg.violation_guidance[args.problem].model_dump(),
+                guide=cfg.violation_guidance[problem.name].model_dump(),
                 device=dev,
             )
-            table = samples_table(problem, x, p, ids, n_samples=n_samples, method=args.method, model_seed=seed)
-            guided_metrics = write_guided(problem, norm, x, x_guided, p, ids, n_samples, args, seed, per_sample, extra)
-        write_parquet(table, Path("samples") / args.split / args.problem / f"{name}.parquet")
+            table = samples_table(problem, x, p, ids, n_samples=n_samples, method=method, model_seed=seed)
+            guided_table, guided_metrics = guided_arm(
+                problem, norm, x, x_guided, p, ids, n_samples, method, seed, per_sample, extra, split
+            )
+            stem = f"{guided(method).name}-{seed}"
+            write_parquet(guided_table, out / f"{stem}.parquet")
+            write_json(guided_metrics, timing_dir / f"{stem}.json")
+            raw_tables[guided(method).name] = (guided_table, guided_metrics)
+            run.log_metrics({f"guided_{k}": v for k, v in guided_metrics.items()})
+        write_parquet(table, out / f"{name}.parquet")
         v = table.column("violation").to_numpy()
         metrics = {
             "sample_time_per_sample_s": per_sample,
             "n": int(len(v)),
             "violation_mean": float(v.mean()),
-            "feasible_permille": float((v < 1e-3).mean() * 1000),
+            "feasible_permille": float((v < FEASIBLE_TOL).mean() * 1000),
             "weights": "ema" if cfg.use_ema else "raw",
             "device": str(dev),
-            "split": args.split,
+            "split": split,
         }
-        write_json(metrics, Path("metrics/sample") / args.split / args.problem / f"{name}.json")
+        write_json(metrics, timing_dir / f"{name}.json")
         run.log_metrics(metrics)
-        if trained:
-            run.log_metrics({f"guided_{k}": v for k, v in guided_metrics.items()})
         run.set_tags({"weights": metrics["weights"]})
+        raw_tables = {method: (table, metrics), **raw_tables}
+    p_by_id = dict(zip(ids, p))
+    for base, (base_table, base_metrics) in raw_tables.items():
+        project_split(params, problem, norm, base, seed, split, base_table, base_metrics, p_by_id)
 
 
-def write_guided(problem, norm, x, x_guided, p, ids, n_samples, args, seed, per_sample, extra) -> dict:
-    """The guided arm <method>_guided-<seed>: its samples, and its cost and moves against the raw samples
-    (returned too)."""
-    method = guided(args.method).name
-    name = f"{method}-{seed}"
-    table = samples_table(problem, x_guided, p, ids, n_samples=n_samples, method=method, model_seed=seed)
-    write_parquet(table, Path("samples") / args.split / args.problem / f"{name}.parquet")
+def guided_arm(problem, norm, x, x_guided, p, ids, n_samples, method, seed, per_sample, extra, split):
+    """The guided arm <method>_guided-<seed>: its samples table, and its metrics (cost per sample, and its moves
+    against the raw samples)."""
+    table = samples_table(problem, x_guided, p, ids, n_samples=n_samples, method=guided(method).name, model_seed=seed)
     v, dz = table.column("violation").to_numpy(), norm.x_to_unit(x_guided) - norm.x_to_unit(x)
-    metrics = {
-        "sample_time_per_sample_s": per_sample + extra,  # what a user pays per candidate for guided sampling
-        "extra_time_per_sample_s": extra,
-        "extra_cost_ratio": extra / per_sample if per_sample > 0 else None,
-        "n": int(len(v)),
-        "violation_mean": float(v.mean()),
-        "feasible_permille": float((v < FEASIBLE_TOL).mean() * 1000),
-        "tf_rel_change_mean": float(np.mean(np.abs(x_guided[:, 0] - x[:, 0]) / x[:, 0])),
-        "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
-        "split": args.split,
-    }
-    write_json(metrics, Path("metrics/sample") / args.split / args.problem / f"{name}.json")
-    return metrics
+    return (
+        table,
+        {
+            "sample_time_per_sample_s": per_sample + extra,  # what a user pays per candidate for guided sampling
+            "extra_time_per_sample_s": extra,
+            "extra_cost_ratio": extra / per_sample if per_sample > 0 else None,
+            "n": int(len(v)),
+            "violation_mean": float(v.mean()),
+            "feasible_permille": float((v < FEASIBLE_TOL).mean() * 1000),
+            "tf_rel_change_mean": float(np.mean(np.abs(x_guided[:, 0] - x[:, 0]) / x[:, 0])),
+            "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+            "split": split,
+        },
+    )
+
+
+def project_split(params, problem, norm, base, seed, split, base_table, base_metrics, p_by_id) -> None:
+    """The sampling-time arm <base>_proj of one split: the terminal projection of each sample of `base`."""
+    cfg = params.projection.for_problem(problem.name)  # projection.per_problem.<problem> applied
+    arm, seeded = refined(base), ARMS[base].seeded
+    stem = f"{arm.name}-{seed}" if seeded else arm.name
+    with stage_run(
+        "project",
+        profile=params.profile,
+        params={"projection": cfg.model_dump(), "split": split},
+        problem=problem.name,
+        variant=arm.name,
+        seed=seed if seeded else "",
+        inputs=[
+            Path("data") / problem.name / "problems.parquet",
+            Path("data") / problem.name / "normalisation.json",
+            Path("samples") / split / problem.name / (f"{base}-{seed}.parquet" if seeded else f"{base}.parquet"),
+        ],
+    ) as run:
+        run.set_tags({"split": split, "base_arm": base})
+        table, metrics = project_table(
+            problem,
+            norm,
+            base_table,
+            p_by_id,
+            base_metrics,
+            arm=arm.name,
+            steps=cfg.steps,
+            lr=cfg.lr,
+            batch_size=cfg.batch_size,
+        )
+        metrics["split"] = split
+        write_parquet(table, Path("samples") / split / problem.name / f"{stem}.parquet")
+        write_json(metrics, Path("metrics/sample") / split / problem.name / f"{stem}.json")
+        run.log_metrics(metrics)
 
 
 if __name__ == "__main__":

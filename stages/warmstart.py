@@ -23,7 +23,8 @@ def main() -> None:
     problem, wp = problem_from(params, args.problem), params.warmstart[args.problem]
     data, samples_dir = Path("data") / args.problem, Path("samples") / SPLIT / args.problem
     timing_dir = Path("metrics/sample") / SPLIT / args.problem
-    files = sample_files(present(params.variants), params.seeds)
+    arms = [a for a in present(params.variants) if wp.arms is None or a in wp.arms]  # the arms of Table 2
+    files = sample_files(arms, params.seeds)
     extra = ["raw_violation", "projection_steps"]  # the refine arms' own columns
     samples = pd.concat(
         [read_parquet(samples_dir / f"{f}.parquet").drop(columns=extra, errors="ignore") for f in files],

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import pandas as pd
 import pytest
 import yaml
 from conftest import BIN
@@ -13,17 +14,11 @@ from conftest import run_cmd as _run
 STAGES = (
     "generate@tabletop",
     "gt_violation@tabletop",
-    "train@tabletop-vanilla-0",
-    "train@tabletop-constrained-0",
-    "register@tabletop-constrained-0",
-    "sample@tabletop-constrained-0-val",
-    "sample@tabletop-constrained-0-test",
-    "sample_uniform@tabletop-val",
-    "sample_uniform@tabletop-test",
-    "project@tabletop-constrained-0-val",
-    "project@tabletop-vanilla-0-test",
-    "project_uniform@tabletop-test",
-    "project_guided@tabletop-constrained-0-test",
+    "train@tabletop",
+    "register@tabletop",
+    "sample@tabletop-constrained-0",
+    "sample@tabletop-vanilla-0",
+    "sample_uniform@tabletop",
     "evaluate@tabletop-val",
     "evaluate@tabletop-test",
     "warmstart@tabletop",
@@ -49,12 +44,14 @@ def test_dvc_repro_runs_every_stage(project):
     assert refined["table1"]["mean"] <= summary["tabletop"]["constrained"]["table1"]["mean"]  # projection lowers V
     assert set(summary["sampling"]["tabletop"]["claims"]) == set("efg")
     guided = summary["tabletop"]["constrained_guided"]
-    assert guided["table2"]["n"] > 0 and summary["sampling"]["tabletop"]["cost"]["constrained_guided"]
+    assert summary["sampling"]["tabletop"]["cost"]["constrained_guided"]
+    table2 = pd.read_parquet(proj / "tables/test/tabletop/warmstart.parquet")
+    assert set(table2.method) == set(every_arm)  # warmstart.arms: the guided arms are in Table 1 only
+    assert guided["table2"] is None
     cost = json.loads((proj / "metrics/sample/test/tabletop/constrained_guided-0.json").read_text())
     assert cost["extra_time_per_sample_s"] is not None and cost["n"] == 3 * 2
     both = json.loads((proj / "metrics/sample/test/tabletop/constrained_guided_proj-0.json").read_text())
     assert both["extra_time_per_sample_s"] == cost["extra_time_per_sample_s"] + both["projection_time_per_sample_s"]
-    assert summary["tabletop"]["constrained_guided_proj"]["table2"]["n"] > 0
     md = (proj / "reports/report.md").read_text()
     assert "Claims" in md and "How the recipe was decided" in md
     again = _run([str(BIN / "dvc"), "repro"], proj, project["env"])
@@ -104,9 +101,12 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     proj, env = project["dir"], dict(project["env"])
     env.pop("TRAJDIFF_PIPELINE_ID")
     log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "loss.constrained.lam=1.0"], proj, env)
-    assert "Running stage 'train@tabletop-constrained-0'" in log
-    assert "Running stage 'generate@tabletop'" not in log and "Running stage 'train@tabletop-vanilla-0'" not in log
-    assert "Running stage 'sample@tabletop-vanilla-0-val'" not in log
+    assert "Running stage 'train@tabletop'" in log and "Running stage 'generate@tabletop'" not in log
+    # the vanilla model is written again from its finished checkpoint, bit for bit, so nothing downstream of it reruns
+    assert "tabletop/vanilla-0: its finished checkpoint matches params, data and code: reused" in log
+    assert "tabletop/constrained-0: its finished checkpoint" not in log
+    assert "Running stage 'sample@tabletop-vanilla-0'" not in log
+    assert "Running stage 'sample@tabletop-constrained-0'" in log
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
     assert "lam1" in show
     metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]

@@ -88,13 +88,10 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
     for stage in (
         "generate@dint",
         "gt_violation@dint",
-        "train@dint-vanilla-0",
-        "train@dint-constrained-0",
-        "sample@dint-constrained-0-val",
-        "sample_uniform@dint-val",
-        "project@dint-constrained-0-val",
-        "project_uniform@dint-val",
-        "project_guided@dint-constrained-0-val",
+        "train@dint",
+        "sample@dint-constrained-0",
+        "sample@dint-vanilla-0",
+        "sample_uniform@dint",
         "evaluate@dint-val",
     ):
         assert f"Running stage '{stage}'" in log

@@ -57,7 +57,8 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         name, stage = _stage_of(r["argv"], lock)
         seen.add(name.split("@")[0])
         assert undeclared_reads(r, stage, root) == [], f"{name} reads undeclared files"
-    # every kind of stage was traced, and each one read some data
+    # every kind of stage was traced, and each one read some data; the train stage's workers were traced too
+    assert any(r.get("worker") and r["argv"][0] == "stages/train.py" for r in stage_records)
     assert seen == {
         "generate",
         "gt_violation",
@@ -65,14 +66,13 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         "register",
         "sample",
         "sample_uniform",
-        "project",
-        "project_uniform",
-        "project_guided",
         "evaluate",
         "warmstart",
         "report",
     }
     for r in stage_records:
+        if r.get("worker"):
+            continue  # a stage's worker process (e.g. an NLP solver's) may read nothing in the project
         inside = [
             Path(p).resolve().relative_to(root.resolve()).as_posix()
             for p in r["read"]

@@ -14,7 +14,7 @@ class Arm:
         name: the arm's key in params, file names (samples/<split>/<problem>/<name>-<seed>.parquet) and tables.
         label: its name in the report and figures.  color: its matplotlib colour.
         source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses), "refine"
-            (the samples of arm `base`, moved by a sampling-time method: the project stage) or "guided" (the model
+            (the samples of arm `base`, moved by a sampling-time method, in the sample stage) or "guided" (the model
             arm `base` sampled with violation guidance of its last reverse steps, in the sample stage's pass).
         violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
             (loss.ViolationTerm); an arm without it trains with the plain diffusion loss and loss.<name> = {}.
@@ -165,7 +165,7 @@ register_arm(
 register_arm(
     Arm("vanilla_guided", "Diffusion + guid.", "tab:olive", "guided", base="vanilla", compare_with=("vanilla",))
 )
-# Both sampling-time methods: the guided samples, then the terminal projection (the project stage on a guided arm).
+# Both sampling-time methods: the guided samples, then the terminal projection (in the sample stage too).
 register_arm(
     Arm(
         "constrained_guided_proj",

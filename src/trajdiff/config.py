@@ -11,7 +11,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .arms import ARMS
+from .arms import ARMS, present
 from .io import write_bytes_atomic
 
 PROFILES = ("smoke", "default", "paper")
@@ -86,6 +86,10 @@ class WarmstartParams(_Strict):
     n_problems: int = Field(ge=1, description="test problems fed to the solver (Table 2)")
     n_samples: int = Field(ge=1, description="candidates per problem and model seed")
     order_seed: int = Field(ge=0, description="seed of the permutation that interleaves all methods' solves")
+    arms: list[str] | None = Field(
+        default=None,
+        description="the arms whose candidates are solved (Table 2), those of them the run has; None: every arm",
+    )
 
 
 # ---- shared sections ----------------------------------------------------------------------
@@ -158,10 +162,12 @@ class TrainParams(_PerProblem):
 
 
 class RuntimeParams(_Strict):
-    """Where the work runs: torch threads of every stage and the torch device (auto: CUDA when present)."""
+    """Where the work runs: torch threads of every stage, the torch device (auto: CUDA when present), and how many
+    models the train stage trains at once (each in its own process with threads // train_workers threads)."""
 
     threads: int = Field(ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"]
+    train_workers: int = Field(default=1, ge=1, le=64, description="models trained at once (processes)")
 
 
 class ViolationTermParams(_Strict):
@@ -324,6 +330,11 @@ class Params(_Strict):
                 )
             if g.last_steps and self.sampling.sampler != "ddpm":
                 raise ValueError(f"sampling.violation_guidance.{p} needs sampling.sampler: ddpm (the guided arms)")
+        present(self.variants)  # registers the derived arms of this run's variants
+        for p in self.problems:
+            unknown = [a for a in self.warmstart[p].arms or [] if a not in ARMS]
+            if unknown:
+                raise ValueError(f"warmstart.{p}.arms: {unknown} are not registered arms ({list(ARMS)})")
         for p in self.problems:
             if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
                 raise ValueError(

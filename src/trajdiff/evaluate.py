@@ -62,7 +62,7 @@ def load_samples(sample_dir: str | Path, seeds, *, methods=(*PRIMARY, BASELINE),
     paths = [d / f"{stem}.parquet" for stem in arms.sample_files(methods, seeds)]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        raise DataError(f"missing sample files: {missing} (run their sample / project stages: dvc repro)")
+        raise DataError(f"missing sample files: {missing} (run their sample stages: dvc repro)")
     frames = [read_parquet(p, exclude=() if with_x else ("x",)) for p in paths]  # a corrupt file: DataError
     out = pd.concat(frames, ignore_index=True)
     return out.assign(method=out.method.astype(str))

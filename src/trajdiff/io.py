@@ -5,6 +5,7 @@ from __future__ import annotations
 import io as _io
 import json
 import os
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -85,12 +86,28 @@ def write_json(obj, path: str | Path) -> Path:
 
 def write_torch(obj, path: str | Path) -> Path:
     """torch.save atomically. Serialised in memory first, so the bytes do not depend on the file name
-    (torch names the zip's top folder after the file it writes to)."""
+    (torch names the zip's top folder after the file it writes to), and with every string interned, so they do
+    not depend on which equal strings were one object either (pickle writes a repeated object as a reference:
+    a state loaded from a checkpoint would otherwise pickle differently from the same state built afresh)."""
     import torch
 
     buf = _io.BytesIO()
-    torch.save(obj, buf)
+    torch.save(_interned(obj), buf)
     return write_bytes_atomic(buf.getvalue(), path)
+
+
+def _interned(obj):
+    """obj with every str (keys and values, in nested dicts, lists and tuples) replaced by its interned copy."""
+    if isinstance(obj, str):
+        return sys.intern(obj)
+    if isinstance(obj, dict):
+        out = type(obj)((_interned(k), _interned(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # a torch state dict's per-module versions
+            out._metadata = _interned(obj._metadata)
+        return out
+    if isinstance(obj, (list, tuple)) and type(obj) in (list, tuple):
+        return type(obj)(_interned(v) for v in obj)
+    return obj
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:

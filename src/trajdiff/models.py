@@ -153,7 +153,7 @@ def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
     Raises:
         UnsafeModelFileError: not a weights-only file.  IncompatibleModelError: written for another problem.
     """
-    state = load_checkpoint(path, map_location=device)
+    state = load_checkpoint(path, map_location=device, mmap=torch.device(device).type == "cpu")
     check_model_file(state, problem, path)
     model = build_model(problem, ModelParams(**state["config"]["model"]))
     model.load_state_dict(state["ema"] if use_ema else state["model"])

@@ -6,9 +6,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
 import torch
 
 from .problems import FEASIBLE_TOL, Normaliser, Problem
+from .sampler import samples_table
 
 
 @dataclass(frozen=True)
@@ -111,8 +113,7 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
         m = b1 * m + (1 - b1) * g  # Adam's first and second moments (Kingma & Ba, 2015, Alg. 1)
         s = b2 * s + (1 - b2) * g * g
         taken[rows] = k
-        kk = torch.full((len(rows), 1), k, dtype=torch.float64)
-        step = lr * (m / (1 - b1**kk)) / ((s / (1 - b2**kk)).sqrt() + eps)  # bias-corrected step
+        step = lr * (m / (1 - b1**k)) / ((s / (1 - b2**k)).sqrt() + eps)  # bias-corrected step (k: every row's)
         za = torch.clamp(za - step, z_lo, z_hi)
     z[rows] = za
     x_out = norm.x_from_unit(z)
@@ -121,3 +122,71 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
     with torch.no_grad():
         v = problem.violation(x_out, p)
     return x_out.numpy(), v.numpy(), taken.numpy()
+
+
+def project_table(
+    problem: Problem,
+    norm: Normaliser,
+    raw: pa.Table,
+    p_by_id: dict,
+    raw_timing: dict,
+    *,
+    arm: str,
+    steps: int,
+    lr: float,
+    batch_size: int = 8192,
+) -> tuple[pa.Table, dict]:
+    """The sampling-time arm `arm` (<base>_proj): every sample of a samples table projected (project()).
+
+    Args:
+        raw: the base arm's samples table (sampler.samples_table; one block of rows per model seed).
+        p_by_id: problem_id -> physical parameters [P].
+        raw_timing: the base arm's sample metrics (sample_time_per_sample_s, and extra_time_per_sample_s when the
+            base arm is itself sampling-time, e.g. a guided arm).
+    Returns:
+        The projected samples table (plus raw_violation and projection_steps columns), and its metrics: what a
+        candidate costs (sampling + projection), the extra cost against the unguided sampling, feasible ratios
+        before and after, and how far the samples moved (t_f, controls in the normalised box).
+    """
+    df = raw.select(["problem_id", "model_seed", "sample_idx", "x", "violation"]).to_pandas()
+    x0, p = np.stack(df.x.to_numpy()), np.stack([p_by_id[i] for i in df.problem_id])
+    res = project(problem, norm, x0, p, steps=steps, lr=lr, batch_size=batch_size)
+    blocks = []
+    for seed, idx in df.groupby("model_seed", sort=False).indices.items():  # uniform: one block per seed
+        rows = df.iloc[idx]
+        n_samples = int(rows.sample_idx.max()) + 1
+        blocks.append(
+            samples_table(
+                problem,
+                res.x[idx],
+                p[idx][::n_samples],
+                rows.problem_id.to_numpy()[::n_samples],
+                n_samples=n_samples,
+                method=arm,
+                model_seed=int(seed),
+            )
+        )
+    table = pa.concat_tables(blocks)
+    table = table.append_column("raw_violation", pa.array(df.violation.to_numpy()))
+    table = table.append_column("projection_steps", pa.array(res.steps_taken))
+    dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
+    raw_time, per_sample = raw_timing["sample_time_per_sample_s"], res.wall_s / max(len(x0), 1)
+    # A base arm that is itself sampling-time (a guided arm) brings its own extra time on top of the unguided
+    # sampling: the extra cost of this arm is both methods', against the unguided sampling time per sample.
+    base_extra = raw_timing.get("extra_time_per_sample_s") or 0.0
+    extra, plain_time = base_extra + per_sample, raw_time - base_extra
+    metrics = {
+        "sample_time_per_sample_s": raw_time + per_sample,  # what a user pays per candidate: sampling + S
+        "projection_time_per_sample_s": per_sample,
+        "projection_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
+        "extra_time_per_sample_s": extra,  # the names every sampling-time arm shares (the report's)
+        "extra_cost_ratio": extra / plain_time if plain_time > 0 else None,
+        "n": int(len(x0)),
+        "feasible_permille_raw": float((df.violation.to_numpy() < FEASIBLE_TOL).mean() * 1000),
+        "feasible_permille": float((res.violation < FEASIBLE_TOL).mean() * 1000),
+        "violation_mean": float(res.violation.mean()),
+        "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
+        "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+        "steps_taken_mean": float(res.steps_taken.mean()),
+    }
+    return table, metrics

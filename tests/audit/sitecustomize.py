@@ -1,18 +1,26 @@
 """Test-only: with TRAJDIFF_AUDIT_DIR set, a stage process (python stages/<name>.py) records the files it reads.
 
+A process that a stage spawns (multiprocessing, e.g. the train stage's workers) records its reads as the stage's.
+
 Python-level opens come from an audit hook (sys.addaudithook, PEP 578); Parquet reads happen in Arrow's C++
 code, so pyarrow.parquet's readers are wrapped to record their paths too. At exit the process writes
 <TRAJDIFF_AUDIT_DIR>/<pid>.json: {"argv", "cwd", "read"}. tests/test_stage_deps.py compares them with dvc.lock.
 """
 
+import json
 import os
 import sys
 
 _DIR = os.environ.get("TRAJDIFF_AUDIT_DIR")
 _ARGV = list(getattr(sys, "orig_argv", []))
+_STAGE = None  # the stage command this process runs for: its own, or its parent stage's (a spawned worker)
 if _DIR and len(_ARGV) > 1 and _ARGV[1].startswith("stages/"):
+    _STAGE = _ARGV[1:]
+    os.environ["TRAJDIFF_AUDIT_STAGE"] = json.dumps(_STAGE)  # inherited by the stage's worker processes
+elif _DIR and "--multiprocessing-fork" in _ARGV and os.environ.get("TRAJDIFF_AUDIT_STAGE"):
+    _STAGE = json.loads(os.environ["TRAJDIFF_AUDIT_STAGE"])
+if _STAGE is not None:
     import atexit
-    import json
 
     _read: set[str] = set()
 
@@ -48,4 +56,4 @@ if _DIR and len(_ARGV) > 1 and _ARGV[1].startswith("stages/"):
     @atexit.register
     def _dump() -> None:
         with open(os.path.join(_DIR, f"{os.getpid()}.json"), "w") as f:
-            json.dump({"argv": _ARGV[1:], "cwd": os.getcwd(), "read": sorted(_read)}, f)
+            json.dump({"argv": _STAGE, "worker": _STAGE != _ARGV[1:], "cwd": os.getcwd(), "read": sorted(_read)}, f)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -12,7 +13,8 @@ from ..digests import file_sha256, sources_sha256, tensors_sha256
 from ..io import InputError, write_torch
 
 PACKAGE = Path(__file__).resolve().parents[1]  # src/trajdiff
-TRAINING_CODE = ("diffusion", "models.py", "problems")  # the sources a trained model depends on (package-relative)
+# the sources a trained model depends on (package-relative)
+TRAINING_CODE = ("diffusion", "models.py", "problems", "training.py")
 KEY_PARTS = ("params", "data", "curve", "code")  # the parts of a resume key, in the order a warning names them
 
 
@@ -29,17 +31,19 @@ def save_checkpoint(path, state) -> Path:
     return write_torch(state, path)
 
 
-def load_checkpoint(path, *, map_location="cpu"):
+def load_checkpoint(path, *, map_location="cpu", mmap: bool = False):
     """Load a checkpoint or model file with torch's weights-only unpickler.
 
     Our files hold only dicts, lists, strings, numbers and tensors, so nothing in them may execute code
-    when loaded; a file that needs more (a crafted pickle, say) is refused, naming the file.
+    when loaded; a file that needs more (a crafted pickle, say) is refused, naming the file. mmap=True maps the
+    file instead of reading it: only the tensors used are read (a model file's EMA weights are a quarter of it).
     Raises:
         UnsafeModelFileError: the file is not a weights-only torch file.
         ModelFileError: the file is missing, truncated or corrupt.
     """
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        mmap = mmap and zipfile.is_zipfile(path)  # anything else gets the plain load's reason for refusing it
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as err:  # torch's text explains how to load it unsafely: keep only its reason
         why = next((ln.split("error:", 1)[1] for ln in str(err).splitlines() if "WeightsUnpickler error:" in ln), "")
         why = why.split(" Please use ")[0].strip()
@@ -53,7 +57,7 @@ def load_checkpoint(path, *, map_location="cpu"):
 
 
 def training_code_sha256(extra=()) -> str:
-    """sha256 of the training code: src/trajdiff/diffusion/, models.py and problems/ (+ `extra` source files).
+    """sha256 of the training code: src/trajdiff/diffusion/, models.py, problems/ and training.py (+ `extra` files).
 
     Args:
         extra: more source files, e.g. a plugin problem's module outside the package.

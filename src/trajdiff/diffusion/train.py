@@ -102,7 +102,7 @@ class Trainer:
     Each epoch visits floor(n / batch_size) batches (one batch of n if n < batch_size) in the order
     epoch_permutation(n, seed, epoch); all loss randomness comes from one torch.Generator seeded with `seed`,
     whose state is checkpointed, so a run resumed from a checkpoint ends with bit-identical weights.
-    Adam (lr following lr_at), gradient-norm clipping (grad_clip, None = off), an EMA update every step.
+    Fused Adam (lr following lr_at), gradient-norm clipping (grad_clip, None = off), an EMA update every step.
 
     Args:
         model: the denoiser, trained in place (its final weights are the raw, not the EMA, weights).
@@ -133,7 +133,9 @@ class Trainer:
         self.loss, self.data = loss.to(device), data.to(device)
         self.net = AutocastModel(model, params.precision, device)
         self.scaler = grad_scaler(params.precision, device)
-        self.opt = torch.optim.Adam(model.parameters(), lr=params.lr)
+        # fused: one kernel for all tensors (0.88-0.94x the per-tensor loop's step on 2 CPUs,
+        # benchmarks/optimizer_step.py); the same update up to rounding
+        self.opt = torch.optim.Adam(model.parameters(), lr=params.lr, fused=True)
         self.ema = EMA(model, decay=params.ema_decay)
         self.gen = torch.Generator().manual_seed(seed)
         n = len(data.x_train)

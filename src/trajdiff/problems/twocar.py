@@ -149,7 +149,10 @@ class TwoCar(Problem):
         # goal, per car: max(0, |p_N - goal|^2 - r_goal^2 - tol)
         goal_term = torch.relu(((pos[:, -1] - goals) ** 2).sum(-1) - GOAL_RADIUS**2 - HINGE_TOL).sum(-1)
         # obstacle j, car c, state n: max(0, (r_a + r_j)^2 - |p - o_j|^2 - tol)
-        d_obs = ((pos[:, :, :, None] - obs[:, None, None, :, :2]) ** 2).sum(-1)  # [B, N+1, car, obs]
+        # (x and y apart: faster than broadcasting the [B, N+1, car, obs, 2] difference, and the same floats)
+        dx = pos[:, :, :, None, 0] - obs[:, None, None, :, 0]
+        dy = pos[:, :, :, None, 1] - obs[:, None, None, :, 1]
+        d_obs = dx * dx + dy * dy  # [B, N+1, car, obs]
         r2 = (AGENT_RADIUS + obs[:, None, None, :, 2]) ** 2
         obs_term = torch.relu(r2 - d_obs - HINGE_TOL).sum((1, 2, 3))
         # car-car at every state, counted once: max(0, (2 r_a)^2 - |p^1 - p^2|^2 - tol)

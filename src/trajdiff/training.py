@@ -1,0 +1,207 @@
+"""The train step: every (trained arm, seed) denoiser of one problem, each trained alone in a worker process."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .diffusion.checkpoint import discard_stale_checkpoint
+from .diffusion.losses import HybridLoss
+from .diffusion.schedule import DDPMSchedule
+from .diffusion.train import TrainData, Trainer
+from .io import new_figure, save_figure, write_bytes_atomic, write_json, write_torch
+from .logs import setup_logging
+from .models import build_model, load_mu_curve, load_normaliser, split_tensors, training_resume_key
+from .runtime import device, problem_from, set_threads
+
+logger = logging.getLogger(__name__)
+CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "grad_norm")
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One model: problem, trained arm (params.variants) and seed; `threads` torch threads train it."""
+
+    problem: str
+    variant: str
+    seed: int
+    threads: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.variant}-{self.seed}"
+
+    def paths(self) -> dict[str, Path]:
+        """model (models/P/V-S.pt), checkpoint, metrics (.json), curve (.csv) and plot (.png) of this model."""
+        return {
+            "model": Path("models") / self.problem / f"{self.name}.pt",
+            "checkpoint": Path("checkpoints") / self.problem / f"{self.name}.pt",
+            "metrics": Path("metrics/train") / self.problem / f"{self.name}.json",
+            "curve": Path("metrics/train") / self.problem / f"{self.name}.csv",
+            "plot": Path("plots/train") / self.problem / f"{self.name}.png",
+        }
+
+
+def build_loss(problem, norm, schedule, x_train, *, prediction: str, p_uncond: float, term, gt_dir: Path):
+    """HybridLoss as the train stage builds it (benchmarks and probes call it too): the arm's constraint term
+    (config.ViolationTermParams, None: vanilla), V in the model's box, mu_GT's curve from gt_dir, one-step samples
+    clipped to the box of the training data x_train."""
+    return HybridLoss.from_params(
+        schedule,
+        prediction=prediction,
+        p_uncond=p_uncond,
+        term=term,
+        violation_fn=problem.model_violation(norm) if term is not None else None,
+        mu_curve=load_mu_curve(gt_dir) if term is not None else None,
+        clip=norm.unit_bounds(x_train),
+    )
+
+
+def train_model(params, job: TrainJob, *, progress: bool = True) -> dict:
+    """Train one model (resuming its checkpoint of exactly these params, data and code) and write its files.
+
+    The checkpoint of a finished model is kept (checkpoints/, not a DVC output): the problem's train stage reruns
+    when any arm's params change, and a model whose own params, data and code did not change is then written
+    again from it, bit for bit, without training.
+
+    Runs in a worker process (or in the caller's when there is one worker): torch gets job.threads threads, so
+    the weights depend on the thread count, never on how many models train at once.
+    Returns:
+        {"metrics", "history", "stage_params", "inputs", "constrained"}: what the caller logs to MLflow.
+    """
+    set_threads(job.threads)
+    dev = device(params)
+    problem, tp, mp = problem_from(params, job.problem), params.train.for_problem(job.problem), params.model
+    term, paths, data = params.loss_term(job.variant), job.paths(), Path("data") / job.problem
+    norm = load_normaliser(data, problem)
+    x_tr, y_tr = split_tensors(problem, norm, data, "train")
+    x_va, y_va = split_tensors(problem, norm, data, "val")
+    loss_params = term.model_dump() if term is not None else {}
+    config = {
+        "problem": job.problem,
+        "variant": job.variant,
+        "seed": job.seed,
+        "model": mp.model_dump(),
+        "train": tp.model_dump(),
+        "loss": loss_params,
+        "problem_options": params.problem[job.problem].model_dump(),
+        "n_train": len(x_tr),
+        "n_val": len(x_va),
+    }
+    torch.manual_seed(job.seed)  # weight initialisation
+    model = build_model(problem, mp)
+    curve = Path("gt") / job.problem / "curve.parquet"
+    schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
+    loss = build_loss(
+        problem, norm, schedule, x_tr, prediction=mp.prediction, p_uncond=tp.p_uncond, term=term, gt_dir=curve.parent
+    )
+    uses_curve = loss.constrained and loss.opts.mu_mode == "curve"
+    key = training_resume_key(  # the thread count is in the key: it sets the numerics, the model file omits it
+        problem=problem,
+        config={**config, "threads": job.threads},
+        tensors=(x_tr, y_tr, x_va, y_va),
+        curve=curve if uses_curve else None,
+    )
+    discard_stale_checkpoint(paths["checkpoint"], key)
+    trainer = Trainer(
+        model,
+        schedule,
+        loss,
+        TrainData(x_tr, y_tr, x_va, y_va),
+        tp,
+        seed=job.seed,
+        device=str(dev),
+        checkpoint_path=str(paths["checkpoint"]),
+        extra_state={"resume_key": key},
+    )
+    if trainer.state.epoch >= tp.epochs:  # a sweep over another arm's params: this model is reused, not retrained
+        logger.info("%s/%s: its finished checkpoint matches params, data and code: reused", job.problem, job.name)
+    summary = trainer.fit(progress=progress)
+    raw, ema = trainer.state_dicts()
+    write_torch(
+        {
+            "config": config,
+            "normaliser": norm.to_dict(),
+            "model": raw,
+            "ema": ema,
+            "optimizer": trainer.opt.state_dict(),
+            "history": summary["history"],
+            "val_history": summary["val_history"],
+        },
+        paths["model"],
+    )
+    metrics = {
+        "steps": summary["steps"],
+        "epochs": summary["epochs"],
+        "wall_s": summary["wall_time_s"],
+        "steps_per_s": summary["steps"] / max(summary["wall_time_s"], 1e-9),
+        "threads": job.threads,
+        "final": summary["final"],
+        "val": summary["val"],
+        "n_train": len(x_tr),
+        "n_val": len(x_va),
+    }
+    write_json(metrics, paths["metrics"])
+    rows = summary["history"]
+    lines = [",".join(CURVE_COLUMNS)] + [",".join(f"{r.get(c, 0.0):.6g}" for c in CURVE_COLUMNS) for r in rows]
+    write_bytes_atomic(("\n".join(lines) + "\n").encode(), paths["curve"])
+    fig = new_figure(figsize=(5, 3))
+    ax = fig.add_subplot()
+    ax.plot([r["step"] for r in rows], [r["l_diff"] for r in rows], label="L_diff")
+    if loss.constrained:
+        ax.plot([r["step"] for r in rows], [r["ratio_mean"] for r in rows], label="V / mu_GT")
+    ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(f"{job.problem}-{job.name}")
+    save_figure(fig, paths["plot"])
+    return {
+        "metrics": metrics,
+        "history": rows,
+        "stage_params": {"model": mp.model_dump(), "train": tp.model_dump(), "loss": loss_params},
+        "inputs": [data] + ([curve] if uses_curve else []),
+        "constrained": loss.constrained,
+    }
+
+
+def _train_in_worker(params, job: TrainJob) -> dict:
+    setup_logging()
+    return train_model(params, job, progress=False)
+
+
+def train_models(params, jobs: list[TrainJob], *, workers: int, on_done) -> None:
+    """Train `jobs`, `workers` at once in spawned processes (the longest first: constrained before vanilla, more
+    epochs first), calling on_done(job, result) in this process as each one ends.
+
+    A failing model does not stop the others: every model that trains is written, then a RuntimeError naming
+    the failures is raised (a failed model's checkpoint lets a rerun resume it).
+    """
+    cost = lambda j: params.train.for_problem(j.problem).epochs * (2 if params.loss_term(j.variant) else 1)  # noqa: E731
+    order, failures = sorted(jobs, key=cost, reverse=True), []
+
+    def finish(job, result_of) -> None:
+        try:
+            result = result_of()
+        except (Exception, SystemExit) as err:  # noqa: BLE001 - reported, and raised after the other models
+            logger.error("training %s/%s failed: %s", job.problem, job.name, err)
+            failures.append((job, err))
+            return
+        logger.info("trained %s/%s in %.0f s", job.problem, job.name, result["metrics"]["wall_s"])
+        on_done(job, result)
+
+    if workers <= 1 or len(jobs) <= 1:
+        for job in order:
+            finish(job, lambda job=job: train_model(params, job))
+    else:
+        ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited torch or OpenMP threads
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+            futures = {pool.submit(_train_in_worker, params, job): job for job in order}
+            for fut in as_completed(futures):
+                finish(futures[fut], fut.result)
+    if failures:
+        job, err = failures[0]
+        raise RuntimeError(
+            f"{len(failures)} of {len(jobs)} models failed; first: {job.problem}/{job.name}: {err}"
+        ) from err

@@ -1,0 +1,76 @@
+"""The train step: models trained two at once equal those trained alone; a finished model is reused, bit for bit."""
+
+import logging
+import shutil
+
+import pytest
+import torch
+import yaml
+
+from trajdiff.config import load_params, render_profile
+from trajdiff.generate import normalisation_from
+from trajdiff.io import write_json
+from trajdiff.problems import get_problem
+from trajdiff.training import TrainJob, train_models
+
+
+def _workspace(root, small_data):
+    """A project directory with the tabletop data and the smoke profile's params (one arm, two seeds)."""
+    root.mkdir()
+    data = root / "data" / "tabletop"
+    shutil.copytree(small_data["tabletop"], data)
+    norm = normalisation_from(get_problem("tabletop"), data, kind="box")  # what the generate stage writes
+    write_json(norm.to_dict(), data / "normalisation.json")
+    raw = render_profile("smoke")
+    raw.update(problems=["tabletop"], variants=["vanilla"], seeds=[0, 1])
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    return root
+
+
+def _train(root, workers, monkeypatch) -> dict:
+    monkeypatch.chdir(root)
+    params = load_params("params.yaml")
+    jobs = [TrainJob("tabletop", "vanilla", s, 1) for s in (0, 1)]
+    done = {}
+    train_models(params, jobs, workers=workers, on_done=lambda job, res: done.setdefault(job.name, res))
+    weights = {j.name: torch.load(j.paths()["model"], weights_only=True)["model"] for j in jobs}
+    return {"done": done, "weights": weights}
+
+
+def test_models_trained_two_at_once_equal_those_trained_alone(small_data, tmp_path, monkeypatch):
+    pool = _train(_workspace(tmp_path / "pool", small_data), 2, monkeypatch)
+    alone = _train(_workspace(tmp_path / "alone", small_data), 1, monkeypatch)
+    assert set(pool["done"]) == set(alone["done"]) == {"vanilla-0", "vanilla-1"}
+    for name in ("vanilla-0", "vanilla-1"):
+        a, b = pool["weights"][name], alone["weights"][name]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    w0, w1 = pool["weights"]["vanilla-0"], pool["weights"]["vanilla-1"]
+    assert not all(torch.equal(w0[k], w1[k]) for k in w0)  # two seeds, two models
+    assert pool["done"]["vanilla-0"]["metrics"]["threads"] == 1
+
+
+def test_a_finished_model_is_written_again_from_its_checkpoint_without_training(
+    small_data, tmp_path, monkeypatch, caplog
+):
+    root = _workspace(tmp_path / "ws", small_data)
+    first = _train(root, 1, monkeypatch)
+    model = root / "models/tabletop/vanilla-0.pt"
+    before = model.read_bytes()
+    model.unlink()  # what DVC does to a stage's outputs before it reruns the stage
+    with caplog.at_level(logging.INFO, logger="trajdiff.training"):
+        again = _train(root, 1, monkeypatch)
+    assert "tabletop/vanilla-0: its finished checkpoint matches params, data and code: reused" in caplog.text
+    after = model.read_bytes()
+    assert after == before
+    assert again["done"]["vanilla-0"]["metrics"]["steps"] == first["done"]["vanilla-0"]["metrics"]["steps"]
+
+
+def test_a_failing_model_does_not_stop_the_others(small_data, tmp_path, monkeypatch):
+    root = _workspace(tmp_path / "ws", small_data)
+    monkeypatch.chdir(root)
+    params = load_params("params.yaml")
+    jobs = [TrainJob("tabletop", "vanilla", 0, 1), TrainJob("nosuchproblem", "vanilla", 1, 1)]
+    done = []
+    with pytest.raises(RuntimeError, match="1 of 2 models failed; first: nosuchproblem/vanilla-1: problem 'nosuch"):
+        train_models(params, jobs, workers=2, on_done=lambda job, res: done.append(job.name))
+    assert done == ["vanilla-0"] and (root / "models/tabletop/vanilla-0.pt").exists()
