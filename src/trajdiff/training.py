@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 from .diffusion.checkpoint import discard_stale_checkpoint
 from .diffusion.losses import HybridLoss
@@ -62,7 +64,7 @@ def build_loss(problem, norm, schedule, x_train, *, prediction: str, p_uncond: f
     )
 
 
-def train_model(params, job: TrainJob, *, progress: bool = True) -> dict:
+def train_model(params, job: TrainJob, *, progress: bool = True, report=None) -> dict:
     """Train one model (resuming its checkpoint of exactly these params, data and code) and write its files.
 
     The checkpoint of a finished model is kept (checkpoints/, not a DVC output): the problem's train stage reruns
@@ -71,6 +73,9 @@ def train_model(params, job: TrainJob, *, progress: bool = True) -> dict:
 
     Runs in a worker process (or in the caller's when there is one worker): torch gets job.threads threads, so
     the weights depend on the thread count, never on how many models train at once.
+    Args:
+        progress: a tqdm bar of the steps (off in worker processes).
+        report: None, or report(name, step, total) at the start, every log_every steps and at the end.
     Returns:
         {"metrics", "history", "stage_params", "inputs", "constrained"}: what the caller logs to MLflow.
     """
@@ -121,7 +126,13 @@ def train_model(params, job: TrainJob, *, progress: bool = True) -> dict:
     )
     if trainer.state.epoch >= tp.epochs:  # a sweep over another arm's params: this model is reused, not retrained
         logger.info("%s/%s: its finished checkpoint matches params, data and code: reused", job.problem, job.name)
-    summary = trainer.fit(progress=progress)
+    on_log = None
+    if report is not None:
+        report(job.name, trainer.state.step, trainer.total_steps)
+        on_log = lambda step, _averages: report(job.name, step, trainer.total_steps)  # noqa: E731
+    summary = trainer.fit(progress=progress, on_log=on_log)
+    if report is not None:
+        report(job.name, summary["steps"], trainer.total_steps)
     raw, ema = trainer.state_dicts()
     write_torch(
         {
@@ -166,9 +177,18 @@ def train_model(params, job: TrainJob, *, progress: bool = True) -> dict:
     }
 
 
-def _train_in_worker(params, job: TrainJob) -> dict:
+def _train_in_worker(params, job: TrainJob, queue) -> dict:
     setup_logging()
-    return train_model(params, job, progress=False)
+    return train_model(params, job, progress=False, report=lambda *item: queue.put(item))
+
+
+def _follow(queue, bar) -> None:
+    """Move `bar` to the steps the workers report, (name, step, total) items, until a None item."""
+    steps, totals = {}, {}
+    for name, step, total in iter(queue.get, None):
+        steps[name], totals[name] = step, total
+        bar.total, bar.n = sum(totals.values()), sum(steps.values())
+        bar.refresh()
 
 
 def train_models(params, jobs: list[TrainJob], *, workers: int, on_done) -> None:
@@ -196,10 +216,17 @@ def train_models(params, jobs: list[TrainJob], *, workers: int, on_done) -> None
             finish(job, lambda job=job: train_model(params, job))
     else:
         ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no inherited torch or OpenMP threads
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-            futures = {pool.submit(_train_in_worker, params, job): job for job in order}
-            for fut in as_completed(futures):
-                finish(futures[fut], fut.result)
+        desc = f"train {jobs[0].problem}: {len(jobs)} models, {workers} at once"
+        with ctx.Manager() as manager, tqdm(desc=desc, unit="step") as bar:
+            queue = manager.Queue()  # the workers' progress, (name, step, total)
+            follower = threading.Thread(target=_follow, args=(queue, bar), daemon=True)
+            follower.start()
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+                futures = {pool.submit(_train_in_worker, params, job, queue): job for job in order}
+                for fut in as_completed(futures):
+                    finish(futures[fut], fut.result)
+            queue.put(None)
+            follower.join()
     if failures:
         job, err = failures[0]
         raise RuntimeError(
