@@ -28,13 +28,14 @@ TRAIN = ["stages/train.py", "--problem", "tabletop"]  # every (arm, seed) model 
 GENERATE = ["stages/generate.py", "--problem", "tabletop"]
 GT = ["stages/gt_violation.py", "--problem", "tabletop"]
 SAMPLE = ["stages/sample.py", "--problem", "tabletop", "--method", "vanilla", "--seed", "0"]  # and its projection
+SAMPLE_C = ["stages/sample.py", "--problem", "tabletop", "--method", "constrained", "--seed", "0"]
 UNIFORM = ["stages/sample.py", "--problem", "tabletop", "--method", "uniform"]
 EVALUATE = ["stages/evaluate.py", "--problem", "tabletop", "--split", "val"]
 GOAL = ["--goal", "9", "9"]
 OBSTACLES = ["--obstacle", "6.5", "6.5", "0.6", "--obstacle", "7.5", "5.2", "0.5", "--obstacle", "5.3", "7.6", "0.4"]
 OBST4 = ["--obstacle", "8", "8", "0.3"]
 SOLVE = ["-m", "trajdiff", "solve", "--problem", "tabletop", "--model", MODEL, "--samples", "2", "--png", ""]
-SETUP = (GENERATE, GT, TRAIN, SAMPLE)  # the scratch project's outputs every case starts from
+SETUP = (GENERATE, GT, TRAIN, SAMPLE, SAMPLE_C, UNIFORM)  # the scratch project's outputs every case starts from
 TRAIN_OUTS = ("models/", "plots/train/", "metrics/train/", "checkpoints/")  # what a recovering train run rewrites
 LOG_PREFIX = re.compile(r"^\d\d:\d\d:\d\d [A-Z]+ [\w.]+: ")  # setup_logging's "12:00:00 ERROR trajdiff.cli: "
 OTHER_WARNING = re.compile(r"^\d\d:\d\d:\d\d WARNING (?!trajdiff|py\.warnings|__main__)")
@@ -238,12 +239,13 @@ CASES = [
     Case(F, "model file of another problem (twocar)", SAMPLE, "twocar",
          model_state(lambda s: s["config"].update(problem="twocar"))),
     Case(F, "model of n_steps 80, params n_steps 40", SAMPLE, "n_steps", param("problem.tabletop.n_steps", 40)),
-    Case(F, "corrupt checkpoint", TRAIN, "checkpoint", write(CKPT, b"\x00garbage"), "recover", TRAIN_OUTS, CKPT),
+    # (a finished model's checkpoint is kept, so the path holds a new checkpoint after these: `gone` is not checked)
+    Case(F, "corrupt checkpoint", TRAIN, "discarding unreadable checkpoint", write(CKPT, b"\x00garbage"), "recover",
+         TRAIN_OUTS),
     Case(F, "stale .vanilla-0.pt.tmp-4242 of a killed save", TRAIN, "",
          write("checkpoints/tabletop/.vanilla-0.pt.tmp-4242", b"half"), "recover", TRAIN_OUTS,
          "checkpoints/tabletop/.vanilla-0.pt.tmp-4242"),
-    Case(F, "checkpoint of other params", TRAIN, "discarding checkpoint", stale_checkpoint, "recover", TRAIN_OUTS,
-         CKPT),
+    Case(F, "checkpoint of other params", TRAIN, "discarding checkpoint", stale_checkpoint, "recover", TRAIN_OUTS),
     Case(F, "samples parquet truncated", EVALUATE, "vanilla-0.parquet",
          truncate("samples/val/tabletop/vanilla-0.parquet")),
     # 18 bad `trajdiff solve` arguments

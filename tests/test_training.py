@@ -69,8 +69,14 @@ def test_a_failing_model_does_not_stop_the_others(small_data, tmp_path, monkeypa
     root = _workspace(tmp_path / "ws", small_data)
     monkeypatch.chdir(root)
     params = load_params("params.yaml")
-    jobs = [TrainJob("tabletop", "vanilla", 0, 1), TrainJob("nosuchproblem", "vanilla", 1, 1)]
     done = []
-    with pytest.raises(RuntimeError, match="1 of 2 models failed; first: nosuchproblem/vanilla-1: problem 'nosuch"):
+    # a bad input is raised as itself (the stage prints its message, no traceback) once the other models are written
+    jobs = [TrainJob("tabletop", "vanilla", 0, 1), TrainJob("nosuchproblem", "vanilla", 1, 1)]
+    with pytest.raises(SystemExit, match="problem 'nosuchproblem' is not in params.problems"):
         train_models(params, jobs, workers=2, on_done=lambda job, res: done.append(job.name))
     assert done == ["vanilla-0"] and (root / "models/tabletop/vanilla-0.pt").exists()
+    # anything else is a RuntimeError naming the model, with the worker's exception as its cause
+    jobs = [TrainJob("tabletop", "vanilla", 1, 1), TrainJob("tabletop", "vanilla", 2, 0)]  # 0 threads: torch refuses
+    with pytest.raises(RuntimeError, match="1 of 2 models failed; first: tabletop/vanilla-2"):
+        train_models(params, jobs, workers=2, on_done=lambda job, res: done.append(job.name))
+    assert done == ["vanilla-0", "vanilla-1"]

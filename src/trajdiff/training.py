@@ -16,7 +16,7 @@ from .diffusion.checkpoint import discard_stale_checkpoint
 from .diffusion.losses import HybridLoss
 from .diffusion.schedule import DDPMSchedule
 from .diffusion.train import TrainData, Trainer
-from .io import new_figure, save_figure, write_bytes_atomic, write_json, write_torch
+from .io import InputError, new_figure, save_figure, write_bytes_atomic, write_json, write_torch
 from .logs import setup_logging
 from .models import build_model, load_mu_curve, load_normaliser, split_tensors, training_resume_key
 from .runtime import device, problem_from, set_threads
@@ -195,8 +195,9 @@ def train_models(params, jobs: list[TrainJob], *, workers: int, on_done) -> None
     """Train `jobs`, `workers` at once in spawned processes (the longest first: constrained before vanilla, more
     epochs first), calling on_done(job, result) in this process as each one ends.
 
-    A failing model does not stop the others: every model that trains is written, then a RuntimeError naming
-    the failures is raised (a failed model's checkpoint lets a rerun resume it).
+    A failing model does not stop the others: every model that trains is written, then the first failure is
+    raised: as it is when every failure is a bad input (io.InputError, SystemExit: its message names the file or
+    param), else as a RuntimeError naming it (a failed model's checkpoint lets a rerun resume it).
     """
     cost = lambda j: params.train.for_problem(j.problem).epochs * (2 if params.loss_term(j.variant) else 1)  # noqa: E731
     order, failures = sorted(jobs, key=cost, reverse=True), []
@@ -229,6 +230,8 @@ def train_models(params, jobs: list[TrainJob], *, workers: int, on_done) -> None
             follower.join()
     if failures:
         job, err = failures[0]
+        if all(isinstance(e, (InputError, SystemExit)) for _, e in failures):
+            raise err  # a bad input file or param, named by its message: the stage prints it, with no traceback
         raise RuntimeError(
             f"{len(failures)} of {len(jobs)} models failed; first: {job.problem}/{job.name}: {err}"
         ) from err
