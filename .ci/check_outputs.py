@@ -26,11 +26,12 @@ def main() -> int:
     summary = json.loads(Path("reports/summary.json").read_text())
     errors = []
     for problem in params["problems"]:
+        solved = params["warmstart"][problem].get("arms")  # the arms of Table 2 (None: every arm)
         for method in present(params["variants"]):
-            for table, keys in (
-                ("table1", ("mean", "std", "q25", "median", "feasible_permille")),
-                ("table2", ("converged_rate",)),
-            ):
+            tables = [("table1", ("mean", "std", "q25", "median", "feasible_permille"))]
+            if solved is None or method in solved:
+                tables.append(("table2", ("converged_rate",)))
+            for table, keys in tables:
                 entry = summary.get(problem, {}).get(method, {}).get(table)
                 if entry is None:
                     errors.append(f"summary.json lacks {problem}.{method}.{table}")
