@@ -1,12 +1,13 @@
 """Terminal projection: lowers V, stays in the box, leaves feasible samples and steps=0 untouched."""
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import torch
 
 from trajdiff.generate import load_split, normalisation_from
 from trajdiff.problems import get_problem
-from trajdiff.projection import project
+from trajdiff.projection import project, project_table
 from trajdiff.sampler import samples_table
 
 
@@ -112,3 +113,39 @@ def test_the_compacted_batch_matches_adam_run_on_each_sample_alone(name, small_d
     np.testing.assert_array_equal(res.steps_taken, ref_taken)
     assert len(set(ref_taken.tolist())) >= 3  # samples stopped at different steps: the compaction was exercised
     np.testing.assert_allclose(res.x, ref_x, rtol=1e-9, atol=1e-11)
+
+
+def test_project_table_is_project_on_each_seed_block_with_its_costs(small_data):
+    """The sample stage's projected arm: rows in the raw table's order, x = project(x), raw V kept, the costs."""
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    _, p, _ = load_split(problem, small_data["tabletop"], "train")
+    ids, rng = np.arange(3), np.random.default_rng(2)
+    blocks = []  # two model seeds, 3 problems x 2 samples each, as the uniform arm has
+    for seed in (0, 1):
+        x = norm.x_from_unit(rng.uniform(-1, 1, size=(6, problem.x_dim)))
+        blocks.append(samples_table(problem, x, p[:3], ids, n_samples=2, method="uniform", model_seed=seed))
+    raw = pa.concat_tables(blocks)
+    table, metrics = project_table(
+        problem,
+        norm,
+        raw,
+        dict(zip(ids, p[:3])),
+        {"sample_time_per_sample_s": 0.01},
+        arm="uniform_proj",
+        steps=40,
+        lr=0.03,
+    )
+    x0 = np.stack(raw.column("x").to_pylist())
+    ref = project(problem, norm, x0, np.repeat(p[:3], 2, 0)[np.tile(np.arange(6), 2)], steps=40, lr=0.03)
+    assert table.column("method").to_pylist() == ["uniform_proj"] * 12
+    assert table.column("model_seed").to_pylist() == raw.column("model_seed").to_pylist()
+    assert table.column("problem_id").to_pylist() == raw.column("problem_id").to_pylist()
+    np.testing.assert_allclose(np.stack(table.column("x").to_pylist()), ref.x, rtol=0, atol=1e-12)
+    assert table.column("raw_violation").to_pylist() == raw.column("violation").to_pylist()
+    assert table.column("projection_steps").to_pylist() == ref.steps_taken.tolist()
+    assert metrics["n"] == 12 and metrics["feasible_permille_raw"] == 0.0
+    assert metrics["feasible_permille"] == pytest.approx((ref.violation < 1e-3).mean() * 1000)
+    per = metrics["projection_time_per_sample_s"]
+    assert metrics["sample_time_per_sample_s"] == pytest.approx(0.01 + per)
+    assert metrics["extra_time_per_sample_s"] == per and metrics["extra_cost_ratio"] == pytest.approx(per / 0.01)

@@ -98,14 +98,14 @@ def write_torch(obj, path: str | Path) -> Path:
 
 def _interned(obj):
     """obj with every str (keys and values, in nested dicts, lists and tuples) replaced by its interned copy."""
-    if isinstance(obj, str):
+    if type(obj) is str:
         return sys.intern(obj)
     if isinstance(obj, dict):
         out = type(obj)((_interned(k), _interned(v)) for k, v in obj.items())
         if hasattr(obj, "_metadata"):  # a torch state dict's per-module versions
             out._metadata = _interned(obj._metadata)
         return out
-    if isinstance(obj, (list, tuple)) and type(obj) in (list, tuple):
+    if type(obj) in (list, tuple):
         return type(obj)(_interned(v) for v in obj)
     return obj
 
