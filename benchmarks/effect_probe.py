@@ -19,14 +19,14 @@ import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData, Trainer
+from trajdiff.diffusion.train import TrainData
 from trajdiff.evaluate import violation_stats
 from trajdiff.generate import params_from_table
-from trajdiff.models import build_model, load_normaliser, split_tensors
+from trajdiff.models import load_normaliser, split_tensors
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
 from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
-from trajdiff.training import build_loss
+from trajdiff.training import build_trainer
 
 
 def main() -> None:
@@ -107,20 +107,17 @@ def main() -> None:
         for variant in args.variants:
             term = lp if params.loss_term(variant) is not None else None  # the arm's term, with the overrides
             constrained = term is not None
-            torch.manual_seed(seed)
-            model = build_model(problem, mp)
-            loss = build_loss(
+            t0 = time.perf_counter()
+            trainer = build_trainer(  # the train stage's model, loss and Trainer, with this probe's overrides
                 problem,
                 norm,
-                schedule,
-                x_tr,
-                prediction=mp.prediction,
-                p_uncond=tp.p_uncond,
+                TrainData(x_tr, y_tr),
+                model_params=mp,
+                train_params=tp,
                 term=term,
+                seed=seed,
                 gt_dir=Path("gt") / args.problem,
             )
-            t0 = time.perf_counter()
-            trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr), tp, seed=seed)
             res = trainer.fit(progress=False)
             train_s = time.perf_counter() - t0
             model = trainer.ema_model().eval()

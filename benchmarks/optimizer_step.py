@@ -11,42 +11,21 @@ the timed steps are bit-identical to the loop's (a change of implementation that
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData, Trainer
-from trajdiff.models import build_model, load_normaliser, split_tensors
-from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.training import build_loss
+from trajdiff.diffusion.train import Trainer
+from trajdiff.runtime import load_params, set_threads
+from trajdiff.training import stage_trainer
 
 IMPLEMENTATIONS = {"loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
 
 
 def make_trainer(params, name: str, variant: str, adam: dict) -> Trainer:
     """The train stage's Trainer for (name, variant, seed 0), with torch.optim.Adam(**adam)."""
-    problem, tp, mp = problem_from(params, name), params.train.for_problem(name), params.model
-    term, data = params.loss_term(variant), Path("data") / name
-    norm = load_normaliser(data, problem)
-    x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    x_va, y_va = split_tensors(problem, norm, data, "val")
-    torch.manual_seed(0)
-    model = build_model(problem, mp)
-    schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    loss = build_loss(
-        problem,
-        norm,
-        schedule,
-        x_tr,
-        prediction=mp.prediction,
-        p_uncond=tp.p_uncond,
-        term=term,
-        gt_dir=Path("gt") / name,
-    )
-    trainer = Trainer(model, schedule, loss, TrainData(x_tr, y_tr, x_va, y_va), tp, seed=0)
-    trainer.opt = torch.optim.Adam(model.parameters(), lr=tp.lr, **adam)
+    trainer = stage_trainer(params, name, variant, seed=0)
+    trainer.opt = torch.optim.Adam(trainer.model.parameters(), lr=trainer.p.lr, **adam)
     return trainer
 
 

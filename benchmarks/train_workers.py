@@ -12,39 +12,19 @@ measured in one run.
 import argparse
 import multiprocessing
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData, Trainer
-from trajdiff.models import build_model, load_normaliser, split_tensors
-from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.training import build_loss
+from trajdiff.runtime import load_params, set_threads
+from trajdiff.training import stage_trainer
 
 
 def median_step(problem_name: str, variant: str, threads: int, steps: int, barrier) -> float:
     """The median Trainer.step time of the train stage's model (seed 0) on `threads` threads."""
     set_threads(threads)
-    params = load_params()
-    problem, tp, mp = problem_from(params, problem_name), params.train.for_problem(problem_name), params.model
-    data = Path("data") / problem_name
-    norm = load_normaliser(data, problem)
-    x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    torch.manual_seed(0)
-    schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    loss = build_loss(
-        problem,
-        norm,
-        schedule,
-        x_tr,
-        prediction=mp.prediction,
-        p_uncond=tp.p_uncond,
-        term=params.loss_term(variant),
-        gt_dir=Path("gt") / problem_name,
-    )
-    trainer = Trainer(build_model(problem, mp), schedule, loss, TrainData(x_tr, y_tr), tp, seed=0)
+    trainer = stage_trainer(load_params(), problem_name, variant, seed=0)
+    x_tr = trainer.data.x_train
     order = torch.randperm(len(x_tr), generator=torch.Generator().manual_seed(1))
     bs, times = trainer.bs, []
     for i in range(3):  # warm-up

@@ -64,6 +64,54 @@ def build_loss(problem, norm, schedule, x_train, *, prediction: str, p_uncond: f
     )
 
 
+def load_training_data(params, problem_name: str):
+    """(problem, normaliser, TrainData) of the train stage: data/<problem>'s train and val solutions, normalised."""
+    problem, data = problem_from(params, problem_name), Path("data") / problem_name
+    norm = load_normaliser(data, problem)
+    x_tr, y_tr = split_tensors(problem, norm, data, "train")
+    x_va, y_va = split_tensors(problem, norm, data, "val")
+    return problem, norm, TrainData(x_tr, y_tr, x_va, y_va)
+
+
+def build_trainer(problem, norm, data: TrainData, *, model_params, train_params, term, seed: int, gt_dir: Path, **opts):
+    """The train stage's denoiser (weights initialised from `seed`), HybridLoss and Trainer.
+
+    Args:
+        model_params, train_params: config.ModelParams and the problem's TrainParams.  term: the arm's
+            ViolationTermParams (None: vanilla).  gt_dir: where mu_GT's curve is.  opts: more Trainer keywords
+            (device, checkpoint_path, extra_state).
+    """
+    torch.manual_seed(seed)  # weight initialisation
+    model = build_model(problem, model_params)
+    schedule = DDPMSchedule(n_steps=model_params.diffusion_steps)
+    loss = build_loss(
+        problem,
+        norm,
+        schedule,
+        data.x_train,
+        prediction=model_params.prediction,
+        p_uncond=train_params.p_uncond,
+        term=term,
+        gt_dir=gt_dir,
+    )
+    return Trainer(model, schedule, loss, data, train_params, seed=seed, **opts)
+
+
+def stage_trainer(params, problem_name: str, variant: str, *, seed: int = 0) -> Trainer:
+    """The Trainer the train stage builds for (problem, variant, seed), without a checkpoint (benchmarks)."""
+    problem, norm, data = load_training_data(params, problem_name)
+    return build_trainer(
+        problem,
+        norm,
+        data,
+        model_params=params.model,
+        train_params=params.train.for_problem(problem_name),
+        term=params.loss_term(variant),
+        seed=seed,
+        gt_dir=Path("gt") / problem_name,
+    )
+
+
 def train_model(params, job: TrainJob, *, progress: bool = True, report=None) -> dict:
     """Train one model (resuming its checkpoint of exactly these params, data and code) and write its files.
 
@@ -81,11 +129,13 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     """
     set_threads(job.threads)
     dev = device(params)
-    problem, tp, mp = problem_from(params, job.problem), params.train.for_problem(job.problem), params.model
-    term, paths, data = params.loss_term(job.variant), job.paths(), Path("data") / job.problem
-    norm = load_normaliser(data, problem)
-    x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    x_va, y_va = split_tensors(problem, norm, data, "val")
+    problem, norm, data = load_training_data(params, job.problem)
+    tp, mp, term, paths = (
+        params.train.for_problem(job.problem),
+        params.model,
+        params.loss_term(job.variant),
+        job.paths(),
+    )
     loss_params = term.model_dump() if term is not None else {}
     config = {
         "problem": job.problem,
@@ -95,31 +145,27 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         "train": tp.model_dump(),
         "loss": loss_params,
         "problem_options": params.problem[job.problem].model_dump(),
-        "n_train": len(x_tr),
-        "n_val": len(x_va),
+        "n_train": len(data.x_train),
+        "n_val": len(data.x_val),
     }
-    torch.manual_seed(job.seed)  # weight initialisation
-    model = build_model(problem, mp)
     curve = Path("gt") / job.problem / "curve.parquet"
-    schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
-    loss = build_loss(
-        problem, norm, schedule, x_tr, prediction=mp.prediction, p_uncond=tp.p_uncond, term=term, gt_dir=curve.parent
-    )
-    uses_curve = loss.constrained and loss.opts.mu_mode == "curve"
+    uses_curve = term is not None and term.mu_mode == "curve"
     key = training_resume_key(  # the thread count is in the key: it sets the numerics, the model file omits it
         problem=problem,
         config={**config, "threads": job.threads},
-        tensors=(x_tr, y_tr, x_va, y_va),
+        tensors=(data.x_train, data.y_train, data.x_val, data.y_val),
         curve=curve if uses_curve else None,
     )
     discard_stale_checkpoint(paths["checkpoint"], key)
-    trainer = Trainer(
-        model,
-        schedule,
-        loss,
-        TrainData(x_tr, y_tr, x_va, y_va),
-        tp,
+    trainer = build_trainer(
+        problem,
+        norm,
+        data,
+        model_params=mp,
+        train_params=tp,
+        term=term,
         seed=job.seed,
+        gt_dir=curve.parent,
         device=str(dev),
         checkpoint_path=str(paths["checkpoint"]),
         extra_state={"resume_key": key},
@@ -154,8 +200,8 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         "threads": job.threads,
         "final": summary["final"],
         "val": summary["val"],
-        "n_train": len(x_tr),
-        "n_val": len(x_va),
+        "n_train": len(data.x_train),
+        "n_val": len(data.x_val),
     }
     write_json(metrics, paths["metrics"])
     rows = summary["history"]
@@ -164,7 +210,7 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     fig = new_figure(figsize=(5, 3))
     ax = fig.add_subplot()
     ax.plot([r["step"] for r in rows], [r["l_diff"] for r in rows], label="L_diff")
-    if loss.constrained:
+    if term is not None:
         ax.plot([r["step"] for r in rows], [r["ratio_mean"] for r in rows], label="V / mu_GT")
     ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(f"{job.problem}-{job.name}")
     save_figure(fig, paths["plot"])
@@ -172,8 +218,8 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         "metrics": metrics,
         "history": rows,
         "stage_params": {"model": mp.model_dump(), "train": tp.model_dump(), "loss": loss_params},
-        "inputs": [data] + ([curve] if uses_curve else []),
-        "constrained": loss.constrained,
+        "inputs": [Path("data") / job.problem] + ([curve] if uses_curve else []),
+        "constrained": term is not None,
     }
 
 
