@@ -66,6 +66,9 @@ projection:
     twocar: {steps: 200}
   lr: 0.03
   batch_size: 8192
+  precision: fp32
+  stall_window: 0
+  stall_ratio: 0.5
 sample_sizes:
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}

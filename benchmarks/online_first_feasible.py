@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     ap.add_argument("--project-steps", type=int, default=300)
     ap.add_argument("--project-lr", type=float, default=0.03)
+    ap.add_argument("--project-precision", choices=["fp32", "fp64"], default="fp32")
     ap.add_argument("--guide-steps", type=int, default=0, help="violation guidance of the last k steps (0: none)")
     ap.add_argument("--guide-scale", type=float, default=1.0)
     ap.add_argument("--guide-max-move", type=float, default=0.05)
@@ -69,6 +70,7 @@ def main() -> None:
             threads=args.threads,
             project_steps=args.project_steps,
             project_lr=args.project_lr,
+            project_precision=args.project_precision,
             guide={"last_steps": args.guide_steps, "scale": args.guide_scale, "max_move": args.guide_max_move}
             if args.guide_steps
             else None,

@@ -8,9 +8,12 @@ A probe decides, so it reads val only (spec §6).
 
     .venv/bin/python benchmarks/projection_probe.py --problem tabletop --arms constrained-0 uniform \
         --steps 30 100 300 --lr 0.01 0.03 --threads 1
+    .venv/bin/python benchmarks/projection_probe.py --problem tabletop --arms constrained-0 --steps 300 --lr 0.03 \
+        --precision fp64 fp32 --stall-window 0 50 --stall-ratio 0.5 --threads 2   # every combination, in turn
 """
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -32,6 +35,9 @@ def main() -> None:
     ap.add_argument("--arms", nargs="+", default=["constrained-0", "vanilla-0", "uniform"])
     ap.add_argument("--steps", nargs="+", type=int, default=[30, 100, 300])
     ap.add_argument("--lr", nargs="+", type=float, default=[0.01])
+    ap.add_argument("--precision", nargs="+", choices=["fp64", "fp32"], default=["fp64"])
+    ap.add_argument("--stall-window", nargs="+", type=int, default=[0], help="0: no stall stop")
+    ap.add_argument("--stall-ratio", nargs="+", type=float, default=[0.5])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", help="append the JSON lines to this file")
     args = ap.parse_args()
@@ -58,30 +64,32 @@ def main() -> None:
         t_sample = json.loads(timing.read_text())["sample_time_per_sample_s"] if timing.exists() else 0.0
         x0, p = np.stack(df.x.to_numpy()), np.stack([p_by_id[i] for i in df.problem_id])
         v0 = df.violation.to_numpy()
-        for steps in args.steps:
-            for lr in args.lr:
-                res = project(problem, norm, x0, p, steps=steps, lr=lr)
-                dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
-                row = {
-                    "problem": args.problem,
-                    "split": "val",
-                    "arm": arm,
-                    "steps": steps,
-                    "lr": lr,
-                    "n": len(x0),
-                    "feasible_permille_raw": 1000 * float((v0 < FEASIBLE_TOL).mean()),
-                    "feasible_permille": 1000 * float((res.violation < FEASIBLE_TOL).mean()),
-                    "v_mean_raw": float(v0.mean()),
-                    "v_mean": float(res.violation.mean()),
-                    "v_q25": float(np.quantile(res.violation, 0.25)),
-                    "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
-                    "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
-                    "steps_taken_mean": float(res.steps_taken.mean()),
-                    "projection_s_per_sample": res.wall_s / len(x0),
-                    "sampling_s_per_sample": t_sample,
-                    "threads": args.threads,
-                }
-                emit(row, args.out)
+        grid = itertools.product(args.steps, args.lr, args.precision, args.stall_window, args.stall_ratio)
+        for steps, lr, precision, window, ratio in grid:
+            if window == 0 and ratio != args.stall_ratio[0]:
+                continue  # the ratio means nothing without a window
+            opts = dict(steps=steps, lr=lr, precision=precision, stall_window=window, stall_ratio=ratio)
+            res = project(problem, norm, x0, p, **opts)
+            dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
+            row = {
+                "problem": args.problem,
+                "split": "val",
+                "arm": arm,
+                **opts,
+                "n": len(x0),
+                "feasible_permille_raw": 1000 * float((v0 < FEASIBLE_TOL).mean()),
+                "feasible_permille": 1000 * float((res.violation < FEASIBLE_TOL).mean()),
+                "v_mean_raw": float(v0.mean()),
+                "v_mean": float(res.violation.mean()),
+                "v_q25": float(np.quantile(res.violation, 0.25)),
+                "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
+                "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+                "steps_taken_mean": float(res.steps_taken.mean()),
+                "projection_s_per_sample": res.wall_s / len(x0),
+                "sampling_s_per_sample": t_sample,
+                "threads": args.threads,
+            }
+            emit(row, args.out)
 
 
 if __name__ == "__main__":

@@ -158,9 +158,15 @@ def table2_headline(summary: dict, problems) -> dict:
 
 
 def projection_text(params, problems) -> str:
-    """The projection's steps and lr per problem, e.g. 'tabletop 300 steps at most, lr 0.03; twocar 100 ...'."""
+    """The projection's settings per problem, e.g. 'tabletop 300 steps at most, lr 0.03, fp32; twocar 100 ...'."""
     cfgs = {name: params.projection.for_problem(name) for name in problems}
-    return "; ".join(f"{name} {c.steps} steps at most, lr {c.lr}" for name, c in cfgs.items())
+
+    def text(c) -> str:
+        stall = f", stopping a sample whose V stays above {c.stall_ratio:g}x its V {c.stall_window} steps before"
+        stall = stall if c.stall_window else ""
+        return f"{c.steps} steps at most, lr {c.lr}, {c.precision}{stall}"
+
+    return "; ".join(f"{name} {text(c)}" for name, c in cfgs.items())
 
 
 def main() -> None:

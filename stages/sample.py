@@ -183,9 +183,7 @@ def project_split(params, problem, norm, base, seed, split, base_table, base_met
             p_by_id,
             base_metrics,
             arm=arm.name,
-            steps=cfg.steps,
-            lr=cfg.lr,
-            batch_size=cfg.batch_size,
+            **cfg.options(),
         )
         metrics["split"] = split
         write_parquet(table, Path("samples") / split / problem.name / f"{stem}.parquet")

@@ -186,6 +186,8 @@ def test_an_unknown_key_gets_the_closest_allowed_one():
         (lambda r: r["loss"].update(ablation={}), "loss.ablation: not a registered trained arm"),
         (lambda r: r["runtime"].update(device="tpu"), "runtime.device: Input should be 'auto', 'cpu' or 'cuda'"),
         (lambda r: r["projection"].update(steps=-1), "projection.steps: Input should be greater than or equal to 0"),
+        (lambda r: r["projection"].update(precision="fp16"), "projection.precision: Input should be 'fp64' or 'fp32'"),
+        (lambda r: r["projection"].update(stall_ratio=0), "projection.stall_ratio: Input should be greater than 0"),
         (lambda r: r["problem"]["tabletop"].update(implementation="not a path"), "problem.tabletop.implementation"),
     ],
 )

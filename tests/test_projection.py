@@ -149,3 +149,69 @@ def test_project_table_is_project_on_each_seed_block_with_its_costs(small_data):
     per = metrics["projection_time_per_sample_s"]
     assert metrics["sample_time_per_sample_s"] == pytest.approx(0.01 + per)
     assert metrics["extra_time_per_sample_s"] == per and metrics["extra_cost_ratio"] == pytest.approx(per / 0.01)
+
+
+def _infeasible_guesses(problem, norm, p, n, seed):
+    rng = np.random.default_rng(seed)
+    return norm.x_from_unit(rng.uniform(-1, 1, size=(n, problem.x_dim))), p[rng.integers(len(p), size=n)]
+
+
+@pytest.mark.parametrize("name", ["tabletop", "twocar"])
+def test_fp32_steps_lower_v_stay_in_the_box_and_report_float64_v_of_the_result(name, small_data):
+    problem = get_problem(name)
+    norm = normalisation_from(problem, small_data[name])
+    _, p, _ = load_split(problem, small_data[name], "train")
+    x0, pp = _infeasible_guesses(problem, norm, p, 16, 4)
+    with torch.no_grad():
+        v0 = problem.violation(torch.as_tensor(x0), torch.as_tensor(pp)).numpy()
+    res = project(problem, norm, x0, pp, steps=200, lr=0.02, precision="fp32")
+    ref = project(problem, norm, x0, pp, steps=200, lr=0.02)
+    assert res.x.dtype == np.float64 and res.violation.dtype == np.float64
+    z = norm.x_to_unit(res.x)
+    assert (z >= -1 - 1e-6).all() and (z <= 1 + 1e-6).all()  # clipped in float32, mapped back in float64
+    assert (res.violation <= v0).all() and np.median(res.violation / v0) < 0.2
+    with torch.no_grad():  # V of the returned x, in float64 with the float64 parameters
+        np.testing.assert_allclose(
+            problem.violation(torch.as_tensor(res.x), torch.as_tensor(pp)).numpy(), res.violation, rtol=1e-12
+        )
+    # the same Adam path to float32 rounding for the first steps: after 5 steps, within 1e-4 of fp64's
+    short32 = project(problem, norm, x0, pp, steps=5, lr=0.02, precision="fp32")
+    short64 = project(problem, norm, x0, pp, steps=5, lr=0.02)
+    np.testing.assert_allclose(norm.x_to_unit(short32.x), norm.x_to_unit(short64.x), atol=1e-4)
+    assert np.median(res.violation) < 2 * np.median(ref.violation) + 1e-3
+
+
+def test_a_stalled_sample_stops_at_a_multiple_of_the_window_and_a_long_window_changes_nothing(small_data):
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    _, p, _ = load_split(problem, small_data["tabletop"], "train")
+    x0, pp = _infeasible_guesses(problem, norm, p, 12, 5)
+    plain = project(problem, norm, x0, pp, steps=40, lr=0.03)
+    # W = 5 and a ratio no Adam path meets (V / 1e9 in 5 steps): every infeasible sample stops at step 5
+    stalled = project(problem, norm, x0, pp, steps=40, lr=0.03, stall_window=5, stall_ratio=1e-9)
+    assert (stalled.steps_taken == 5).all()
+    np.testing.assert_array_equal(stalled.x, project(problem, norm, x0, pp, steps=5, lr=0.03).x)
+    # a window longer than the steps never checks: bit for bit the plain projection
+    long = project(problem, norm, x0, pp, steps=40, lr=0.03, stall_window=41, stall_ratio=1e-9)
+    assert np.array_equal(long.x, plain.x) and np.array_equal(long.steps_taken, plain.steps_taken)
+    # ratio 1: a sample stops only if its V rose over a window; V of the others keeps falling
+    loose = project(problem, norm, x0, pp, steps=40, lr=0.03, stall_window=10, stall_ratio=1.0)
+    assert set(loose.steps_taken.tolist()) <= {10, 20, 30, 40} | set(plain.steps_taken.tolist())
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"precision": "fp16"}, "precision must be one of"),
+        ({"stall_window": -1}, "stall_window must be >= 0"),
+        ({"stall_ratio": 0.0}, "stall_ratio in"),
+        ({"stall_ratio": 1.5}, "stall_ratio in"),
+    ],
+)
+def test_bad_projection_options_are_refused_by_name(bad, match, small_data):
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    _, p, _ = load_split(problem, small_data["tabletop"], "train")
+    x0, pp = _infeasible_guesses(problem, norm, p, 2, 6)
+    with pytest.raises(ValueError, match=match):
+        project(problem, norm, x0, pp, steps=3, **bad)

@@ -80,3 +80,33 @@ def test_a_failing_model_does_not_stop_the_others(small_data, tmp_path, monkeypa
     with pytest.raises(RuntimeError, match="1 of 2 models failed; first: tabletop/vanilla-2"):
         train_models(params, jobs, workers=2, on_done=lambda job, res: done.append(job.name))
     assert done == ["vanilla-0", "vanilla-1"]
+
+
+def test_the_model_file_holds_what_sampling_needs_and_loads_into_the_network_it_was_trained_as(
+    small_data, tmp_path, monkeypatch
+):
+    """No optimizer state (it stays in the checkpoint); load_trained (meta device + assign) = the plain load."""
+    from trajdiff.config import ModelParams
+    from trajdiff.io import write_torch
+    from trajdiff.models import IncompatibleModelError, build_model, load_trained
+
+    root = _workspace(tmp_path / "ws", small_data)
+    _train(root, 1, monkeypatch)
+    path = root / "models/tabletop/vanilla-0.pt"
+    state = torch.load(path, weights_only=True)
+    assert set(state) == {"config", "normaliser", "model", "ema", "history", "val_history"}
+    assert "optimizer" in torch.load(root / "checkpoints/tabletop/vanilla-0.pt", weights_only=True)
+    problem = get_problem("tabletop")
+    model, *_ = load_trained(path, problem, use_ema=True)
+    plain = build_model(problem, ModelParams(**state["config"]["model"]))
+    plain.load_state_dict(state["ema"])
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(5, problem.x_dim, generator=g), torch.rand(5, problem.cond_dim, generator=g)
+    t = torch.tensor([0, 3, 7, 11, 19])
+    with torch.no_grad():
+        assert torch.equal(model(x, t, y), plain.eval()(x, t, y))
+    assert all(p.requires_grad and not p.is_meta for p in model.parameters())
+    state["ema"].pop(next(iter(state["ema"])))  # a file whose weights lack a tensor: refused, naming the file
+    write_torch(state, tmp_path / "bad.pt")
+    with pytest.raises(IncompatibleModelError, match=r"bad.pt: its weights do not fit .*Missing key"):
+        load_trained(tmp_path / "bad.pt", problem, use_ema=True)

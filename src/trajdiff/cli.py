@@ -85,6 +85,7 @@ def _solve(args) -> int:
             precision=args.precision,
             project_steps=args.project_steps,
             project_lr=args.project_lr,
+            project_precision=args.project_precision,
             guide={"last_steps": args.guide_steps, "scale": args.guide_scale, "max_move": args.guide_max_move}
             if args.guide_steps
             else None,
@@ -137,6 +138,12 @@ def main(argv=None) -> int:
     )
     s.add_argument(
         "--project-lr", type=_positive_float, default=0.03, help="projection Adam step size (> 0; the pipeline: 0.03)"
+    )
+    s.add_argument(
+        "--project-precision",
+        choices=["fp32", "fp64"],
+        default="fp32",
+        help="projection arithmetic (the pipeline: fp32)",
     )
     s.add_argument(
         "--guide-steps",

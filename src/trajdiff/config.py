@@ -218,9 +218,24 @@ class ProjectionParams(_PerProblem):
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
     lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised space (the box [-1, 1] by default)")
     batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
+    precision: Literal["fp64", "fp32"] = Field(
+        "fp64", description="arithmetic of the Adam steps (x and V of the result are float64 either way)"
+    )
+    stall_window: int = Field(
+        0,
+        ge=0,
+        le=100_000,
+        description="W: a sample whose V did not fall below stall_ratio x its V W steps before "
+        "stops (checked every W steps; 0: only feasibility stops a sample)",
+    )
+    stall_ratio: float = Field(0.5, gt=0, le=1, description="see stall_window")
     per_problem: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="overrides of the keys above for one problem, e.g. {twocar: {steps: 100}}"
     )
+
+    def options(self) -> dict:
+        """The keyword arguments of projection.project() these params set."""
+        return self.model_dump(include={"steps", "lr", "batch_size", "precision", "stall_window", "stall_ratio"})
 
 
 class EvaluateParams(_Strict):

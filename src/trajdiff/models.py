@@ -151,12 +151,25 @@ def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
     """(model in eval mode, schedule, normaliser, saved config) from a train-stage model file.
 
     Raises:
-        UnsafeModelFileError: not a weights-only file.  IncompatibleModelError: written for another problem.
+        UnsafeModelFileError: not a weights-only file.  IncompatibleModelError: written for another problem, or
+            weights that do not fit the network its config describes.
     """
     state = load_checkpoint(path, map_location=device, mmap=torch.device(device).type == "cpu")
     check_model_file(state, problem, path)
-    model = build_model(problem, ModelParams(**state["config"]["model"]))
-    model.load_state_dict(state["ema"] if use_ema else state["model"])
+    # Built on the meta device (no memory, no random init: the file's weights replace every tensor), then the
+    # loaded tensors are assigned, not copied: a cold `trajdiff solve` call saves the initialisation (~10 ms).
+    with torch.device("meta"):
+        model = build_model(problem, ModelParams(**state["config"]["model"]))
+    try:
+        model.load_state_dict(state["ema"] if use_ema else state["model"], assign=True)
+    except RuntimeError as err:  # missing, unexpected or misshapen tensors: torch's first line names them
+        why = str(err).strip().splitlines()[1:2] or [str(err)]
+        raise IncompatibleModelError(
+            f"{path}: its weights do not fit the network of its config ({why[0].strip()})"
+        ) from None
+    left = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if left:  # a tensor the file cannot hold (a non-persistent buffer) would stay without data
+        raise IncompatibleModelError(f"{path}: the network has tensors no model file holds: {left[:3]}")
     model.to(device).eval()
     schedule = DDPMSchedule(n_steps=state["config"]["model"]["diffusion_steps"]).to(device)
     return model, schedule, Normaliser.from_dict(state["normaliser"]), state["config"]

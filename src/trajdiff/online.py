@@ -153,6 +153,7 @@ def solve_online(
     precision: str = "fp32",
     project_steps: int = 0,
     project_lr: float = 0.03,
+    project_precision: str = "fp32",
     guide: dict | None = None,
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
@@ -172,6 +173,7 @@ def solve_online(
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
         project_steps: projection Adam steps at most (0: no projection; the pipeline's params: 300).
         project_lr: projection Adam step size in the normalised box (> 0; the pipeline's params: 0.03).
+        project_precision: "fp32" (the pipeline's params) or "fp64", the arithmetic of the projection's steps.
         guide: violation guidance of the last reverse steps, {"last_steps", "scale", "max_move"} (a model and the
             ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
     Returns:
@@ -224,7 +226,15 @@ def solve_online(
         sample_s = time.perf_counter() - t0
     proj, project_s = None, 0.0
     if project_steps > 0:
-        proj = project(problem, norm, x0, np.repeat(p[None], len(x0), 0), steps=project_steps, lr=project_lr)
+        proj = project(
+            problem,
+            norm,
+            x0,
+            np.repeat(p[None], len(x0), 0),
+            steps=project_steps,
+            lr=project_lr,
+            precision=project_precision,
+        )
         x0 = proj.x
         project_s = time.perf_counter() - t0 - sample_s
     found: list[tuple[float, object]] = []

@@ -12,6 +12,8 @@ import torch
 from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .sampler import samples_table
 
+PRECISIONS = {"fp64": torch.float64, "fp32": torch.float32}  # the arithmetic of the Adam steps
+
 
 @dataclass(frozen=True)
 class ProjectionResult:
@@ -42,6 +44,9 @@ def project(
     betas: tuple[float, float] = (0.9, 0.999),
     eps: float = 1e-8,
     batch_size: int = 8192,
+    precision: str = "fp64",
+    stall_window: int = 0,
+    stall_ratio: float = 0.5,
 ) -> ProjectionResult:
     """Minimise V in the model's normalised box with Adam, every sample on its own, all of them at once.
 
@@ -49,16 +54,24 @@ def project(
     is clipped to the normalised box (Normaliser.unit_bounds; [-1, 1] for the box normaliser) after each step,
     and stops (keeps its z, its moments freeze) once V < stop_below, so a feasible sample is not moved further
     than it needs to be. Samples already below stop_below are returned unchanged; steps=0 returns x bit for bit.
+    With stall_window = W > 0 a sample also stops when it stalls: at steps W, 2W, ..., if its V is above
+    stall_ratio times its V W steps before (a sample stuck in a local minimum of V would take every step left).
 
     Args:
         x: samples, physical [M, D]; p: their problems' parameters [M, P]; steps: Adam steps at most;
         lr: Adam step size in the normalised box; stop_below: the V at which a sample stops;
-        batch_size: samples optimised together (memory).
+        batch_size: samples optimised together (memory); precision: "fp64" or "fp32", the arithmetic of the
+        optimisation (the returned x and V are float64: V is evaluated again in float64 on the result);
+        stall_window: W, 0 = never stop a sample before `steps` unless it is feasible; stall_ratio: in (0, 1].
     Returns:
         ProjectionResult (x in physical units, float64).
     """
     if steps < 0 or lr <= 0 or not np.isfinite(lr):
         raise ValueError(f"steps must be >= 0 and lr a positive number, got steps={steps}, lr={lr}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if stall_window < 0 or not 0 < stall_ratio <= 1:
+        raise ValueError(f"stall_window must be >= 0 and stall_ratio in (0, 1], got {stall_window}, {stall_ratio}")
     t0 = time.perf_counter()
     out, viol, taken = [], [], []
     for i in range(0, len(x), batch_size):
@@ -72,6 +85,9 @@ def project(
             stop_below=stop_below,
             betas=betas,
             eps=eps,
+            dtype=PRECISIONS[precision],
+            stall_window=stall_window,
+            stall_ratio=stall_ratio,
         )
         out.append(xb), viol.append(vb), taken.append(kb)
     cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
@@ -80,7 +96,7 @@ def project(
     )
 
 
-def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
+def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps, dtype, stall_window, stall_ratio):
     """One batch of project(): numpy (x [B, D], V [B], steps taken [B]).
 
     Only the samples still above stop_below are evaluated: a stopped sample never moves again (its z and V are
@@ -92,22 +108,30 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
         with torch.no_grad():
             v = problem.violation(x, p)
         return x.numpy(), v.numpy(), np.zeros(len(x), np.int64)
+    x_in, p_in, x, p = x, p, x.to(dtype), p.to(dtype)
     z_lo, z_hi = norm.unit_bounds(x)
     z = torch.clamp(norm.x_to_unit(x), z_lo, z_hi)
     taken = torch.zeros(len(z), dtype=torch.int64)
     rows = torch.arange(len(z))  # the active rows of z, and their state below
     za, pa = z.clone(), p
     m, s = torch.zeros_like(z), torch.zeros_like(z)
+    v_then = None  # V of the active rows stall_window steps ago
     b1, b2 = betas
     for k in range(1, steps + 1):
         za.requires_grad_(True)
         v = problem.violation(norm.x_from_unit(za), pa)
         (g,) = torch.autograd.grad(v.sum(), za)
-        za = za.detach()
-        keep = v.detach() >= stop_below
+        za, v = za.detach(), v.detach()
+        keep = v >= stop_below
+        if stall_window and (k - 1) % stall_window == 0:  # V before step k: W, 2W, ... steps taken
+            if v_then is not None:
+                keep &= v <= stall_ratio * v_then  # a stalled row stops where it is
+            v_then = v
         if not keep.all():  # these rows stop here: write them back and drop them
             z[rows[~keep]] = za[~keep]
             rows, za, pa, g, m, s = rows[keep], za[keep], pa[keep], g[keep], m[keep], s[keep]
+            if v_then is not None:
+                v_then = v_then[keep]
             if len(rows) == 0:
                 break
         m = b1 * m + (1 - b1) * g  # Adam's first and second moments (Kingma & Ba, 2015, Alg. 1)
@@ -116,11 +140,11 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps):
         step = lr * (m / (1 - b1**k)) / ((s / (1 - b2**k)).sqrt() + eps)  # bias-corrected step (k: every row's)
         za = torch.clamp(za - step, z_lo, z_hi)
     z[rows] = za
-    x_out = norm.x_from_unit(z)
+    x_out = norm.x_from_unit(z.double())
     # Samples that never moved keep their exact input (clamping and the affine round trip are not exact).
-    x_out = torch.where((taken == 0)[:, None], x, x_out)
+    x_out = torch.where((taken == 0)[:, None], x_in, x_out)
     with torch.no_grad():
-        v = problem.violation(x_out, p)
+        v = problem.violation(x_out, p_in)
     return x_out.numpy(), v.numpy(), taken.numpy()
 
 
@@ -132,9 +156,7 @@ def project_table(
     raw_timing: dict,
     *,
     arm: str,
-    steps: int,
-    lr: float,
-    batch_size: int = 8192,
+    **options,
 ) -> tuple[pa.Table, dict]:
     """The sampling-time arm `arm` (<base>_proj): every sample of a samples table projected (project()).
 
@@ -143,6 +165,7 @@ def project_table(
         p_by_id: problem_id -> physical parameters [P].
         raw_timing: the base arm's sample metrics (sample_time_per_sample_s, and extra_time_per_sample_s when the
             base arm is itself sampling-time, e.g. a guided arm).
+        options: project()'s keyword arguments (steps, lr, batch_size, precision, stall_window, stall_ratio).
     Returns:
         The projected samples table (plus raw_violation and projection_steps columns), and its metrics: what a
         candidate costs (sampling + projection), the extra cost against the unguided sampling, feasible ratios
@@ -150,7 +173,7 @@ def project_table(
     """
     df = raw.select(["problem_id", "model_seed", "sample_idx", "x", "violation"]).to_pandas()
     x0, p = np.stack(df.x.to_numpy()), np.stack([p_by_id[i] for i in df.problem_id])
-    res = project(problem, norm, x0, p, steps=steps, lr=lr, batch_size=batch_size)
+    res = project(problem, norm, x0, p, **options)
     blocks = []
     for seed, idx in df.groupby("model_seed", sort=False).indices.items():  # uniform: one block per seed
         rows = df.iloc[idx]

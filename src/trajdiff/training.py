@@ -180,13 +180,12 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     if report is not None:
         report(job.name, summary["steps"], trainer.total_steps)
     raw, ema = trainer.state_dicts()
-    write_torch(
+    write_torch(  # the optimizer's state is training state: it stays in the checkpoint (half the file, 2x the load)
         {
             "config": config,
             "normaliser": norm.to_dict(),
             "model": raw,
             "ema": ema,
-            "optimizer": trainer.opt.state_dict(),
             "history": summary["history"],
             "val_history": summary["val_history"],
         },
