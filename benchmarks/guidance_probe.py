@@ -104,7 +104,16 @@ def main() -> None:
                 "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
             }
             for steps in args.project_steps:
-                res = project(problem, norm, x, pr, steps=steps, lr=lr, batch_size=params.projection.batch_size)
+                res = project(
+                    problem,
+                    norm,
+                    x,
+                    pr,
+                    steps=steps,
+                    lr=lr,
+                    batch_size=params.projection.batch_size,
+                    precision=params.projection.for_problem(args.problem).precision,
+                )
                 row = {
                     "problem": args.problem,
                     "split": "val",

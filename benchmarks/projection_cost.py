@@ -63,8 +63,8 @@ def main() -> None:
     pr = p.repeat(args.n_samples, 0)
     with torch.no_grad():
         v0 = problem.violation(torch.as_tensor(x), torch.as_tensor(pr)).numpy()
-    cfg = params.projection
-    res = project(problem, norm, x, pr, steps=cfg.steps, lr=cfg.lr, batch_size=cfg.batch_size)
+    cfg = params.projection.for_problem(args.problem)  # what the sample stage runs for this problem
+    res = project(problem, norm, x, pr, **cfg.options())
     t_project = res.wall_s / len(x)
     print(
         json.dumps(
@@ -75,6 +75,7 @@ def main() -> None:
                 "threads": args.threads,
                 "steps": cfg.steps,
                 "lr": cfg.lr,
+                "precision": cfg.precision,
                 "sampling_s_per_sample": t_sample,
                 "projection_s_per_sample": t_project,
                 "ratio": t_project / t_sample,

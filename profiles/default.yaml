@@ -81,8 +81,9 @@ projection:                   # the *_proj arms: terminal projection of every sa
   lr: 0.03
   batch_size: 8192
   precision: fp32             # fp32 Adam steps: on val (3 seeds) the same feasible ratios within 2 permille per arm,
-                              # at 0.81x (tabletop) and 0.65x (two-car) the fp64 cost (README, How the recipe was decided)
-  stall_window: 0             # no stall stop: at W = 50 uniform_proj lost 11 / 4 permille on val (tabletop / two-car)
+                              # at 0.69-0.81x (tabletop) and 0.54-0.65x (two-car) the fp64 cost (README,
+                              # How the recipe was decided)
+  stall_window: 0             # no stall stop: at W = 50 uniform_proj lost 12 / 4 permille on val (tabletop / two-car)
   stall_ratio: 0.5
 
 sample_sizes:                 # Table 1 on test; the same statistics on val problems decide recipes

@@ -66,6 +66,25 @@ def test_a_loaded_model_gives_the_same_candidates_without_loading(project):
 
 
 @pytest.mark.slow
+def test_a_loaded_model_keeps_its_weights_when_its_file_is_overwritten_in_place(project, tmp_path):
+    """LoadedModel owns its weights: the model file is memory-mapped while loading, not while serving."""
+    import shutil
+
+    problem = get_problem("tabletop")
+    path = shutil.copy(project["dir"] / "models/tabletop/constrained-0.pt", tmp_path / "m.pt")
+    loaded = online.LoadedModel.load(path, problem)
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(4, problem.x_dim, generator=g), torch.rand(4, problem.cond_dim, generator=g)
+    t = torch.tensor([0, 10, 20, 30])
+    with torch.no_grad():
+        before = loaded.model(x, t, y)
+        size = path.stat().st_size
+        with open(path, "r+b") as f:  # what `cp other.pt m.pt` does to the inode: new bytes in the same file
+            f.write(bytes(size))
+        assert torch.equal(loaded.model(x, t, y), before)
+
+
+@pytest.mark.slow
 def test_solve_online_with_guidance_reports_feasibility_before_any_solve(project):
     problem = get_problem("tabletop")
     p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
@@ -225,6 +244,8 @@ def test_solve_online_projects_uniform_candidates_and_reports_feasibility_before
         assert "before any solve: 0/4 candidates feasible" in res.table() and "candidate after none" in res.table()
     with pytest.raises(ValueError, match="project_steps must be >= 0"):
         solve_online(problem, p, model_path=None, n_samples=1, project_steps=-1)
+    with pytest.raises(ValueError, match=r"project_precision must be one of \['fp64', 'fp32'\], got 'bf16'"):
+        solve_online(problem, p, model_path=None, n_samples=1, project_steps=0, project_precision="bf16")
 
 
 def test_solve_online_without_projection_is_the_plain_call(monkeypatch):

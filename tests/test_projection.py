@@ -178,6 +178,7 @@ def test_fp32_steps_lower_v_stay_in_the_box_and_report_float64_v_of_the_result(n
     short32 = project(problem, norm, x0, pp, steps=5, lr=0.02, precision="fp32")
     short64 = project(problem, norm, x0, pp, steps=5, lr=0.02)
     np.testing.assert_allclose(norm.x_to_unit(short32.x), norm.x_to_unit(short64.x), atol=1e-4)
+    assert not np.array_equal(short32.x, short64.x)  # fp32 really ran: float32 rounding shows in the result
     assert np.median(res.violation) < 2 * np.median(ref.violation) + 1e-3
 
 
@@ -194,9 +195,39 @@ def test_a_stalled_sample_stops_at_a_multiple_of_the_window_and_a_long_window_ch
     # a window longer than the steps never checks: bit for bit the plain projection
     long = project(problem, norm, x0, pp, steps=40, lr=0.03, stall_window=41, stall_ratio=1e-9)
     assert np.array_equal(long.x, plain.x) and np.array_equal(long.steps_taken, plain.steps_taken)
-    # ratio 1: a sample stops only if its V rose over a window; V of the others keeps falling
-    loose = project(problem, norm, x0, pp, steps=40, lr=0.03, stall_window=10, stall_ratio=1.0)
-    assert set(loose.steps_taken.tolist()) <= {10, 20, 30, 40} | set(plain.steps_taken.tolist())
+    # a mix of stall stops and feasibility stops: the compacted batch stops each row where it stops alone
+    mixed = dict(steps=60, lr=0.03, stall_window=10, stall_ratio=0.7)
+    batch, alone = project(problem, norm, x0, pp, **mixed), project(problem, norm, x0, pp, batch_size=1, **mixed)
+    np.testing.assert_array_equal(batch.steps_taken, alone.steps_taken)
+    np.testing.assert_allclose(batch.x, alone.x, rtol=0, atol=1e-12)
+    stalled_rows = (batch.violation >= 1e-4) & (batch.steps_taken < 60)
+    assert stalled_rows.any() and (batch.steps_taken[stalled_rows] % 10 == 0).all()
+
+
+def test_the_params_options_are_project_keywords_and_reach_it_through_project_table(small_data):
+    import inspect
+
+    from trajdiff.config import ProjectionParams
+
+    cfg = ProjectionParams(steps=20, lr=0.03, batch_size=64, precision="fp32", per_problem={})
+    assert set(cfg.options()) <= set(inspect.signature(project).parameters)
+    problem = get_problem("tabletop")
+    norm = normalisation_from(problem, small_data["tabletop"])
+    _, p, _ = load_split(problem, small_data["tabletop"], "train")
+    ids = np.arange(3)
+    x = norm.x_from_unit(np.random.default_rng(7).uniform(-1, 1, size=(6, problem.x_dim)))
+    raw = samples_table(problem, x, p[:3], ids, n_samples=2, method="uniform", model_seed=0)
+    table, _ = project_table(
+        problem,
+        norm,
+        raw,
+        dict(zip(ids, p[:3])),
+        {"sample_time_per_sample_s": 0.01},
+        arm="uniform_proj",
+        **cfg.options(),
+    )
+    ref = project(problem, norm, x, np.repeat(p[:3], 2, 0), **cfg.options())
+    np.testing.assert_array_equal(np.stack(table.column("x").to_pylist()), ref.x)
 
 
 @pytest.mark.parametrize(

@@ -225,8 +225,8 @@ class ProjectionParams(_PerProblem):
         0,
         ge=0,
         le=100_000,
-        description="W: a sample whose V did not fall below stall_ratio x its V W steps before "
-        "stops (checked every W steps; 0: only feasibility stops a sample)",
+        description="W: a sample whose V is still above stall_ratio x its V W steps before stops "
+        "(checked every W steps; 0: only feasibility stops a sample)",
     )
     stall_ratio: float = Field(0.5, gt=0, le=1, description="see stall_window")
     per_problem: dict[str, dict[str, Any]] = Field(

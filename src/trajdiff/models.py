@@ -162,14 +162,13 @@ def load_trained(path: Path, problem: Problem, *, use_ema: bool, device="cpu"):
         model = build_model(problem, ModelParams(**state["config"]["model"]))
     try:
         model.load_state_dict(state["ema"] if use_ema else state["model"], assign=True)
-    except RuntimeError as err:  # missing, unexpected or misshapen tensors: torch's first line names them
-        why = str(err).strip().splitlines()[1:2] or [str(err)]
-        raise IncompatibleModelError(
-            f"{path}: its weights do not fit the network of its config ({why[0].strip()})"
-        ) from None
+    except RuntimeError as err:  # missing, unexpected or misshapen tensors: the line after torch's header names them
+        why = (str(err).strip().splitlines()[1:2] or [str(err)])[0].strip()
+        why = why if len(why) <= 200 else why[:200] + " ..."  # another denoiser kind misses every key
+        raise IncompatibleModelError(f"{path}: its weights do not fit the network of its config ({why})") from None
     left = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
-    if left:  # a tensor the file cannot hold (a non-persistent buffer) would stay without data
-        raise IncompatibleModelError(f"{path}: the network has tensors no model file holds: {left[:3]}")
+    if left:  # a code error, not the file's: build_model made a tensor no state dict holds (a non-persistent buffer)
+        raise RuntimeError(f"build_model's network has tensors no model file can hold: {left[:3]}")
     model.to(device).eval()
     schedule = DDPMSchedule(n_steps=state["config"]["model"]["diffusion_steps"]).to(device)
     return model, schedule, Normaliser.from_dict(state["normaliser"]), state["config"]

@@ -15,7 +15,7 @@ from .config import SamplingParams
 from .diffusion.schedule import DDPMSchedule
 from .models import load_trained
 from .problems import FEASIBLE_TOL, Normaliser, Problem, get_problem
-from .projection import project
+from .projection import PRECISIONS, project
 from .sampler import model_samples, uniform_samples
 from .solve import SolverSpec, _init_worker, _solve_chunk
 
@@ -108,8 +108,16 @@ class LoadedModel:
 
     @classmethod
     def load(cls, path, problem: Problem, *, use_ema: bool = True) -> LoadedModel:
-        """models.load_trained of a model file; raises what it raises (a wrong problem, an unsafe file)."""
-        return cls(*load_trained(Path(path), problem, use_ema=use_ema))
+        """models.load_trained of a model file; raises what it raises (a wrong problem, an unsafe file).
+
+        The weights are copied out of the memory-mapped file (about 2 ms): a long-lived model must not change, or
+        crash, when someone overwrites its file in place (`cp new.pt model.pt`).
+        """
+        model, schedule, norm, config = load_trained(Path(path), problem, use_ema=use_ema)
+        with torch.no_grad():
+            for t in [*model.parameters(), *model.buffers()]:
+                t.data = t.data.clone()
+        return cls(model, schedule, norm, config)
 
 
 def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
@@ -179,12 +187,14 @@ def solve_online(
     Returns:
         OnlineResult; its times are wall seconds from the call's start (model loading included).
     Raises:
-        ValueError: project_steps < 0 or project_lr not a positive number.
+        ValueError: project_steps < 0, project_lr not a positive number, or project_precision not fp32 / fp64.
     """
     if project_steps < 0 or not (project_lr > 0 and np.isfinite(project_lr)):
         raise ValueError(
             f"project_steps must be >= 0 and project_lr a positive number, got {project_steps}, {project_lr}"
         )
+    if project_precision not in PRECISIONS:
+        raise ValueError(f"project_precision must be one of {list(PRECISIONS)}, got {project_precision!r}")
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     gen, load_s = torch.Generator().manual_seed(seed), 0.0

@@ -22,7 +22,7 @@ class ProjectionResult:
     Attributes:
         x: projected samples, physical units [M, D].
         violation: V after the projection [M].
-        steps_taken: optimiser steps each sample took before it stopped (feasible or out of steps) [M].
+        steps_taken: optimiser steps each sample took before it stopped (feasible, stalled or out of steps) [M].
         wall_s: wall time of the whole projection.
     """
 

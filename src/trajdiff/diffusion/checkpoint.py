@@ -36,7 +36,7 @@ def load_checkpoint(path, *, map_location="cpu", mmap: bool = False):
 
     Our files hold only dicts, lists, strings, numbers and tensors, so nothing in them may execute code
     when loaded; a file that needs more (a crafted pickle, say) is refused, naming the file. mmap=True maps the
-    file instead of reading it: only the tensors used are read (a model file's EMA weights are a quarter of it).
+    file instead of reading it: only the tensors used are read (a model file's EMA weights are half of it).
     Raises:
         UnsafeModelFileError: the file is not a weights-only torch file.
         ModelFileError: the file is missing, truncated or corrupt.
