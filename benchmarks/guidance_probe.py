@@ -18,16 +18,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
-from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples
-from trajdiff.splits import evaluation_problems
 
 
 def stats(x: np.ndarray, v: np.ndarray) -> dict:
@@ -62,15 +60,7 @@ def main() -> None:
     problem, sp = problem_from(params, args.problem), params.sample_sizes[args.problem]
     n_problems, n_samples = args.n_problems or sp.n_val_problems, args.n_samples or sp.n_val_samples
     lr = args.project_lr or params.projection.lr
-    data = Path("data") / args.problem
-    ids, p = evaluation_problems(
-        problem,
-        pd.read_parquet(data / "problems.parquet"),
-        "val",
-        n_problems,
-        data_seed=params.generate[args.problem].seed,
-        user="guidance_probe",
-    )
+    ids, p = val_problems(params, problem, n_problems, user="guidance_probe")
     pr = np.repeat(p, n_samples, 0)
     settings = [None] + [
         {"last_steps": k, "scale": s, "max_move": m}

@@ -17,15 +17,13 @@ import itertools
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
-from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_sample_pair, noise_stream
-from trajdiff.splits import evaluation_problems
 
 
 def main() -> None:
@@ -43,14 +41,7 @@ def main() -> None:
     set_threads(args.threads)
     problem, sp, cfg = problem_from(params, args.problem), params.sample_sizes[args.problem], params.sampling
     n_problems, n_samples = args.n_problems or sp.n_val_problems, args.n_samples or sp.n_val_samples
-    ids, p = evaluation_problems(
-        problem,
-        pd.read_parquet(Path("data") / args.problem / "problems.parquet"),
-        "val",
-        n_problems,
-        data_seed=params.generate[args.problem].seed,
-        user="precision_probe",
-    )
+    ids, p = val_problems(params, problem, n_problems, user="precision_probe")
     pr = torch.as_tensor(np.repeat(p, n_samples, 0))
     for name in args.models:
         model, schedule, norm, config = load_trained(

@@ -16,15 +16,13 @@ import itertools
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
-from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, noise_stream
-from trajdiff.splits import evaluation_problems
 
 
 def parse_setting(text: str) -> dict:
@@ -49,14 +47,7 @@ def main() -> None:
     params = load_params()
     set_threads(args.threads)
     problem, sp, cfg = problem_from(params, args.problem), params.sample_sizes[args.problem], params.sampling
-    ids, p = evaluation_problems(
-        problem,
-        pd.read_parquet(Path("data") / args.problem / "problems.parquet"),
-        "val",
-        sp.n_val_problems,
-        data_seed=params.generate[args.problem].seed,
-        user="sampler_probe",
-    )
+    ids, p = val_problems(params, problem, sp.n_val_problems, user="sampler_probe")
     pr = torch.as_tensor(np.repeat(p, sp.n_val_samples, 0))
     for name, weights in itertools.product(args.models, args.weights):
         model, schedule, norm, config = load_trained(

@@ -115,27 +115,40 @@ def test_the_compacted_batch_matches_adam_run_on_each_sample_alone(name, small_d
     np.testing.assert_allclose(res.x, ref_x, rtol=1e-9, atol=1e-11)
 
 
+def _uniform_arm(problem, norm, p, *, seeds, rng) -> pa.Table:
+    """Uniform guesses for 3 problems x 2 samples per model seed, one block per seed, as the uniform arm has."""
+    ids = np.arange(3)
+    return pa.concat_tables(
+        [
+            samples_table(
+                problem,
+                norm.x_from_unit(rng.uniform(-1, 1, size=(6, problem.x_dim))),
+                p[:3],
+                ids,
+                n_samples=2,
+                method="uniform",
+                model_seed=seed,
+            )
+            for seed in seeds
+        ]
+    )
+
+
+def _project_uniform_arm(problem, norm, raw, p, **options):
+    """project_table of _uniform_arm's table, the raw sampling timed at 10 ms per sample."""
+    ids = np.arange(3)
+    return project_table(
+        problem, norm, raw, dict(zip(ids, p[:3])), {"sample_time_per_sample_s": 0.01}, arm="uniform_proj", **options
+    )
+
+
 def test_project_table_is_project_on_each_seed_block_with_its_costs(small_data):
     """The sample stage's projected arm: rows in the raw table's order, x = project(x), raw V kept, the costs."""
     problem = get_problem("tabletop")
     norm = normalisation_from(problem, small_data["tabletop"])
     _, p, _ = load_split(problem, small_data["tabletop"], "train")
-    ids, rng = np.arange(3), np.random.default_rng(2)
-    blocks = []  # two model seeds, 3 problems x 2 samples each, as the uniform arm has
-    for seed in (0, 1):
-        x = norm.x_from_unit(rng.uniform(-1, 1, size=(6, problem.x_dim)))
-        blocks.append(samples_table(problem, x, p[:3], ids, n_samples=2, method="uniform", model_seed=seed))
-    raw = pa.concat_tables(blocks)
-    table, metrics = project_table(
-        problem,
-        norm,
-        raw,
-        dict(zip(ids, p[:3])),
-        {"sample_time_per_sample_s": 0.01},
-        arm="uniform_proj",
-        steps=40,
-        lr=0.03,
-    )
+    raw = _uniform_arm(problem, norm, p, seeds=(0, 1), rng=np.random.default_rng(2))
+    table, metrics = _project_uniform_arm(problem, norm, raw, p, steps=40, lr=0.03)
     x0 = np.stack(raw.column("x").to_pylist())
     ref = project(problem, norm, x0, np.repeat(p[:3], 2, 0)[np.tile(np.arange(6), 2)], steps=40, lr=0.03)
     assert table.column("method").to_pylist() == ["uniform_proj"] * 12
@@ -214,19 +227,9 @@ def test_the_params_options_are_project_keywords_and_reach_it_through_project_ta
     problem = get_problem("tabletop")
     norm = normalisation_from(problem, small_data["tabletop"])
     _, p, _ = load_split(problem, small_data["tabletop"], "train")
-    ids = np.arange(3)
-    x = norm.x_from_unit(np.random.default_rng(7).uniform(-1, 1, size=(6, problem.x_dim)))
-    raw = samples_table(problem, x, p[:3], ids, n_samples=2, method="uniform", model_seed=0)
-    table, _ = project_table(
-        problem,
-        norm,
-        raw,
-        dict(zip(ids, p[:3])),
-        {"sample_time_per_sample_s": 0.01},
-        arm="uniform_proj",
-        **cfg.options(),
-    )
-    ref = project(problem, norm, x, np.repeat(p[:3], 2, 0), **cfg.options())
+    raw = _uniform_arm(problem, norm, p, seeds=(0,), rng=np.random.default_rng(7))
+    table, _ = _project_uniform_arm(problem, norm, raw, p, **cfg.options())
+    ref = project(problem, norm, np.stack(raw.column("x").to_pylist()), np.repeat(p[:3], 2, 0), **cfg.options())
     np.testing.assert_array_equal(np.stack(table.column("x").to_pylist()), ref.x)
 
 
