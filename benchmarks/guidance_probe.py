@@ -15,16 +15,19 @@ one run), guidance's extra cost as a ratio, and projection. A probe decides, so 
 import argparse
 import itertools
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+    add_model_probe_args,
+    emit,
+    probe_workspace,
+    val_problems,
+    workspace_model,
+)
 
-from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples
 
 
@@ -42,8 +45,7 @@ def stats(x: np.ndarray, v: np.ndarray) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--problem", default="tabletop")
-    ap.add_argument("--models", nargs="+", default=["constrained-0"], help="model files <arm>-<seed> under models/P")
+    add_model_probe_args(ap, problem="tabletop", threads=1)
     ap.add_argument("--last-steps", nargs="+", type=int, default=[20, 50], help="guided final reverse steps k")
     ap.add_argument("--scale", nargs="+", type=float, default=[1.0], help="move rms in units of the step's sigma")
     ap.add_argument("--max-move", nargs="+", type=float, default=[0.05], help="per-component move bound per step")
@@ -52,12 +54,9 @@ def main() -> None:
     ap.add_argument("--n-problems", type=int, help="val problems (default: sample_sizes.P.n_val_problems)")
     ap.add_argument("--n-samples", type=int, help="samples per problem (default: sample_sizes.P.n_val_samples)")
     ap.add_argument("--seed", type=int, default=0, help="generator seed of the sampling noise")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--out", help="append the JSON lines to this file")
     args = ap.parse_args()
-    params = load_params()
-    set_threads(args.threads)
-    problem, sp = problem_from(params, args.problem), params.sample_sizes[args.problem]
+    params, problem = probe_workspace(args)
+    sp = params.sample_sizes[args.problem]
     n_problems, n_samples = args.n_problems or sp.n_val_problems, args.n_samples or sp.n_val_samples
     lr = args.project_lr or params.projection.lr
     ids, p = val_problems(params, problem, n_problems, user="guidance_probe")
@@ -67,9 +66,7 @@ def main() -> None:
         for k, s, m in itertools.product(args.last_steps, args.scale, args.max_move)
     ]
     for name in args.models:
-        model, schedule, norm, config = load_trained(
-            Path("models") / args.problem / f"{name}.pt", problem, use_ema=params.sampling.use_ema
-        )
+        model, schedule, norm, config = workspace_model(problem, name, use_ema=params.sampling.use_ema)
         raw_x, raw_s = None, None
         for guide in settings:
             t0 = time.perf_counter()

@@ -14,39 +14,36 @@ bf16 matmuls are several times faster. A probe decides, so it reads val only (sp
 
 import argparse
 import itertools
-from pathlib import Path
 
 import numpy as np
 import torch
-from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+    add_model_probe_args,
+    emit,
+    probe_workspace,
+    val_problems,
+    workspace_model,
+)
 
-from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_sample_pair, noise_stream
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--problem", default="tabletop")
-    ap.add_argument("--models", nargs="+", default=["constrained-0"], help="model files <arm>-<seed> under models/P")
+    add_model_probe_args(ap, problem="tabletop", threads=2)
     ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     ap.add_argument("--cfg-weights", nargs="+", type=float, help="CFG weights w (default: sampling.guidance.P)")
     ap.add_argument("--n-problems", type=int, help="val problems (default: sample_sizes.P.n_val_problems)")
     ap.add_argument("--n-samples", type=int, help="samples per problem (default: sample_sizes.P.n_val_samples)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", help="append the JSON lines to this file")
     args = ap.parse_args()
-    params = load_params()
-    set_threads(args.threads)
-    problem, sp, cfg = problem_from(params, args.problem), params.sample_sizes[args.problem], params.sampling
+    params, problem = probe_workspace(args)
+    sp, cfg = params.sample_sizes[args.problem], params.sampling
     n_problems, n_samples = args.n_problems or sp.n_val_problems, args.n_samples or sp.n_val_samples
     ids, p = val_problems(params, problem, n_problems, user="precision_probe")
     pr = torch.as_tensor(np.repeat(p, n_samples, 0))
     for name in args.models:
-        model, schedule, norm, config = load_trained(
-            Path("models") / args.problem / f"{name}.pt", problem, use_ema=cfg.use_ema
-        )
+        model, schedule, norm, config = workspace_model(problem, name, use_ema=cfg.use_ema)
         seed, fp32_s = int(name.rsplit("-", 1)[1]), {}  # fp32_s[w]: fp32's time per sample at w
         for w, precision in itertools.product(args.cfg_weights or [cfg.guidance[args.problem]], args.precisions):
             x, x_guided, per_sample, extra = model_sample_pair(

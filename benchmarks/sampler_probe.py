@@ -13,15 +13,18 @@ sample, measured in one run. Raw samples only: no guidance, no projection. A pro
 
 import argparse
 import itertools
-from pathlib import Path
 
 import numpy as np
 import torch
-from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
+    add_model_probe_args,
+    emit,
+    probe_workspace,
+    val_problems,
+    workspace_model,
+)
 
-from trajdiff.models import load_trained
 from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, noise_stream
 
 
@@ -37,22 +40,16 @@ def parse_setting(text: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--problem", default="twocar")
-    ap.add_argument("--models", nargs="+", default=["constrained-0"], help="model files <arm>-<seed> under models/P")
+    add_model_probe_args(ap, problem="twocar", threads=2)
     ap.add_argument("--settings", nargs="+", type=parse_setting, default=[{"sampler": "ddpm"}])
     ap.add_argument("--weights", nargs="+", choices=["ema", "raw"], default=["ema"], help="EMA or raw weights")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", help="append the JSON lines to this file")
     args = ap.parse_args()
-    params = load_params()
-    set_threads(args.threads)
-    problem, sp, cfg = problem_from(params, args.problem), params.sample_sizes[args.problem], params.sampling
+    params, problem = probe_workspace(args)
+    sp, cfg = params.sample_sizes[args.problem], params.sampling
     ids, p = val_problems(params, problem, sp.n_val_problems, user="sampler_probe")
     pr = torch.as_tensor(np.repeat(p, sp.n_val_samples, 0))
     for name, weights in itertools.product(args.models, args.weights):
-        model, schedule, norm, config = load_trained(
-            Path("models") / args.problem / f"{name}.pt", problem, use_ema=weights == "ema"
-        )
+        model, schedule, norm, config = workspace_model(problem, name, use_ema=weights == "ema")
         seed = int(name.rsplit("-", 1)[1])
         for setting in args.settings:
             x, per_sample = model_samples(

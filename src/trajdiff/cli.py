@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .config import PROFILES, ParamsError, write_profile
+from .config import PROFILES, PROJECTION_PRECISIONS, ParamsError, write_profile
 
 logger = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     )
     s.add_argument(
         "--project-precision",
-        choices=["fp32", "fp64"],
+        choices=PROJECTION_PRECISIONS,
         default="fp32",
         help="projection arithmetic (the pipeline: fp32)",
     )

@@ -212,13 +212,16 @@ class SamplingParams(_Strict):
     precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
 
 
+PROJECTION_PRECISIONS = ("fp64", "fp32")  # the arithmetic of the projection's Adam steps
+
+
 class ProjectionParams(_PerProblem):
     """Sampling-time terminal projection (the *_proj arms): Adam on V in the normalised box, per sample."""
 
     steps: int = Field(ge=0, le=100_000, description="Adam steps at most (0: the samples unchanged)")
     lr: float = Field(gt=0, lt=10, description="Adam step size in the normalised space (the box [-1, 1] by default)")
     batch_size: int = Field(ge=1, description="samples optimised together (memory only, not results)")
-    precision: Literal["fp64", "fp32"] = Field(
+    precision: Literal[PROJECTION_PRECISIONS] = Field(
         "fp64", description="arithmetic of the Adam steps (x and V of the result are float64 either way)"
     )
     stall_window: int = Field(
@@ -234,8 +237,8 @@ class ProjectionParams(_PerProblem):
     )
 
     def options(self) -> dict:
-        """The keyword arguments of projection.project() these params set."""
-        return self.model_dump(include={"steps", "lr", "batch_size", "precision", "stall_window", "stall_ratio"})
+        """The keyword arguments of projection.project() these params set: every key but per_problem."""
+        return self.model_dump(exclude={"per_problem"})
 
 
 class EvaluateParams(_Strict):

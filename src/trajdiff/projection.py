@@ -9,10 +9,11 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from .config import PROJECTION_PRECISIONS
 from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .sampler import samples_table
 
-PRECISIONS = {"fp64": torch.float64, "fp32": torch.float32}  # the arithmetic of the Adam steps
+PRECISIONS = dict(zip(PROJECTION_PRECISIONS, (torch.float64, torch.float32)))  # config name -> torch dtype
 
 
 @dataclass(frozen=True)
