@@ -4,7 +4,7 @@ problems: [tabletop, twocar]
 variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); uniform is always sampled
 seeds: [0, 1, 2]
 runtime: {threads: 2, device: auto, train_workers: 2}   # torch threads of every stage; device auto = CUDA when
-                              # present; the train stage trains 2 models at once, 1 thread each (1.25-1.32x the
+                              # present; the train stage trains 2 models at once, 1 thread each (1.45-1.63x the
                               # throughput of one model on 2 threads on this 2-CPU machine: README)
 
 problem:                      # the problem definitions (spec §2, §3)
