@@ -93,12 +93,13 @@ stages:
         - metrics/register/${item}.json:   # per model: name, version, alias, run
             cache: false
 
-  sample:                     # both splits (val decides recipes, test is reported: spec §6); per split the raw arm,
-    matrix:                   # its guided arm (same pass) and the projection of each (the <arm>_proj arms)
-      problem: ${problems}
+  sample:                     # one split each (val decides recipes, test is reported: spec §6): the raw arm, its
+    matrix:                   # guided arm (same pass) and the projection of each (the <arm>_proj arms); a val-only
+      problem: ${problems}    # sweep (dvc exp run ... evaluate@P-val) never runs the -test stages
       variant: ${variants}
       seed: ${seeds}
-    cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed}
+      split: [val, test]
+    cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed} --split ${item.split}
     deps:
       - stages/sample.py
       - src/trajdiff/sampler.py
@@ -132,66 +133,49 @@ stages:
       - problem.${item.problem}
       - runtime
     outs:
-      - samples/val/${item.problem}/${item.variant}-${item.seed}.parquet
-      - metrics/sample/val/${item.problem}/${item.variant}-${item.seed}.json:
+      - samples/${item.split}/${item.problem}/${item.variant}-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}-${item.seed}.json:
           cache: false
-      - samples/val/${item.problem}/${item.variant}_guided-${item.seed}.parquet
-      - metrics/sample/val/${item.problem}/${item.variant}_guided-${item.seed}.json:
+      - samples/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided-${item.seed}.json:
           cache: false
-      - samples/val/${item.problem}/${item.variant}_proj-${item.seed}.parquet
-      - metrics/sample/val/${item.problem}/${item.variant}_proj-${item.seed}.json:
+      - samples/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_proj-${item.seed}.json:
           cache: false
-      - samples/val/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
-      - metrics/sample/val/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
-          cache: false
-      - samples/test/${item.problem}/${item.variant}-${item.seed}.parquet
-      - metrics/sample/test/${item.problem}/${item.variant}-${item.seed}.json:
-          cache: false
-      - samples/test/${item.problem}/${item.variant}_guided-${item.seed}.parquet
-      - metrics/sample/test/${item.problem}/${item.variant}_guided-${item.seed}.json:
-          cache: false
-      - samples/test/${item.problem}/${item.variant}_proj-${item.seed}.parquet
-      - metrics/sample/test/${item.problem}/${item.variant}_proj-${item.seed}.json:
-          cache: false
-      - samples/test/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
-      - metrics/sample/test/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
+      - samples/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.parquet
+      - metrics/sample/${item.split}/${item.problem}/${item.variant}_guided_proj-${item.seed}.json:
           cache: false
 
-  sample_uniform:             # the uniform baseline and its projection (uniform_proj), both splits
-    foreach: ${problems}
-    do:
-      cmd: python stages/sample.py --problem ${item} --method uniform
-      deps:
-        - stages/sample.py
-        - src/trajdiff/sampler.py
-        - src/trajdiff/projection.py
-        - src/trajdiff/splits.py
-        - src/trajdiff/arms.py
-        - src/trajdiff/models.py            # load_normaliser
-        - src/trajdiff/problems
-        - data/${item}/problems.parquet
-        - data/${item}/normalisation.json
-      params:
-        - sampling.seed
-        - seeds
-        - projection
-        - sample_sizes.${item}
-        - generate.${item}.seed
-        - problem.${item}
-        - runtime
-      outs:
-        - samples/val/${item}/uniform.parquet
-        - metrics/sample/val/${item}/uniform.json:
-            cache: false
-        - samples/val/${item}/uniform_proj.parquet
-        - metrics/sample/val/${item}/uniform_proj.json:
-            cache: false
-        - samples/test/${item}/uniform.parquet
-        - metrics/sample/test/${item}/uniform.json:
-            cache: false
-        - samples/test/${item}/uniform_proj.parquet
-        - metrics/sample/test/${item}/uniform_proj.json:
-            cache: false
+  sample_uniform:             # the uniform baseline and its projection (uniform_proj), one split each
+    matrix:
+      problem: ${problems}
+      split: [val, test]
+    cmd: python stages/sample.py --problem ${item.problem} --method uniform --split ${item.split}
+    deps:
+      - stages/sample.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/projection.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/arms.py
+      - src/trajdiff/models.py            # load_normaliser
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/normalisation.json
+    params:
+      - sampling.seed
+      - seeds
+      - projection
+      - sample_sizes.${item.problem}
+      - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
+    outs:
+      - samples/${item.split}/${item.problem}/uniform.parquet
+      - metrics/sample/${item.split}/${item.problem}/uniform.json:
+          cache: false
+      - samples/${item.split}/${item.problem}/uniform_proj.parquet
+      - metrics/sample/${item.split}/${item.problem}/uniform_proj.json:
+          cache: false
 
   warmstart:                  # Table 2: test problems, all methods' solves interleaved
     foreach: ${problems}
@@ -254,6 +238,7 @@ stages:
       - stages/report.py
       - src/trajdiff/arms.py
       - src/trajdiff/report.py
+      - src/trajdiff/headline.py    # the headline block of reports/report.md
       - src/trajdiff/report_sampling.py
       - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py

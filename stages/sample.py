@@ -1,7 +1,8 @@
-"""DVC stage `sample`: candidate solutions for the unseen val and test problems, from a model or uniform.
+"""DVC stage `sample`: candidate solutions for the unseen val or test problems, from a model or uniform.
 
-One process per model (or for uniform) draws both splits: the raw arm, its guided arm (a model's, from the same
-pass) and the projection of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
+One process per model (or for uniform) and split (sample@<problem>-<variant>-<seed>-<split>,
+sample_uniform@<problem>-<split>): the raw arm, its guided arm (a model's, from the same pass) and the projection
+of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
 """
 
 import argparse
@@ -11,7 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from trajdiff.arms import ARMS, guided, refined
-from trajdiff.io import read_parquet, write_json, write_parquet
+from trajdiff.io import DataError, read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project_table
@@ -29,35 +30,57 @@ def main() -> None:
         "--method", required=True, choices=[a for a, arm in ARMS.items() if arm.source in ("model", "uniform")]
     )
     ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for an arm without a model)")
+    ap.add_argument("--split", required=True, choices=EVAL_SPLITS, help="the split to sample (one stage each)")
     args = ap.parse_args()
     params = load_params()
     dev, trained = set_up(params), ARMS[args.method].trained
     problem = problem_from(params, args.problem)
     seed = args.seed if trained else 0
     name = f"{args.method}-{seed}" if trained else args.method
+    # every input is read and checked before anything is written: a bad file stops the stage with one line
+    data = Path("data") / problem.name
+    problems = read_parquet(data / "problems.parquet", required=problem_columns(problem))
+    ids, p = split_problems(params, problem, problems, args.split)
+    norm = load_normaliser(data, problem)
     model = None
     if trained:
-        model = load_trained(
-            Path("models") / args.problem / f"{name}.pt", problem, use_ema=params.sampling.use_ema, device=dev
+        path = Path("models") / problem.name / f"{name}.pt"
+        model = load_trained(path, problem, use_ema=params.sampling.use_ema, device=dev)
+    sample_split(params, problem, args.method, seed, name, args.split, dev, model, (ids, p), norm)
+
+
+def problem_columns(problem) -> list[str]:
+    """The columns of problems.parquet that hold this problem's parameters (Problem.param_columns)."""
+    return list(problem.param_columns(np.zeros((0, problem.param_dim))))
+
+
+def split_problems(params, problem, problems, split: str) -> tuple[np.ndarray, np.ndarray]:
+    """The split's unseen problems (ids, p); DataError naming problems.parquet when it cannot give them."""
+    n_problems, _ = params.sample_sizes[problem.name].for_split(split)
+    try:
+        return evaluation_problems(
+            problem, problems, split, n_problems, data_seed=params.generate[problem.name].seed, user="sample"
         )
-    for split in EVAL_SPLITS:
-        sample_split(params, problem, args.method, seed, name, split, dev, model)
+    except (ValueError, KeyError, TypeError) as err:
+        if isinstance(err, DataError):
+            raise
+        raise DataError(f"{Path('data') / problem.name / 'problems.parquet'}: {err}") from None
 
 
-def sample_split(params, problem, method, seed, name, split, dev, model) -> None:
-    """One split: the raw (and guided) samples, then their projections, each arm with its own MLflow run."""
+def sample_split(params, problem, method, seed, name, split, dev, model, instances, norm) -> None:
+    """One split: the raw (and guided) samples, then their projections, each arm with its own MLflow run.
+
+    Each split draws from its own noise stream (sampler.noise_stream(sampling.seed, seed, split)), so its samples
+    do not depend on whether the other split was sampled, before or at all.
+    Args:
+        instances: (ids, p) of the split's problems (split_problems); norm: the data's normaliser (a model arm
+            uses the one saved in its model file).
+    """
     cfg, sp, trained = params.sampling, params.sample_sizes[problem.name], ARMS[method].trained
     n_problems, n_samples = sp.for_split(split)
     data, out = Path("data") / problem.name, Path("samples") / split / problem.name
     timing_dir = Path("metrics/sample") / split / problem.name
-    ids, p = evaluation_problems(
-        problem,
-        read_parquet(data / "problems.parquet"),
-        split,
-        n_problems,
-        data_seed=params.generate[problem.name].seed,
-        user="sample",
-    )
+    ids, p = instances
     stream = lambda s: noise_stream(cfg.seed, s, split)  # noqa: E731
     stage_params = {
         "sampling": cfg.model_dump(),
@@ -78,7 +101,6 @@ def sample_split(params, problem, method, seed, name, split, dev, model) -> None
     ) as run:
         run.set_tags({"split": split})
         if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
-            norm = load_normaliser(data, problem)
             tables = [
                 samples_table(
                     problem,
@@ -93,7 +115,7 @@ def sample_split(params, problem, method, seed, name, split, dev, model) -> None
             ]
             table, per_sample = pa.concat_tables(tables), 0.0
         else:
-            net, schedule, norm, config = model
+            net, schedule, norm, config = model  # the model's own normaliser
             x, x_guided, per_sample, extra = model_sample_pair(  # the raw and the guided arm from one pass
                 problem,
                 net,

@@ -16,9 +16,12 @@ STAGES = (
     "gt_violation@tabletop",
     "train@tabletop",
     "register@tabletop",
-    "sample@tabletop-constrained-0",
-    "sample@tabletop-vanilla-0",
-    "sample_uniform@tabletop",
+    "sample@tabletop-constrained-0-val",
+    "sample@tabletop-constrained-0-test",
+    "sample@tabletop-vanilla-0-val",
+    "sample@tabletop-vanilla-0-test",
+    "sample_uniform@tabletop-val",
+    "sample_uniform@tabletop-test",
     "evaluate@tabletop-val",
     "evaluate@tabletop-test",
     "warmstart@tabletop",
@@ -105,8 +108,9 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     # the vanilla model is written again from its finished checkpoint, bit for bit, so nothing downstream of it reruns
     assert "tabletop/vanilla-0: its finished checkpoint matches params, data and code: reused" in log
     assert "tabletop/constrained-0: its finished checkpoint" not in log
-    assert "Running stage 'sample@tabletop-vanilla-0'" not in log
-    assert "Running stage 'sample@tabletop-constrained-0'" in log
+    assert "Running stage 'sample@tabletop-vanilla-0-" not in log
+    assert "Running stage 'sample@tabletop-constrained-0-val'" in log
+    assert "Running stage 'sample@tabletop-constrained-0-test'" in log
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
     assert "lam1" in show
     metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]

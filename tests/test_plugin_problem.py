@@ -89,12 +89,13 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
         "generate@dint",
         "gt_violation@dint",
         "train@dint",
-        "sample@dint-constrained-0",
-        "sample@dint-vanilla-0",
-        "sample_uniform@dint",
+        "sample@dint-constrained-0-val",
+        "sample@dint-vanilla-0-val",
+        "sample_uniform@dint-val",
         "evaluate@dint-val",
     ):
         assert f"Running stage '{stage}'" in log
+    assert "-test'" not in log  # the val evaluation runs no test stage
     t1 = json.loads((proj / "tables/val/dint/table1.json").read_text())["table1"]
     raw_arms = {"constrained", "vanilla", "uniform"}
     assert set(t1) == raw_arms | {

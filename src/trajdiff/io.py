@@ -1,10 +1,15 @@
-"""Atomic writers (every output goes to a temporary name first, then is renamed into place) and checked readers."""
+"""Atomic writers (every output goes to a temporary name first, then is renamed into place) and checked readers.
+
+A bad input file (missing, corrupt, or of the wrong shape) raises InputError; its message names the file and the
+DVC stage that writes it (`producer`), so a stage script stops with one line that says what to re-run.
+"""
 
 from __future__ import annotations
 
 import io as _io
 import json
 import os
+import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -12,41 +17,121 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+# The columns the stage that writes each Parquet file puts in it, by file name (a reader checks them: a missing or
+# renamed column is named at once, not as a KeyError or AttributeError deep inside the stage).
+SAMPLE_COLUMNS = ("problem_id", "method", "model_seed", "sample_idx", "x", "violation")
+COLUMNS = {
+    "problems.parquet": ("problem_id", "split", "obstacles"),
+    "solutions.parquet": ("problem_id", "x"),
+    "attempts.parquet": ("problem_id", "success", "violation", "objective"),
+    "curve.parquet": ("t", "mean"),
+}
+
+_OUTPUT = re.compile(r"(?<![\w.-])((?:data|gt|models|samples|tables|metrics|checkpoints)/[\w./-]*[\w])")
+_SAMPLE = re.compile(r"(?:^|/)(?:metrics/sample|samples)/(val|test)/([\w]+)/([a-z_]+?)(?:-(\d+))?\.(?:parquet|json)$")
+
+
+def producer(path: str | Path) -> str | None:
+    """The DVC stage that writes a project path (e.g. data/tabletop/problems.parquet -> generate@tabletop), or None.
+
+    Sample files name their own stage: samples/<split>/<problem>/<variant>[_guided][_proj]-<seed>.parquet ->
+    sample@<problem>-<variant>-<seed>-<split>, and uniform[_proj].parquet -> sample_uniform@<problem>-<split>.
+    """
+    p = Path(path).as_posix()
+    if m := _SAMPLE.search(p):
+        split, problem, arm, seed = m.groups()
+        base = arm.removesuffix("_proj").removesuffix("_guided")
+        return f"sample@{problem}-{base}-{seed}-{split}" if seed else f"sample_uniform@{problem}-{split}"
+    for pattern, stage in (
+        (r"(?:^|/)data/(\w+)(?:/|$)", "generate@{}"),
+        (r"(?:^|/)gt/(\w+)(?:/|$)", "gt_violation@{}"),
+        (r"(?:^|/)(?:models|checkpoints)/(\w+)(?:/|$)", "train@{}"),
+        (r"(?:^|/)tables/test/(\w+)/warmstart\.parquet$", "warmstart@{}"),
+    ):
+        if m := re.search(pattern, p):
+            return stage.format(m.group(1))
+    if m := re.search(r"(?:^|/)tables/(val|test)/(\w+)(?:/|$)", p):
+        return f"evaluate@{m.group(2)}-{m.group(1)}"
+    return None
+
+
+def rerun_hint(path: str | Path) -> str:
+    """'re-run its stage: dvc repro <stage>' for a project output (plain 'dvc repro' when no stage is known)."""
+    stage = producer(path)
+    return f"re-run its stage: dvc repro {stage}" if stage else "re-run the stage that writes it: dvc repro"
+
 
 class InputError(ValueError):
-    """A bad input file (missing, corrupt, or not what the stage that writes it writes); the message names it."""
+    """A bad input file (missing, corrupt, or not what the stage that writes it writes); the message names it.
+
+    When the message names a project output (data/..., models/..., samples/...) and no stage to re-run, str()
+    adds the stage that writes the first such path (producer), so every reader's message says what to do.
+    """
+
+    def __str__(self) -> str:
+        msg = super().__str__()
+        if "dvc repro" in msg or "\n" in msg:
+            return msg
+        m = _OUTPUT.search(msg)
+        return f"{msg} ({rerun_hint(m.group(1))})" if m and producer(m.group(1)) else msg
 
 
 class DataError(InputError):
     """A data file that does not hold what the generate stage writes (columns, dimensions, finite numbers)."""
 
 
-def read_parquet(path: str | Path, columns=None, *, exclude=()):
-    """pandas.read_parquet (without the `exclude` columns), raising DataError that names the file when it is missing
-    or not readable Parquet."""
+def expected_columns(path: str | Path) -> tuple[str, ...]:
+    """The columns a Parquet output must hold, by its name and place (COLUMNS; SAMPLE_COLUMNS under samples/)."""
+    path = Path(path)
+    if "samples" in path.parts:
+        return SAMPLE_COLUMNS
+    return COLUMNS.get(path.name, ())
+
+
+def check_columns(path: str | Path, names, required) -> None:
+    """Raise DataError naming the file, the missing columns and those it holds, unless every required one is there."""
+    missing = [c for c in required if c not in names]
+    if missing:
+        raise DataError(f"{path}: lacks columns {missing} (it holds {list(names)}); {rerun_hint(path)}")
+
+
+def read_parquet(path: str | Path, columns=None, *, exclude=(), required=()):
+    """pandas.read_parquet (without the `exclude` columns), raising DataError that names the file and its stage.
+
+    Args:
+        required: columns the caller needs, besides those the file's writer always writes (expected_columns).
+    Raises:
+        DataError: the file is missing, not readable Parquet (truncated, overwritten, corrupt pages), or lacks a
+            column: the message names it and the stage to re-run.
+    """
     import pandas as pd
 
     path = Path(path)
     if not path.exists():
-        raise DataError(f"{path} not found (run the stage that writes it: dvc repro)")
+        raise DataError(f"{path} not found ({rerun_hint(path)})")
     try:
+        names = pq.read_schema(path).names
+        check_columns(path, names, (*expected_columns(path), *required))
         if exclude:
-            columns = [c for c in (columns or pq.read_schema(path).names) if c not in exclude]
+            columns = [c for c in (columns or names) if c not in exclude]
         return pd.read_parquet(path, columns=columns)
-    except (OSError, ValueError, pa.ArrowException) as err:
+    except (OSError, ValueError, EOFError, pa.ArrowException) as err:
+        if isinstance(err, DataError):
+            raise
         why = str(err).replace(f"Could not open Parquet input source '{path}': ", "")  # pyarrow names it too
-        raise DataError(f"{path}: not a readable Parquet file ({why})") from None
+        why = (why.splitlines() or [type(err).__name__])[0]
+        raise DataError(f"{path}: not a readable Parquet file ({why}); {rerun_hint(path)}") from None
 
 
 def read_json(path: str | Path):
-    """json.loads of a file, raising DataError that names the file when it is missing or not valid JSON."""
+    """json.loads of a file, raising DataError that names the file and its stage when it is missing or not JSON."""
     path = Path(path)
     if not path.exists():
-        raise DataError(f"{path} not found (run the stage that writes it: dvc repro)")
+        raise DataError(f"{path} not found ({rerun_hint(path)})")
     try:
         return json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DataError(f"{path}: not valid JSON ({err})") from None
+        raise DataError(f"{path}: not valid JSON ({err}); {rerun_hint(path)}") from None
 
 
 @contextmanager
