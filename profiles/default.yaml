@@ -1,17 +1,18 @@
-# The `default` profile (a laptop, 2 CPUs): the base every other profile overrides.
+# The `default` profile (a laptop, 2 CPUs): the base every other profile overrides. Why each value:
+# docs/decisions.md
 profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); uniform is always sampled
 seeds: [0, 1, 2]
 runtime: {threads: 2, device: auto, train_workers: 2}   # torch threads of every stage; device auto = CUDA when
-                              # present; the train stage trains 2 models at once, 1 thread each (1.45-1.63x the
-                              # throughput of one model on 2 threads on this 2-CPU machine: README)
+                              # present; train_workers: models the train stage trains at once, 1 thread each
+                              # (docs/decisions.md#train-workers)
 
 problem:                      # the problem definitions (spec §2, §3)
   tabletop: {n_steps: 80, radius_range: [0.3, 1.0]}
   twocar: {n_steps: 40, radius_range: [0.5, 1.5]}
 
-generate:                     # instances per split and random starts per instance
+generate:                     # instances per split and random starts per instance (docs/decisions.md#data-sizes)
   tabletop: {n_train: 1000, n_val: 60, n_test: 200, starts: 6, test_starts: 4, seed: 0, dedupe_tol: 1.0e-3, max_iter: 500}
   twocar: {n_train: 700, n_val: 50, n_test: 200, starts: 5, test_starts: 4, seed: 0, dedupe_tol: 1.0e-3, max_iter: 500}
 
@@ -19,7 +20,7 @@ solver: {method: ipopt, workers: 2}
 
 gt_violation: {n_points: 128, n_draws: 20, seed: 0}
 
-model:
+model:                        # docs/decisions.md#model-and-epochs
   denoiser: mlp               # unet = the paper's 1-D U-Net; mlp = spec §5b's residual MLP
   prediction: v               # eps = the paper; v wins at laptop budgets (spec §5b)
   diffusion_steps: 500
@@ -34,7 +35,8 @@ train:
   epochs: 220
   batch_size: 256
   lr: 1.0e-3
-  lr_schedule: cosine          # constant | cosine (decay to lr_min_ratio * lr after warmup_steps)
+  lr_schedule: cosine          # constant | cosine (decay to lr_min_ratio * lr after warmup_steps):
+                               # docs/decisions.md#lr-schedule
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
@@ -45,14 +47,15 @@ train:
   log_every: 25
   val_every: 20
   checkpoint_every_epochs: 20
-  per_problem:                # overrides for one problem; two-car: bf16 (it passed the val rule on the two-car)
+  per_problem:                # overrides for one problem; two-car: docs/decisions.md#two-car-training
     twocar: {epochs: 500, precision: bf16}   # and 2.3x the epochs: what the 60-min budget leaves (README)
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
   constrained:
     lam: 0.1                  # lambda of the hybrid loss
-    mu_mode: per_sample       # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]
+    mu_mode: per_sample       # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]:
+                              # docs/decisions.md#mu_gt-per-sample
     mu_draws: 8               # draws per training row for per_sample
     mu_floor: 1.0e-3          # mu_GT is floored here; the fraction of rows where it binds is logged
     vio_variance: beta        # noise of the one-step reverse sample: beta (paper) or posterior (code)
@@ -61,10 +64,10 @@ loss:                         # per trained arm: vanilla has no options; constra
     guide_rescale: 0.7
 
 sampling:                     # guidance = the CFG weight w, per problem (a sweep of one leaves the other cached)
-  guidance: {tabletop: 4.0, twocar: 0.0}   # twocar: w = 0 beat w = 0.5, 1, 2 and 4 on val (README: How the recipe was decided)
+  guidance: {tabletop: 4.0, twocar: 0.0}   # docs/decisions.md#cfg-weight
   violation_guidance:         # the *_guided arms: grad-V guidance of the last reverse steps, in the same pass;
-    tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}   # chosen on val (README: violation guidance):
-    twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}     # the highest raw feasible ratio of the grid
+    tabletop: {last_steps: 50, scale: 1.0, max_move: 0.05}   # k last steps, scale s (x sigma_t), max move per
+    twocar: {last_steps: 50, scale: 0.5, max_move: 0.05}     # component: docs/decisions.md#violation-guidance
   rescale: 0.0
   sampler: ddpm
   ddim_steps: 50
@@ -72,29 +75,29 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   batch_size: 2000
   seed: 0
   precision: bf16             # bf16 autocast of the denoiser: 0.37x fp32's time per sample on this CPU (AMX), and
-                              # on val (12 models) the same Table 1 numbers within seed spread (README: sampling)
+                              # on val the same Table 1 numbers within seed spread: docs/decisions.md#bf16-sampling
 
 projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
-  steps: 300                  # chosen on val (3 seeds): constrained_proj 951 permille tabletop, 1000 two-car
-  per_problem:                # two-car: 200 steps, val 999 / 999 / 1000 permille (100: 998 / 998 / 997) at 0.11-0.14x
-    twocar: {steps: 200}       # the bf16 sampling (session 9's compacting projection; README, How the recipe was decided)
+  steps: 300                  # Adam steps on V at most, per sample: docs/decisions.md#projection-steps
+  per_problem:                # overrides for one problem
+    twocar: {steps: 200}       # docs/decisions.md#two-car-projection-steps
   lr: 0.03
   batch_size: 8192
   precision: fp32             # fp32 Adam steps: on val (3 seeds) the same feasible ratios within 2 permille per arm,
-                              # at 0.69-0.81x (tabletop) and 0.54-0.65x (two-car) the fp64 cost (README,
-                              # How the recipe was decided)
-  stall_window: 0             # no stall stop: at W = 50 uniform_proj lost 12 / 4 permille on val (tabletop / two-car)
+                              # at 0.54-0.81x the fp64 cost: docs/decisions.md#fp32-projection-and-stall-stop
+  stall_window: 0             # W > 0 stops a sample whose V stays above stall_ratio x its V W steps before; 0 =
+                              # off (docs/decisions.md#fp32-projection-and-stall-stop)
   stall_ratio: 0.5
 
 sample_sizes:                 # Table 1 on test; the same statistics on val problems decide recipes
+                              # (docs/decisions.md#evaluation-sizes)
   tabletop: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
   twocar: {n_test_problems: 200, n_samples: 10, n_val_problems: 200, n_val_samples: 5}
 
 evaluate: {bootstrap: 2000, seed: 0, candidates_k: [1, 5, 10]}
 
 warmstart:                    # Table 2: test problems x samples per seed, all methods' solves interleaved
-  # the arms of the 2 x 2 design of the chosen sampling-time method (the projection) and the paper's three; the
-  # guided arms stay in Table 1 (their solves would cost 4 of the 10 minutes of this stage)
+  # arms: the paper's three and the projection's 2 x 2 design (docs/decisions.md#table-2-arms)
   tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform,
       constrained_proj, vanilla_proj, uniform_proj]}
   twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}

@@ -1,4 +1,5 @@
 # The `paper` profile: the paper's full sizes (a GPU and many cores). Overrides default.yaml.
+# Why each value: docs/decisions.md#the-paper-profile
 generate:
   tabletop: {n_train: 2700, n_val: 100, n_test: 200, starts: 100, test_starts: 20}
   twocar: {n_train: 3000, n_val: 100, n_test: 500, starts: 100, test_starts: 20}
@@ -15,4 +16,4 @@ warmstart:                      # the paper used 20 problems; ours >= 100 (spec 
   twocar: {n_problems: 100, n_samples: 10, arms: null}
 sampling: {guidance: {tabletop: 4.0, twocar: 4.0}, precision: fp32}   # the paper's w for both problems; fp32 as the paper
 loss:
-  constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5 default); default.yaml uses per_sample
+  constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5)
