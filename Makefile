@@ -35,3 +35,7 @@ ui: setup  ## the MLflow UI over the project's store
 bench: setup
 	$(BIN)/python benchmarks/solve_speed.py
 	$(BIN)/python benchmarks/train_step.py
+
+.PHONY: readme
+readme: setup  ## rewrite the README's headline tables from reports/summary.json
+	$(BIN)/python -m trajdiff.headline --readme README.md

@@ -10,6 +10,7 @@ from trajdiff.arms import ARMS, PRIMARY, REFINED_PRIMARY, guided, ordered, prese
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
+from trajdiff.headline import with_headline
 from trajdiff.io import write_bytes_atomic, write_json
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
@@ -224,6 +225,7 @@ def main() -> None:
         md = render_markdown(
             summary, summary["claims"], problems=problems, figures=rel, solver=params.solver.method, extra=extra
         )
+        md = with_headline(md, summary)  # the README's headline tables, from the same summary
         write_bytes_atomic(md.encode(), out / "report.md")
         run.log_metrics(headline(summary, problems))
         run.set_tags({f"claim.{p}.{k}": c["verdict"] for p in problems for k, c in summary["claims"][p].items()})

@@ -405,8 +405,8 @@ def render_markdown(
         "## How the recipe was decided: the validation numbers",
         "",
         "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "
-        "numbers above are reported once, never used to choose. The README's *How the recipe was decided* "
-        "lists the sweeps behind each param; this run's val numbers:",
+        "numbers above are reported once, never used to choose. `docs/decisions.md` lists the sweeps behind "
+        "each param; this run's val numbers:",
         "",
         markdown_val(summary.get("val", {}), problems),
         "",

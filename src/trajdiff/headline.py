@@ -1,0 +1,198 @@
+"""The README's headline tables (Table 1, Table 2, the terminal projection), rendered from reports/summary.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .logs import setup_logging
+from .report import paper_table
+
+logger = logging.getLogger(__name__)
+
+START, END = "<!-- headline:start -->", "<!-- headline:end -->"
+PAPER_ARMS = ("constrained", "vanilla", "uniform")
+PROJ_ARMS = ("constrained_proj", "vanilla_proj", "uniform_proj")
+
+
+def _f(x, digits: int = 2, sign: bool = False, scale: float = 1.0) -> str:
+    """x * scale with fixed decimals ('—' when missing); sign=True prints a leading + for positive values."""
+    if x is None:
+        return "—"
+    return f"{x * scale:+.{digits}f}" if sign else f"{x * scale:.{digits}f}"
+
+
+def _ci(b: dict | None, digits: int, scale: float = 1.0) -> str:
+    """'Δ [lo, hi]' of a bootstrap entry (estimate, lo, hi), each times scale; '—' when missing."""
+    if not b:
+        return "—"
+    est, lo, hi = (_f(b[k], digits, sign=True, scale=scale) for k in ("estimate", "lo", "hi"))
+    return f"{est} [{lo}, {hi}]"
+
+
+def _paper(problem: str, which: int, arm: str, keys: tuple[str, ...], digits: int) -> str:
+    """The paper's number(s) in parentheses ('a ± b' for two keys), or '' when the paper has none."""
+    d = paper_table(problem, which).get(arm, {})
+    return f" ({' ± '.join(_f(d[k], digits) for k in keys)})" if all(k in d for k in keys) else ""
+
+
+def _table1(summary: dict, problems: list[str]) -> list[str]:
+    rows = ["| test | arm | mean V ± std (paper) | V q25 (paper) | feasible ‰ (paper) |", "|---|---|---|---|---|"]
+    for p in problems:
+        for a in [a for a in PAPER_ARMS if a in summary[p]]:
+            t = summary[p][a]["table1"] or {}
+            rows.append(
+                f"| {p} | {a} | {_f(t.get('mean'))} ± {_f(t.get('std'))}{_paper(p, 1, a, ('mean', 'std'), 2)} | "
+                f"{_f(t.get('q25'), 3)}{_paper(p, 1, a, ('q25',), 2)} | "
+                f"{_f(t.get('feasible_permille'), 1)}{_paper(p, 1, a, ('feasible_permille',), 1)} |"
+            )
+        b, pairs = summary["bootstrap"][p], summary["seed_pairs"][p]
+        wins = {k: f", {pairs[k]['wins']}/{pairs[k]['pairs']} seed pairs" for k in ("q25", "feasible_permille")}
+        rows.append(
+            f"| {p} | Δ constrained − vanilla, 95 % CI | | {_ci(b['q25'], 2)}{wins['q25']} | "
+            f"{_ci(b['feasible_permille'], 1)}{wins['feasible_permille']} |"
+        )
+    return rows
+
+
+def _table2(summary: dict, problems: list[str]) -> list[str]:
+    rows = [
+        "| test | arm | median total s (paper) | mean ± std s (paper) | converged | Δ median vs uniform, 95 % CI |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p in problems:
+        for a in [a for a in PAPER_ARMS if a in summary[p]]:
+            t = summary[p][a]["table2"] or {}
+            ci = "" if a == "uniform" else _ci(summary["bootstrap"][p]["time_median"].get(f"{a}_vs_uniform"), 4)
+            rows.append(
+                f"| {p} | {a} | {_f(t.get('time_median'), 4)}{_paper(p, 2, a, ('time_median',), 2)} | "
+                f"{_f(t.get('time_mean'), 4)} ± {_f(t.get('time_std'), 4)}"
+                f"{_paper(p, 2, a, ('time_mean', 'time_std'), 2)} | {_f(t.get('converged_rate'), 1, scale=100)} % "
+                f"| {ci} |"
+            )
+    return rows
+
+
+def _projection(summary: dict, problems: list[str]) -> list[str]:
+    rows = [
+        "| test | arm | feasible ‰ before any solve | median t_f gap of feasible samples | projection ms per sample "
+        "(× the sampling) | warm start: median total s | reaches the best known |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for p in problems:
+        s = summary["sampling"][p]
+        for a in [a for a in PROJ_ARMS if a in summary[p]]:
+            obj, cost, t2 = s["objective"].get(a, {}), s["cost"].get(a, {}), summary[p][a]["table2"] or {}
+            ratio = cost.get("extra_cost_ratio")
+            rows.append(
+                f"| {p} | {a} | {_f((s['table1'].get(a) or {}).get('feasible_permille'), 1)} | "
+                f"{_f(obj.get('rel_objective_median'), 2, scale=100)} % | "
+                f"{_f(cost.get('extra_time_per_sample_s'), 2, scale=1e3)}{'' if ratio is None else f' ({ratio:.3f})'} "
+                f"| {_f(t2.get('time_median'), 4)} | {_f(t2.get('best_known_rate'), 1, scale=100)} % |"
+            )
+        ref = s["refined"].get("constrained_proj_vs_uniform_proj", {})
+        rows.append(
+            f"| {p} | Δ constrained_proj − uniform_proj, 95 % CI | {_ci(ref.get('feasible_permille'), 1)} | "
+            f"{_ci(ref.get('rel_objective_median'), 2, 100)} % | | | |"
+        )
+    return rows
+
+
+def _claims(summary: dict, problems: list[str]) -> list[str]:
+    """The verdicts of the paper's claims (a)-(d) and the projection's (e)-(g), one row a claim."""
+    verdicts = {p: {**summary["claims"][p], **summary["sampling"][p]["claims"]} for p in problems}
+    rows = ["| claim (test) | " + " | ".join(problems) + " |", "|---|" + "---|" * len(problems)]
+    for k in sorted(set().union(*verdicts.values())):
+        cells = [next(verdicts[p][k]["claim"] for p in problems if k in verdicts[p])]
+        rows.append(f"| ({k}) " + " | ".join(cells + [verdicts[p].get(k, {}).get("verdict", "—") for p in problems]))
+    return rows
+
+
+def render_headline(summary: dict) -> str:
+    """The headline block of the README and of reports/report.md, markers included.
+
+    Args:
+        summary: reports/summary.json as a dict (the report stage's output).
+    Returns:
+        markdown from START to END: Table 1, Table 2, the terminal projection and the claims' verdicts.
+    """
+    problems = list(summary["claims"])
+    lines = [
+        START,
+        f"Profile `{summary['profile']}`, **test** split; rendered from `reports/summary.json` (`make readme`).",
+        "",
+        "**Table 1: constraint violation V of raw samples** (pooled over seeds and problems; feasible: V < 1e-3).",
+        "",
+        *_table1(summary, problems),
+        "",
+        "**Table 2: warm-start time to a local optimum** (sampling per sample + IPOPT wall time, converged solves; "
+        "the paper's seconds are SNOPT's on other hardware).",
+        "",
+        *_table2(summary, problems),
+        "",
+        "**Beyond the paper: terminal projection of each sample before any solve** (t_f gap: t_f / best known − 1).",
+        "",
+        *_projection(summary, problems),
+        "",
+        "**The claims**, judged with the two-level paired bootstrap (model seeds, then problems; `reports/report.md`):",
+        "",
+        *_claims(summary, problems),
+        END,
+    ]
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str) -> str:
+    """text with the part from START to END (markers included) replaced by block; ValueError without a block.
+
+    Args:
+        text: a markdown file's text holding START and END once each, in that order; block: the new block.
+    Returns:
+        the new text.
+    """
+    i, j = text.find(START), text.find(END)
+    if i < 0 or j < i:
+        raise ValueError(f"no {START} ... {END} block")
+    return text[:i] + block + text[j + len(END) :]
+
+
+def with_headline(markdown: str, summary: dict) -> str:
+    """The report's markdown with the headline block before its first `## ` section (at its end if none)."""
+    block = render_headline(summary)
+    i = markdown.find("\n## ")
+    return markdown + "\n\n" + block + "\n" if i < 0 else markdown[: i + 1] + block + "\n" + markdown[i:]
+
+
+def main(argv=None) -> int:
+    """`python -m trajdiff.headline --readme README.md`: refresh (or with --check, verify) the headline block.
+
+    Args:
+        argv: the command line (sys.argv[1:] when None).
+    Returns:
+        0 on success; 1 when --check finds the block stale; 2 when the file has no block.
+    """
+    ap = argparse.ArgumentParser(prog="python -m trajdiff.headline", description=__doc__)
+    ap.add_argument("--readme", default="README.md", help="the markdown file holding the headline block")
+    ap.add_argument("--summary", default="reports/summary.json", help="the report stage's summary")
+    ap.add_argument("--check", action="store_true", help="only check that the block is up to date")
+    args = ap.parse_args(argv)
+    setup_logging()
+    path = Path(args.readme)
+    text = path.read_text(encoding="utf-8")
+    try:
+        new = replace_block(text, render_headline(json.loads(Path(args.summary).read_text(encoding="utf-8"))))
+    except ValueError as err:
+        logger.error("%s: %s", path, err)
+        return 2
+    if new != text and args.check:
+        logger.error("%s: the headline block differs from %s; run `make readme`", path, args.summary)
+    elif new != text:
+        path.write_text(new, encoding="utf-8")
+    return int(new != text and args.check)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
