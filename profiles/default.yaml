@@ -41,7 +41,7 @@ train:
   lr_min_ratio: 0.0
   grad_clip: 1.0
   precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast; bf16 failed on val
-                              # (tabletop vanilla 54 vs 65 permille feasible; README: How the recipe was decided)
+                              # (tabletop vanilla 54 vs 65 permille feasible: docs/decisions.md#fp32-training)
   ema_decay: 0.995
   p_uncond: 0.1
   log_every: 25
