@@ -17,6 +17,7 @@ setup: $(BIN)/.installed
 
 run: setup  ## render the profile into params.yaml and run the whole pipeline
 	$(BIN)/python -m trajdiff.config use $(PROFILE)
+	$(BIN)/python -m trajdiff.estimate || echo "(no time estimate: the calibration failed; the pipeline runs anyway)"
 	TRAJDIFF_PIPELINE_ID=$(PROFILE)-$$(date +%Y%m%d-%H%M%S) $(BIN)/dvc repro
 
 lint: setup  ## ruff: lint and format check (line length 120)

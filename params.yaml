@@ -43,7 +43,7 @@ train:
   val_every: 20
   checkpoint_every_epochs: 20
   per_problem:
-    twocar: {epochs: 500, precision: bf16}
+    twocar: {epochs: 500, precision: auto}
 loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
@@ -59,7 +59,7 @@ sampling:
   use_ema: true
   batch_size: 2000
   seed: 0
-  precision: bf16
+  precision: auto
 projection:
   steps: 300
   per_problem:

@@ -1,6 +1,8 @@
-"""Benchmark: constrained vs vanilla training step time per problem, measured in one run."""
+"""Benchmark: constrained vs vanilla training step time per problem, measured in one run, with fp32 against bf16
+autocast and what `precision: auto` picks on this machine (diffusion.precision.resolve_precision)."""
 
 import argparse
+import functools
 import time
 
 import numpy as np
@@ -8,8 +10,9 @@ import torch
 
 from trajdiff.config import ModelParams, render_profile
 from trajdiff.diffusion.losses import hybrid_loss
-from trajdiff.diffusion.precision import AutocastModel
+from trajdiff.diffusion.precision import AutocastModel, resolve_precision
 from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.machine import isa_level
 from trajdiff.models import build_model
 from trajdiff.problems import get_problem
 
@@ -30,6 +33,12 @@ def step_time(model, schedule, opt, x, y, *, violation_fn, mu, prediction, reps:
     return float(np.median(times))
 
 
+def step_at(precision: str, *, model, schedule, opt, x, y, violation_fn, mu, prediction) -> float:
+    """One timed step (after step_time's warm-up) under autocast at `precision`."""
+    model = AutocastModel(model, precision, "cpu")
+    return step_time(model, schedule, opt, x, y, violation_fn=violation_fn, mu=mu, prediction=prediction, reps=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--profile", default="default")
@@ -48,11 +57,12 @@ def main() -> None:
     raw = render_profile(args.profile)["model"]
     mp = ModelParams(**{**raw, **({"denoiser": args.denoiser} if args.denoiser else {})})
     size = f"width {mp.mlp_width} x {mp.mlp_blocks}" if mp.denoiser == "mlp" else mp.base_width
-    print(f"model: {mp.denoiser} ({size}), prediction {mp.prediction}, {args.threads} threads")
+    print(f"model: {mp.denoiser} ({size}), prediction {mp.prediction}, {args.threads} threads, CPU {isa_level()}")
     amp = args.precision != "none"
     print(
         f"{'problem':10s} {'batch':>6s} {'vanilla ms':>11s} {'constr. ms':>11s} {'ratio':>6s}"
         + (f" {args.precision + ' c. ms':>11s} {'vs fp32':>7s}" if amp else "")
+        + "  auto picks"
     )
     for name in ("tabletop", "twocar"):
         problem = get_problem(name)
@@ -109,9 +119,22 @@ def main() -> None:
                         )
                     )
             v, c = min(tv), min(tc)
+            timed = functools.partial(  # the constrained step at one precision
+                step_at,
+                model=model,
+                schedule=schedule,
+                opt=opt,
+                x=x,
+                y=y,
+                violation_fn=problem.model_violation(norm),
+                mu=mu,
+                prediction=mp.prediction,
+            )
+            auto = resolve_precision("auto", "cpu", step=timed, key=f"bench|train|{name}|b{batch}|t{args.threads}")
             print(
                 f"{name:10s} {batch:6d} {v * 1e3:11.1f} {c * 1e3:11.1f} {c / v:6.2f}"
                 + (f" {min(ta) * 1e3:11.1f} {min(ta) / c:7.2f}" if amp else "")
+                + f"  {auto.precision} ({auto.reason})"
             )
 
 

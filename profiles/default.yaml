@@ -48,7 +48,7 @@ train:
   val_every: 20
   checkpoint_every_epochs: 20
   per_problem:                # overrides for one problem; two-car: docs/decisions.md#two-car-training
-    twocar: {epochs: 500, precision: bf16}   # and 2.3x the epochs: what the 60-min budget leaves (README)
+    twocar: {epochs: 500, precision: auto}   # and 2.3x the epochs: what the 60-min budget leaves (README)
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
@@ -74,7 +74,7 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   use_ema: true
   batch_size: 2000
   seed: 0
-  precision: bf16             # bf16 autocast of the denoiser: 0.37x fp32's time per sample on this CPU (AMX), and
+  precision: auto             # bf16 autocast of the denoiser: 0.37x fp32's time per sample on this CPU (AMX), and
                               # on val the same Table 1 numbers within seed spread: docs/decisions.md#bf16-sampling
 
 projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)

@@ -12,6 +12,7 @@ from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_fi
 from trajdiff.generate import params_from_table
 from trajdiff.headline import with_headline
 from trajdiff.io import write_bytes_atomic, write_json
+from trajdiff.machine import machine_tags
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
 from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
@@ -176,7 +177,7 @@ def main() -> None:
     problems = list(params.problems)
     out, figdir = Path("reports"), Path("reports") / "figures"
     keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val", "sampling")
-    summary = {"profile": params.profile, "claims": {}, **{k: {} for k in keys}}
+    summary = {"profile": params.profile, "machine": machine_tags(), "claims": {}, **{k: {} for k in keys}}
     figures = {}
     stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
     inputs = [  # the stage's data deps, per problem

@@ -6,6 +6,7 @@ of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
 """
 
 import argparse
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +18,11 @@ from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project_table
 from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
-from trajdiff.sampler import model_sample_pair, noise_stream, samples_table, uniform_samples
+from trajdiff.sampler import model_sample_pair, noise_stream, samples_table, sampling_precision, uniform_samples
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
+
+logger = logging.getLogger("trajdiff.sample")
 
 
 def main() -> None:
@@ -78,6 +81,11 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
     """
     cfg, sp, trained = params.sampling, params.sample_sizes[problem.name], ARMS[method].trained
     n_problems, n_samples = sp.for_split(split)
+    precision = {}
+    if trained:  # sampling.precision auto: bf16 only where native and measured faster on this model's pass
+        choice = sampling_precision(cfg, problem, model[0], rows=n_problems * n_samples, device=dev)
+        logger.info("sample %s %s: precision %s (%s)", name, split, choice.precision, choice.reason)
+        cfg, precision = cfg.model_copy(update={"precision": choice.precision}), choice.tags()
     data, out = Path("data") / problem.name, Path("samples") / split / problem.name
     timing_dir = Path("metrics/sample") / split / problem.name
     ids, p = instances
@@ -99,7 +107,7 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
         inputs=[data / "problems.parquet"]
         + ([Path("models") / problem.name / f"{name}.pt"] if trained else [data / "normalisation.json"]),
     ) as run:
-        run.set_tags({"split": split})
+        run.set_tags({"split": split, **precision})
         if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
             tables = [
                 samples_table(

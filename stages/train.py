@@ -1,10 +1,13 @@
 """DVC stage `train`: one denoiser per (trained arm, seed) of a problem, runtime.train_workers of them at once."""
 
 import argparse
+import logging
 
 from trajdiff.runtime import device, load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
-from trajdiff.training import TrainJob, train_models
+from trajdiff.training import TrainJob, train_models, train_precision, train_workers
+
+logger = logging.getLogger("trajdiff.train")
 
 
 def main() -> None:
@@ -16,7 +19,9 @@ def main() -> None:
     problem_from(params, args.problem), device(params)  # a bad problem or device stops here, before any worker
     rt = params.runtime
     threads = max(1, rt.threads // rt.train_workers)  # each model's torch threads: they set its numerics
-    jobs = [TrainJob(args.problem, v, s, threads) for v in params.variants for s in params.seeds]
+    choice = train_precision(params, args.problem, threads)  # auto: bf16 only where native and measured faster
+    logger.info("train %s: precision %s (%s)", args.problem, choice.precision, choice.reason)
+    jobs = [TrainJob(args.problem, v, s, threads, choice.precision) for v in params.variants for s in params.seeds]
 
     def log(job: TrainJob, result: dict) -> None:
         """One MLflow run per model, once it is written (the workers do not touch the tracking store)."""
@@ -34,12 +39,13 @@ def main() -> None:
             seed=job.seed,
             inputs=result["inputs"],
         ) as run:
+            run.set_tags(choice.tags())
             run.log_metrics(result["metrics"])
             run.log_series(result["history"])
             run.log_artifact(paths["plot"])
             run.log_artifact(paths["model"], "model")
 
-    train_models(params, jobs, workers=rt.train_workers, on_done=log)
+    train_models(params, jobs, workers=train_workers(rt.train_workers, threads), on_done=log)
 
 
 if __name__ == "__main__":

@@ -340,6 +340,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         set(summary)
         == {
             "profile",
+            "machine",
             "bootstrap",
             "bootstrap_given_models",
             "seed_pairs",
@@ -351,6 +352,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         }
         and summary["profile"] == "smoke"
     )
+    assert summary["machine"]["machine.isa"] and summary["machine"]["machine.cpu"]  # where its timings were taken
     t2_head = json.loads((tmp_path / "metrics/headline/table2.json").read_text())
     assert t2_head == {
         p: {m: summary[p][m]["table2"]["time_median"] for m in ("constrained", "vanilla")} for p in problems

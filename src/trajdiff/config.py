@@ -147,7 +147,9 @@ class TrainParams(_PerProblem):
     warmup_steps: int = Field(ge=0, description="linear lr warm-up steps")
     lr_min_ratio: float = Field(ge=0, le=1, description="cosine: final lr as a fraction of lr")
     grad_clip: float = Field(gt=0)
-    precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
+        description="denoiser under autocast; auto: bf16 only where native and measured faster; fp16 needs CUDA"
+    )
     ema_decay: float = Field(ge=0, lt=1)
     p_uncond: float = Field(ge=0, lt=1)
     log_every: int = Field(ge=1, description="steps between logged loss averages")
@@ -209,7 +211,9 @@ class SamplingParams(_Strict):
     use_ema: bool
     batch_size: int = Field(ge=1)
     seed: int = Field(ge=0)
-    precision: Literal["fp32", "bf16", "fp16"] = Field(description="denoiser forward under autocast; fp16 needs CUDA")
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
+        description="denoiser under autocast; auto: bf16 only where native and measured faster; fp16 needs CUDA"
+    )
 
 
 PROJECTION_PRECISIONS = ("fp64", "fp32")  # the arithmetic of the projection's Adam steps

@@ -10,6 +10,7 @@ import torch
 
 from .config import SamplingParams
 from .diffusion.guidance import ViolationGuidance
+from .diffusion.precision import AutocastModel, PrecisionChoice, resolve_precision
 from .diffusion.sampling import sample
 from .problems import Normaliser, Problem
 
@@ -84,6 +85,9 @@ def _batches(
     y = y.repeat_interleave(n_samples, 0).to(device)
     clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)
     vg = ViolationGuidance(problem.model_violation(norm), **guide) if guide else None
+    if cfg.precision == "auto":  # callers that did not resolve it (probes): the stage's choice, from its cache
+        choice = sampling_precision(cfg, problem, model, rows=len(y), device=device)
+        cfg = cfg.model_copy(update={"precision": choice.precision})
     outs, wall, timings = [], 0.0, {}
     for i in range(0, len(y), cfg.batch_size):
         yb = y[i : i + cfg.batch_size]
@@ -164,3 +168,23 @@ def samples_table(
     }
     cols.update({f"v_{k}": v.numpy() for k, v in terms.items()})
     return pa.table(cols)
+
+
+def sampling_precision(cfg: SamplingParams, problem: Problem, model, *, rows: int, device="cpu") -> PrecisionChoice:
+    """sampling.precision resolved on this machine (diffusion.precision.resolve_precision): for auto on a CPU with
+    native bf16, the timed step is 10 reverse-step network passes of `model` at the sampling batch (with CFG's
+    doubled rows when the problem's w > 0) on the stage's threads."""
+    batch = max(1, min(cfg.batch_size, rows)) * (2 if cfg.guidance[problem.name] > 0 else 1)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(batch, problem.x_dim, generator=gen).to(device)
+    y = torch.randn(batch, problem.cond_dim, generator=gen).to(device)
+    t, drop = torch.full((batch,), 10, dtype=torch.long, device=device), torch.zeros(batch, dtype=torch.bool)
+
+    @torch.no_grad()
+    def step(precision: str) -> None:
+        net = AutocastModel(model, precision, device)
+        for _ in range(10):
+            net(x, t, y, drop.to(device))
+
+    key = f"sample|{problem.name}|{sum(w.numel() for w in model.parameters())}|b{batch}|t{torch.get_num_threads()}"
+    return resolve_precision(cfg.precision, device, step=step, key=key)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from tqdm.auto import tqdm
 
 from .diffusion.checkpoint import discard_stale_checkpoint
 from .diffusion.losses import HybridLoss
+from .diffusion.precision import PrecisionChoice, resolve_precision
 from .diffusion.schedule import DDPMSchedule
 from .diffusion.train import TrainData, Trainer
 from .io import InputError, new_figure, save_figure, write_bytes_atomic, write_json, write_torch
@@ -33,6 +35,7 @@ class TrainJob:
     variant: str
     seed: int
     threads: int
+    precision: str = ""  # the resolved train precision (train_precision); "" = resolve params' value here
 
     @property
     def name(self) -> str:
@@ -97,19 +100,51 @@ def build_trainer(problem, norm, data: TrainData, *, model_params, train_params,
     return Trainer(model, schedule, loss, data, train_params, seed=seed, **opts)
 
 
-def stage_trainer(params, problem_name: str, variant: str, *, seed: int = 0) -> Trainer:
-    """The Trainer the train stage builds for (problem, variant, seed), without a checkpoint (benchmarks)."""
+def stage_trainer(params, problem_name: str, variant: str, *, seed: int = 0, precision: str = "") -> Trainer:
+    """The Trainer the train stage builds for (problem, variant, seed), without a checkpoint (benchmarks).
+
+    precision: the autocast precision (default: train.precision, auto resolved by train_precision on 1 thread).
+    """
     problem, norm, data = load_training_data(params, problem_name)
+    tp = params.train.for_problem(problem_name)
+    if precision or tp.precision == "auto":
+        precision = precision or train_precision(params, problem_name, threads=torch.get_num_threads()).precision
+        tp = tp.model_copy(update={"precision": precision})
     return build_trainer(
         problem,
         norm,
         data,
         model_params=params.model,
-        train_params=params.train.for_problem(problem_name),
+        train_params=tp,
         term=params.loss_term(variant),
         seed=seed,
         gt_dir=Path("gt") / problem_name,
     )
+
+
+def train_precision(params, problem_name: str, threads: int) -> PrecisionChoice:
+    """train.precision of one problem resolved on this machine (diffusion.precision.resolve_precision).
+
+    For auto on a CPU with native bf16, the timed step is a real Trainer step of the problem's costliest arm (the
+    last with a constraint term, else the first) at the train batch size, on `threads` torch threads.
+    """
+    tp, dev = params.train.for_problem(problem_name), device(params)
+    termed = [v for v in params.variants if params.loss_term(v) is not None]
+    variant = (termed or list(params.variants))[-1]
+    trainer = []
+
+    def step(precision: str) -> None:
+        if not trainer:
+            set_threads(threads)
+            trainer.append(stage_trainer(params, problem_name, variant, precision="fp32"))
+        t = trainer[0]
+        t.net.precision = precision
+        t.step(torch.arange(t.bs))
+
+    m = params.model
+    size = f"{m.denoiser}:{m.mlp_width}x{m.mlp_blocks}:{m.base_width}"
+    key = f"train|{problem_name}|{variant}|{size}|b{tp.batch_size}|t{threads}"
+    return resolve_precision(tp.precision, dev, step=step, key=key)
 
 
 def train_model(params, job: TrainJob, *, progress: bool = True, report=None) -> dict:
@@ -136,6 +171,8 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         params.loss_term(job.variant),
         job.paths(),
     )
+    precision = job.precision or train_precision(params, job.problem, job.threads).precision
+    tp = tp.model_copy(update={"precision": precision})  # the model file records the precision it trained at
     loss_params = term.model_dump() if term is not None else {}
     config = {
         "problem": job.problem,
@@ -220,6 +257,16 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         "inputs": [Path("data") / job.problem] + ([curve] if uses_curve else []),
         "constrained": term is not None,
     }
+
+
+def train_workers(requested: int, threads: int, cores: int | None = None) -> int:
+    """Models trained at once: runtime.train_workers, fewer where workers x threads would exceed the cores (the
+    thread count per model sets its numerics and stays; only how many run at once, which never does, shrinks)."""
+    cores = cores or os.cpu_count() or 1
+    workers = max(1, min(requested, cores // threads))
+    if workers < requested:
+        logger.info("train: %d models at once, not %d: %d cores, %d threads each", workers, requested, cores, threads)
+    return workers
 
 
 def _train_in_worker(params, job: TrainJob, queue) -> dict:

@@ -1,0 +1,243 @@
+"""The pipeline's wall time on this machine, before it runs: a ~10-second calibration scaled by the params' sizes.
+
+Calibration (per problem): three NLP solves from random starts, a vanilla and a constrained train step on random
+data at the train batch size and precision, a denoiser pass at the sampling batch, V and its gradient on a batch
+of rows, and one stage process's start-up (importing torch, casadi and MLflow). Each stage's estimate is its
+count of these units times their measured cost (docs/benchmarks.md, `make run` prints it before `dvc repro`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .config import Params, load_params
+from .diffusion.losses import HybridLoss
+from .diffusion.precision import AutocastModel, resolve_precision
+from .diffusion.schedule import DDPMSchedule
+from .generate import random_starts, split_instances
+from .machine import cpu_info, isa_level
+from .models import build_model
+from .problems import get_problem
+from .solve import SolverSpec
+from .training import train_workers
+
+DVC_OVERHEAD_S = 1.5  # per stage: DVC's dep hashing, lock writing and the MLflow run's creation
+# Kept solutions per start (dedupe and the t_f filter), a prior until generate has run (metrics/generate/*.json).
+KEPT_PER_START = {"tabletop": 0.64, "twocar": 0.93}
+WARM_SOLVE_FRACTION = 0.35  # a solve from a model's or a projected start against one from a uniform guess
+
+
+def _median_time(fn, repeats: int = 3) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+@dataclass
+class Calibration:
+    """Measured unit costs of one problem, in seconds."""
+
+    solve_s: float
+    train_step_s: dict[str, float] = field(default_factory=dict)  # vanilla / constrained, at the train precision
+    forward_per_row_s: float = 0.0  # one denoiser pass, per row, at the sampling batch and precision
+    v_grad_per_row_s: float = 0.0  # V and its gradient, per row (projection, guidance)
+    v_per_row_s: float = 0.0  # V alone, per row (gt_violation)
+    precision: dict[str, str] = field(default_factory=dict)
+
+
+def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
+    """Unit costs of problem `name` on this machine (about 2-5 s); the train step on `threads` torch threads (one
+    model's), the rest on runtime.threads."""
+    problem = get_problem(name, **params.problem[name].model_dump())
+    spec = SolverSpec.for_problem(problem, method=params.solver.method, max_iter=params.generate[name].max_iter)
+    solver = spec.build()
+    inst = split_instances(problem, seed=987_654, n_train=3, n_val=1, n_test=1)
+    ids, _, guesses = random_starts(problem, inst.iloc[:3], starts=1, test_starts=1, seed=987_654)
+    p_by_id = dict(zip(inst.problem_id, inst.p))
+    solve_s = statistics.median(solver.solve(p_by_id[i], x0).wall_s for i, x0 in zip(ids, guesses))
+
+    torch.set_num_threads(threads)
+    norm = problem.normaliser(problem.tf_filter / 2)
+    model, schedule = build_model(problem, params.model), DDPMSchedule(n_steps=params.model.diffusion_steps)
+    tp, bs = params.train.for_problem(name), params.train.batch_size
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(bs, problem.x_dim, generator=gen) * 2 - 1
+    y = torch.rand(bs, problem.cond_dim, generator=gen)
+    out = Calibration(solve_s=solve_s)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    for variant in params.variants:
+        term = params.loss_term(variant)
+        loss = HybridLoss.from_params(
+            schedule,
+            prediction=params.model.prediction,
+            p_uncond=tp.p_uncond,
+            term=term,
+            violation_fn=problem.model_violation(norm) if term is not None else None,
+            mu_curve=torch.ones(params.model.diffusion_steps) if term is not None else None,
+        )
+        net = AutocastModel(model, "fp32", "cpu")
+
+        def step(precision=None, loss=loss, net=net):
+            net.precision = precision or net.precision
+            opt.zero_grad(set_to_none=True)
+            loss(net, x, y, generator=gen)["loss"].backward()
+            opt.step()
+
+        arm = "constrained" if term is not None else "vanilla"
+        choice = resolve_precision(tp.precision, "cpu", step=step, key=f"estimate|train|{name}|{arm}|b{bs}|t{threads}")
+        net.precision = out.precision["train"] = choice.precision
+        out.train_step_s[arm] = _median_time(step, repeats=2)
+
+    torch.set_num_threads(params.runtime.threads)  # the sample stage's threads
+    rows = max(1, min(params.sampling.batch_size, 2000))
+    xs, ys = torch.rand(rows, problem.x_dim) * 2 - 1, torch.rand(rows, problem.cond_dim)
+    t, drop = torch.full((rows,), 10), torch.zeros(rows, dtype=torch.bool)
+    net = AutocastModel(model.eval(), "fp32", "cpu")
+
+    @torch.no_grad()
+    def forward(precision=None):
+        net.precision = precision or net.precision
+        net(xs, t, ys, drop)
+
+    choice = resolve_precision(params.sampling.precision, "cpu", step=forward, key=f"estimate|sample|{name}|b{rows}")
+    net.precision = out.precision["sample"] = choice.precision
+    out.forward_per_row_s = _median_time(forward) / rows
+    vfn = problem.model_violation(norm)
+
+    def v_grad():
+        z = xs.double().requires_grad_(True)
+        torch.autograd.grad(vfn(z, ys.double()).sum(), z)
+
+    out.v_grad_per_row_s = _median_time(v_grad) / rows
+    with torch.no_grad():
+        out.v_per_row_s = _median_time(lambda: vfn(xs.double(), ys.double())) / rows
+    return out
+
+
+def startup_s() -> float:
+    """Seconds a stage process takes to start: this process's age (it has imported torch, casadi and the
+    library), plus importing MLflow; a subprocess doing the imports where /proc is absent."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            age = float(f.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.tracking, trajdiff.runtime"
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+        return time.perf_counter() - t0
+    t0 = time.perf_counter()
+    import mlflow  # noqa: F401 - every stage imports it (trajdiff.tracking)
+
+    return age + time.perf_counter() - t0
+
+
+def stage_estimates(params: Params, cal: dict[str, Calibration], start_s: float, stages: list[str]) -> dict:
+    """Estimated seconds per stage of `stages` (dvc stage names), from the calibration."""
+    fixed = start_s + DVC_OVERHEAD_S
+    est = {}
+    for stage in stages:
+        kind, _, rest = stage.partition("@")
+        name = rest.split("-")[0]
+        c, g = cal.get(name), params.generate.get(name)
+        if c is None or g is None:
+            est[stage] = fixed + 5.0  # the report, and stages of problems not calibrated
+            continue
+        n_solves = (g.n_train + g.n_val) * g.starts + g.n_test * g.test_starts
+        n_sol = g.n_train * g.starts * KEPT_PER_START.get(name, 0.75)
+        workers = params.solver.workers
+        if kind == "generate":
+            secs = n_solves * c.solve_s / workers
+        elif kind == "gt_violation":
+            secs = params.model.diffusion_steps * params.gt_violation.n_points * params.gt_violation.n_draws
+            secs *= c.v_per_row_s
+        elif kind == "train":
+            tp = params.train.for_problem(name)
+            steps = tp.epochs * max(1, int(n_sol // tp.batch_size))
+            per_model = [c.train_step_s["constrained" if params.loss_term(v) else "vanilla"] for v in params.variants]
+            rt = params.runtime
+            at_once = train_workers(rt.train_workers, max(1, rt.threads // rt.train_workers), cpu_info()["cores"])
+            secs = 1.1 * steps * sum(per_model) * len(params.seeds) / at_once
+        elif kind in ("sample", "sample_uniform"):
+            secs = _sample_s(params, name, c, uniform=kind == "sample_uniform", stage=stage)
+        elif kind == "warmstart":
+            w = params.warmstart[name]
+            arms = w.arms or ["constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"]
+            per = sum(1.0 if a == "uniform" else WARM_SOLVE_FRACTION for a in arms)
+            secs = w.n_problems * w.n_samples * len(params.seeds) * per * c.solve_s / workers
+        else:  # register, evaluate: a few seconds of MLflow and bootstrap work
+            secs = 5.0 + (params.evaluate.bootstrap * 2e-3 if kind == "evaluate" else 0.0)
+        est[stage] = fixed + secs
+    return est
+
+
+def _sample_s(params: Params, name: str, c: Calibration, *, uniform: bool, stage: str) -> float:
+    """A sample stage: its splits' rows through the reverse process (and guidance), then their projections."""
+    sp, cfg = params.sample_sizes[name], params.sampling
+    splits = [s for s in ("val", "test") if s in stage.split("-")] or ["val", "test"]
+    rows = sum(sp.for_split(s)[0] * sp.for_split(s)[1] for s in splits)
+    proj = params.projection.for_problem(name)
+    if uniform:
+        return rows * len(params.seeds) * 0.5 * proj.steps * c.v_grad_per_row_s
+    steps = cfg.ddim_steps if cfg.sampler == "ddim" else params.model.diffusion_steps
+    passes = steps * (2 if cfg.guidance[name] > 0 else 1)
+    guided = cfg.violation_guidance[name].last_steps if name in cfg.violation_guidance else 0
+    reverse = rows * (passes * c.forward_per_row_s + guided * (c.forward_per_row_s + c.v_grad_per_row_s))
+    return reverse + rows * 2 * 0.15 * proj.steps * c.v_grad_per_row_s  # raw and guided arm, ~15 % active steps
+
+
+def pipeline_stages() -> list[str]:
+    """The names of dvc.yaml's stages (foreach/matrix expanded), in DVC's order."""
+    from dvc.repo import Repo
+
+    with Repo(".") as repo:
+        return [s.addressing for s in repo.index.stages]
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--json", help="also write {stage: seconds} here")
+    args = ap.parse_args(argv)
+    start = startup_s()  # first: the process's age is its start-up
+    t0 = time.perf_counter()
+    params = load_params(args.params)
+    info = cpu_info()
+    threads = max(1, params.runtime.threads // params.runtime.train_workers)
+    cal = {name: calibrate(params, name, threads=threads) for name in params.problems}
+    est = stage_estimates(params, cal, start, pipeline_stages())
+    precision = {name: c.precision for name, c in cal.items()}
+    print(f"machine: {info['cpu']}, {info['cores']} cores, {isa_level()} (native bf16: {info['native_bf16']})")
+    if torch.cuda.is_available():
+        print("  (a CUDA device is present: the estimate below is calibrated on the CPU)")
+    for name, prec in precision.items():
+        print(f"precision {name}: train {prec['train']}, sampling {prec['sample']}", end="; ")
+    print("(auto: bf16 only where native and measured faster)")
+    kinds: dict[str, float] = {}
+    for stage, secs in est.items():
+        kinds[stage.split("@")[0]] = kinds.get(stage.split("@")[0], 0.0) + secs
+    print(f"estimated wall time, profile {params.profile} (calibrated in {time.perf_counter() - t0:.0f} s):")
+    for kind, secs in kinds.items():
+        print(f"  {kind:<16s} {secs / 60:7.1f} min")
+    print(f"  {'total':<16s} {sum(est.values()) / 60:7.1f} min")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"stages": est, "precision": precision}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

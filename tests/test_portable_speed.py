@@ -1,0 +1,115 @@
+"""Speed choices that follow the machine: precision auto, models trained at once, machine tags, the time estimate."""
+
+import json
+
+import pytest
+import torch
+
+from trajdiff.config import load_params, render_profile
+from trajdiff.diffusion.precision import AutocastModel, resolve_precision, time_precisions
+from trajdiff.estimate import Calibration, stage_estimates
+from trajdiff.machine import cpu_info, isa_level, machine_tags
+from trajdiff.training import train_workers
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TRAJDIFF_CACHE_DIR", str(tmp_path))
+    return tmp_path / "precision.json"
+
+
+def fake_timer(times: dict[str, float], calls: list):
+    def timer(step):
+        calls.append(step)
+        return dict(times)
+
+    return timer
+
+
+def test_an_explicit_precision_is_honoured_whatever_the_cpu(cache):
+    for precision in ("fp32", "bf16"):
+        choice = resolve_precision(precision, "cpu", native_bf16=False)
+        assert (choice.precision, choice.reason) == (precision, "set in params")
+    with pytest.raises(ValueError, match="fp16.*CUDA"):
+        resolve_precision("fp16", "cpu")
+    assert not cache.exists()
+
+
+def test_auto_is_fp32_without_native_bf16_and_never_times_it(cache):
+    calls = []
+    choice = resolve_precision("auto", "cpu", step=lambda p: None, native_bf16=False, timer=fake_timer({}, calls))
+    assert choice.precision == "fp32" and "no native bf16" in choice.reason and calls == []
+
+
+def test_auto_with_native_bf16_follows_the_timed_step_and_caches_it(cache):
+    calls = []
+    slower = fake_timer({"fp32": 0.10, "bf16": 0.70}, calls)  # emulated bf16: 7x fp32
+    choice = resolve_precision("auto", "cpu", step=print, key="k1", native_bf16=True, timer=slower)
+    assert choice.precision == "fp32" and "7.00x" in choice.reason and len(calls) == 1
+    faster = fake_timer({"fp32": 0.10, "bf16": 0.05}, calls)
+    assert resolve_precision("auto", "cpu", step=print, key="k2", native_bf16=True, timer=faster).precision == "bf16"
+    # the same key again: the cached timing decides, the step is not timed a second time
+    again = resolve_precision("auto", "cpu", step=print, key="k1", native_bf16=True, timer=faster)
+    assert again.precision == "fp32" and len(calls) == 2
+    assert len(json.loads(cache.read_text())) == 2
+    # the margin: bf16 must be below 0.9x fp32's step
+    edge = fake_timer({"fp32": 0.10, "bf16": 0.095}, calls)
+    assert resolve_precision("auto", "cpu", step=print, key="k3", native_bf16=True, timer=edge).precision == "fp32"
+    assert resolve_precision("auto", "cpu", step=None, native_bf16=True).precision == "fp32"  # untimed: never bf16
+
+
+def test_time_precisions_interleaves_after_a_warm_up_and_takes_medians():
+    order = []
+    assert set(time_precisions(order.append, rounds=3)) == {"fp32", "bf16"}
+    assert order == ["fp32", "bf16"] * 4
+
+
+def test_auto_must_be_resolved_before_autocast():
+    with pytest.raises(ValueError, match="resolve_precision"):
+        AutocastModel(torch.nn.Linear(2, 2), "auto")
+
+
+def test_the_profiles_accept_auto_and_keep_the_quality_decisions():
+    raw = render_profile("default")
+    assert raw["sampling"]["precision"] == "auto"
+    assert raw["train"]["per_problem"]["twocar"]["precision"] == "auto"
+    assert raw["train"]["precision"] == "fp32"  # the tabletop's bf16 failed its val rule: not a speed choice
+    smoke = render_profile("smoke")
+    assert smoke["sampling"]["precision"] == "auto" and smoke["train"]["per_problem"]["twocar"]["precision"] == "auto"
+
+
+def test_models_at_once_never_oversubscribe_the_cores():
+    assert train_workers(2, 1, cores=2) == 2
+    assert train_workers(2, 1, cores=1) == 1
+    assert train_workers(4, 2, cores=4) == 2
+    assert train_workers(3, 1, cores=64) == 3
+    assert train_workers(2, 4, cores=2) == 1
+
+
+def test_machine_tags_name_the_cpu_and_its_isa():
+    tags = machine_tags()
+    assert set(tags) >= {"machine.cpu", "machine.isa", "machine.cores", "machine.torch", "machine.onednn"}
+    assert all(isinstance(v, str) and v for v in tags.values())
+    assert tags["machine.isa"] == isa_level() and tags["machine.torch"] == torch.__version__
+    assert cpu_info()["native_bf16"] == (cpu_info()["amx"] or cpu_info()["avx512_bf16"])
+
+
+def test_stage_estimates_by_hand(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    raw = render_profile("smoke")
+    raw["problems"], raw["variants"], raw["seeds"] = ["tabletop"], ["vanilla", "constrained"], [0, 1]
+    raw["runtime"].update(threads=2, train_workers=2)
+    raw["solver"]["workers"] = 2
+    raw["generate"]["tabletop"].update(n_train=10, n_val=6, n_test=6, starts=3, test_starts=2)
+    raw["train"].update(epochs=5, batch_size=4)
+    (tmp_path / "params.yaml").write_text(json.dumps(raw))
+    params = load_params(tmp_path / "params.yaml")
+    cal = Calibration(solve_s=0.1, train_step_s={"vanilla": 0.01, "constrained": 0.03})
+    monkeypatch.setattr("trajdiff.estimate.cpu_info", lambda: {"cores": 2})
+    est = stage_estimates(params, {"tabletop": cal}, 2.0, ["generate@tabletop", "train@tabletop", "report"])
+    fixed = 2.0 + 1.5  # start-up + DVC_OVERHEAD_S
+    # generate: ((10 + 6) * 3 + 6 * 2) solves * 0.1 s / 2 workers
+    assert est["generate@tabletop"] == pytest.approx(fixed + 60 * 0.1 / 2)
+    # train: 5 epochs * floor(10 * 3 * 0.64 / 4) = 4 batches; (0.01 + 0.03) s per seed pair, 2 seeds, 2 at once, +10 %
+    assert est["train@tabletop"] == pytest.approx(fixed + 1.1 * 5 * 4 * 0.04 * 2 / 2)
+    assert est["report"] == pytest.approx(fixed + 5.0)
