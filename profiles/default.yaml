@@ -40,7 +40,7 @@ train:
   warmup_steps: 0
   lr_min_ratio: 0.0
   grad_clip: 1.0
-  precision: fp32             # fp32 | bf16 | fp16 (CUDA): the denoiser under torch.autocast; bf16 failed on val
+  precision: fp32             # auto | fp32 | bf16 | fp16 (CUDA): the denoiser under autocast; bf16 failed on val
                               # (tabletop vanilla 54 vs 65 permille feasible: docs/decisions.md#fp32-training)
   ema_decay: 0.995
   p_uncond: 0.1
@@ -48,7 +48,7 @@ train:
   val_every: 20
   checkpoint_every_epochs: 20
   per_problem:                # overrides for one problem; two-car: docs/decisions.md#two-car-training
-    twocar: {epochs: 500, precision: auto}   # and 2.3x the epochs: what the 60-min budget leaves (README)
+    twocar: {epochs: 500, precision: auto}   # auto: bf16 where native and faster (docs/decisions.md#precision-auto)
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
@@ -74,8 +74,8 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   use_ema: true
   batch_size: 2000
   seed: 0
-  precision: auto             # bf16 autocast of the denoiser: 0.37x fp32's time per sample on this CPU (AMX), and
-                              # on val the same Table 1 numbers within seed spread: docs/decisions.md#bf16-sampling
+  precision: auto             # bf16 autocast where native and measured faster, else fp32 (docs/decisions.md#
+                              # precision-auto); bf16 passed val: docs/decisions.md#bf16-sampling
 
 projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
   steps: 300                  # Adam steps on V at most, per sample: docs/decisions.md#projection-steps
