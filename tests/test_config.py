@@ -262,3 +262,23 @@ def test_projection_per_problem_overrides_one_problem_and_is_checked():
         with pytest.raises(ParamsError) as err:
             validate(raw)
         assert needle in str(err.value), str(err.value)
+
+
+def test_keyword_group_takes_its_old_keywords_and_leaves_the_rest():
+    import dataclasses
+
+    from trajdiff.config import keyword_group, no_other_keywords
+
+    @dataclasses.dataclass(frozen=True)
+    class Opts:
+        a: int = 1
+        b: str = "x"
+
+    kw = {"a": 2, "other": 3}
+    assert keyword_group(Opts, None, kw) == Opts(a=2) and kw == {"other": 3}
+    assert keyword_group(Opts, Opts(b="y"), {"a": 5}) == Opts(5, "y")
+    kw = {"old_b": "z", "b": "w"}  # with rename only the old names are taken
+    assert keyword_group(Opts, None, kw, rename={"old_b": "b"}) == Opts(b="z") and kw == {"b": "w"}
+    with pytest.raises(TypeError, match=r"f\(\) got an unexpected keyword argument 'b'"):
+        no_other_keywords(kw, "f")
+    no_other_keywords({}, "f")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import difflib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -20,6 +21,30 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 class ParamsError(ValueError):
     """Bad params: the message names each offending key and what is allowed."""
+
+
+def keyword_group(cls, group, keywords: dict, *, rename: dict | None = None):
+    """The frozen dataclass `cls` of a function's options, from `group` and the old keywords it stands for.
+
+    A function whose long signature a dataclass groups keeps its old keywords working through **keywords; this
+    takes the ones that belong to `cls` out of `keywords` (the rest are left for the caller to check).
+
+    Args:
+        cls: the dataclass; group: an instance of it, or None (cls of the keywords alone, and its defaults).
+        keywords: the caller's keywords, changed in place: the ones taken are removed.
+        rename: {old keyword: field} when the old keywords are not the field names (only those are taken then).
+    Returns:
+        group with the keywords' fields replaced, or cls(**those keywords).
+    """
+    names = rename or {f.name: f.name for f in dataclasses.fields(cls)}
+    taken = {names[k]: keywords.pop(k) for k in list(keywords) if k in names}
+    return dataclasses.replace(group, **taken) if group is not None else cls(**taken)
+
+
+def no_other_keywords(keywords: dict, where: str) -> None:
+    """TypeError, as Python's own, for a keyword that none of `where`'s option groups took."""
+    if keywords:
+        raise TypeError(f"{where}() got an unexpected keyword argument {next(iter(keywords))!r}")
 
 
 class _Strict(BaseModel):
@@ -305,6 +330,17 @@ class Params(_Strict):
 
     @model_validator(mode="after")
     def _every_problem_configured(self):
+        """The cross-section rules, in this order (the first broken one is the error)."""
+        self._unique_lists()
+        self._known_problem_names()
+        self._registered_variants()
+        self._every_section_names_the_problems()
+        self._guidance_fits_the_sampler()
+        present(self.variants)  # registers the derived arms of this run's variants
+        self._warmstart_fits_the_sizes()
+        return self
+
+    def _unique_lists(self) -> None:
         for key in ("problems", "variants", "seeds"):
             values = list(getattr(self, key))
             if len(set(values)) != len(values):
@@ -316,6 +352,8 @@ class Params(_Strict):
                 f"sampling.ddim_steps={self.sampling.ddim_steps} exceeds model.diffusion_steps="
                 f"{self.model.diffusion_steps}"
             )
+
+    def _known_problem_names(self) -> None:
         known = set(self.problems) | set(self.problem)  # a profile may configure problems it does not run
         for key, names in (
             ("sampling.guidance", self.sampling.guidance),
@@ -326,12 +364,16 @@ class Params(_Strict):
             unknown = sorted(set(names) - known)
             if unknown:
                 raise ValueError(f"{key} has unknown problems {unknown} (configured: {sorted(known)})")
+
+    def _registered_variants(self) -> None:
         trainable = [a for a, arm in ARMS.items() if arm.trained]
         for v in self.variants:
             if v not in trainable:
                 raise ValueError(f"variants: {v!r} is not a registered trained arm; registered: {trainable}")
             if v not in self.loss:
                 raise ValueError(f"loss.{v} is missing (its loss options; {{}} for the plain diffusion loss)")
+
+    def _every_section_names_the_problems(self) -> None:
         for section in ("problem", "generate", "sample_sizes", "warmstart"):
             missing = [p for p in self.problems if p not in getattr(self, section)]
             if missing:
@@ -344,6 +386,8 @@ class Params(_Strict):
             missing = [p for p in self.problems if p not in names]
             if missing:
                 raise ValueError(f"{key} lacks an entry for problems {missing}")
+
+    def _guidance_fits_the_sampler(self) -> None:
         for p, g in self.sampling.violation_guidance.items():
             if g.last_steps > self.model.diffusion_steps:
                 raise ValueError(
@@ -352,7 +396,8 @@ class Params(_Strict):
                 )
             if g.last_steps and self.sampling.sampler != "ddpm":
                 raise ValueError(f"sampling.violation_guidance.{p} needs sampling.sampler: ddpm (the guided arms)")
-        present(self.variants)  # registers the derived arms of this run's variants
+
+    def _warmstart_fits_the_sizes(self) -> None:
         for p in self.problems:
             unknown = [a for a in self.warmstart[p].arms or [] if a not in ARMS]
             if unknown:
@@ -367,7 +412,6 @@ class Params(_Strict):
                 raise ValueError(f"warmstart.{p}.n_problems exceeds sample_sizes.{p}.n_test_problems")
             if self.warmstart[p].n_samples > self.sample_sizes[p].n_samples:
                 raise ValueError(f"warmstart.{p}.n_samples exceeds sample_sizes.{p}.n_samples")
-        return self
 
 
 def _format_error(err: ValidationError, model: type[BaseModel]) -> str:
