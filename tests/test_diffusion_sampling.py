@@ -183,3 +183,18 @@ def test_ddim_deterministic_and_progress(sch, tiny):
     K = sch.n_steps  # more DDIM steps than the schedule has would repeat steps (and cost K-fold)
     with pytest.raises(ValueError, match=f"ddim_steps={K + 1} must be between 1 and the model's {K} diffusion steps"):
         sample(tiny, sch, Y, generator=torch.Generator(), x_dim=9, sampler="ddim", ddim_steps=K + 1)
+
+
+def test_options_group_is_the_old_keywords(sch, tiny):
+    """SampleOptions and its fields as keywords draw the same chain; keywords override options; typos are errors."""
+    from trajdiff.diffusion.sampling import SampleOptions
+
+    kw = dict(prediction="v", guidance=2.0, sampler="ddim", ddim_steps=7, clip_x0=False)
+    by_keywords = sample(tiny, sch, Y, generator=torch.Generator().manual_seed(2), x_dim=9, **kw)
+    by_options = sample(tiny, sch, Y, generator=torch.Generator().manual_seed(2), x_dim=9, options=SampleOptions(**kw))
+    mixed = sample(
+        tiny, sch, Y, generator=torch.Generator().manual_seed(2), x_dim=9, options=SampleOptions(**kw), guidance=0.0
+    )
+    assert torch.equal(by_keywords, by_options) and not torch.equal(mixed, by_options)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'guidence'"):
+        sample(tiny, sch, Y, generator=torch.Generator(), x_dim=9, guidence=1.0)

@@ -1,9 +1,11 @@
 """Classifier-free-guided sampling: K-step ancestral DDPM (the paper) or deterministic DDIM."""
 
 import time
+from dataclasses import dataclass
 
 import torch
 
+from ..config import keyword_group, no_other_keywords
 from .guidance import ViolationGuidance
 from .losses import _randn, cfg_combine
 from .precision import AutocastModel
@@ -42,6 +44,26 @@ def _progress(iterable, progress, total):
     return iterable
 
 
+@dataclass(frozen=True)
+class SampleOptions:
+    """How the reverse process runs: sample()'s keywords that say which chain is drawn (see sample for each).
+
+    Attributes:
+        prediction: "eps" or "v", what the model outputs.  guidance: the CFG weight w.  rescale: CFG-rescale phi.
+        sampler: "ddpm" or "ddim".  ddim_steps: the DDIM steps.  clip_x0: clip the clean estimate to the box.
+        variance: "beta" or "posterior", sigma_t^2 of a ddpm step.  precision: "fp32", "bf16" or "fp16".
+    """
+
+    prediction: str = "eps"
+    guidance: float = 4.0
+    rescale: float = 0.0
+    sampler: str = "ddpm"
+    ddim_steps: int = 50
+    clip_x0: bool = True
+    variance: str = "beta"
+    precision: str = "fp32"
+
+
 @torch.no_grad()
 def sample(
     model,
@@ -50,19 +72,13 @@ def sample(
     *,
     generator,
     x_dim,
-    prediction="eps",
-    guidance=4.0,
-    rescale=0.0,
-    sampler="ddpm",
-    ddim_steps=50,
-    clip_x0=True,
-    variance="beta",
+    options: SampleOptions | None = None,
     progress=False,
-    precision="fp32",
     clip=None,
     guide: ViolationGuidance | None = None,
     branch=False,
     timings=None,
+    **keywords,
 ):
     """Draw one sample per condition row.
 
@@ -78,9 +94,11 @@ def sample(
         schedule: DDPMSchedule on y's device.
         y: [B, d_y] normalised conditions; the device follows y.
         generator: torch.Generator for x_{K-1} and z (any device; draws are moved to y's device).
-        x_dim: D.  prediction: "eps" or "v", what the model outputs.  guidance: w.  rescale: CFG-rescale phi.
+        x_dim: D.
+        options: SampleOptions, or its fields as keywords (prediction="eps" or "v", what the model outputs;
+            guidance: w; rescale: CFG-rescale phi; sampler, ddim_steps, clip_x0, variance; precision: "fp32",
+            "bf16" or "fp16" (CUDA): the network under autocast, the update in fp32); keywords override options.
         progress: False, True (tqdm) or a callable progress(i, total).
-        precision: "fp32", "bf16" or "fp16" (CUDA): the network under autocast, the update in fp32.
         clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), or None for [-1, 1].
         guide: violation guidance of the last reverse steps (ddpm only), or None; an inactive guide (0 steps or
             scale 0) leaves the samples bit for bit as without it.
@@ -94,65 +112,102 @@ def sample(
         [B, D] samples clipped to the box; with branch, the pair (unguided, guided).
     Raises:
         ValueError: an unknown sampler or prediction, ddim_steps outside 1..K, or guidance or branch with ddim.
+        TypeError: a keyword that is not one of these.
     """
-    _check_prediction(prediction)
-    if sampler not in ("ddpm", "ddim"):
-        raise ValueError(f"unknown sampler {sampler!r}; expected 'ddpm' or 'ddim'")
-    if guide is not None and guide.active and sampler != "ddpm":
-        raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={sampler!r}")
-    if branch and sampler != "ddpm":
-        raise ValueError(f"branch needs the ddpm sampler, got sampler={sampler!r}")
-    B, dev, K, branch_s, tail_s = y.shape[0], y.device, schedule.n_steps, 0.0, 0.0
-    if sampler == "ddim" and not 1 <= ddim_steps <= K:
-        raise ValueError(f"ddim_steps={ddim_steps} must be between 1 and the model's {K} diffusion steps")
-    model = AutocastModel(model, precision, dev)
-    x = _randn((B, x_dim), generator, dev)
-    if sampler == "ddpm":
+    opts = keyword_group(SampleOptions, options, keywords)
+    no_other_keywords(keywords, "sample")
+    _check_options(opts, schedule.n_steps, guide, branch)
+    chain = _Chain(AutocastModel(model, opts.precision, y.device), schedule, y, opts, clip, guide)
+    x = _randn((y.shape[0], x_dim), generator, y.device)
+    if opts.sampler == "ddim":
+        return chain.ddim(x, progress)
+    x, x_guided = chain.ddpm(x, generator, progress, branch, timings)
+    return (clip_box(x, clip), clip_box(x_guided, clip)) if branch else clip_box(x, clip)
 
-        def ddpm_step(x, step, noise, guided):
-            t = torch.full((B,), step, dtype=torch.long, device=dev)
-            eps = schedule.predict_eps(
-                x, t, guided_output(model, x, t, y, guidance=guidance, rescale=rescale), prediction
-            )
-            shift = None
-            if guided:  # guidance.ViolationGuidance: move the mean against grad V at the step's clean estimate
-                x0 = schedule.predict_x0(x, t, eps, "eps")
-                shift = guide.mean_shift(clip_box(x0, clip) if clip_x0 else x0, y, schedule.noise_std(t, x, variance))
-            return schedule.reverse_step(
-                x, t, eps, noise, variance=variance, clip_x0=clip_x0, clip=clip, mean_shift=shift
-            )
 
-        x_guided = None  # branch: the guided chain, split off the shared one at its first guided step
+def _check_options(opts: SampleOptions, K: int, guide, branch) -> None:
+    _check_prediction(opts.prediction)
+    if opts.sampler not in ("ddpm", "ddim"):
+        raise ValueError(f"unknown sampler {opts.sampler!r}; expected 'ddpm' or 'ddim'")
+    if guide is not None and guide.active and opts.sampler != "ddpm":
+        raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={opts.sampler!r}")
+    if branch and opts.sampler != "ddpm":
+        raise ValueError(f"branch needs the ddpm sampler, got sampler={opts.sampler!r}")
+    if opts.sampler == "ddim" and not 1 <= opts.ddim_steps <= K:
+        raise ValueError(f"ddim_steps={opts.ddim_steps} must be between 1 and the model's {K} diffusion steps")
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """One sample() call's reverse process: the (autocast) model, the schedule, the conditions and the options."""
+
+    model: AutocastModel
+    schedule: object
+    y: torch.Tensor
+    opts: SampleOptions
+    clip: tuple | None
+    guide: ViolationGuidance | None
+
+    def _t(self, step: int) -> torch.Tensor:
+        return torch.full((self.y.shape[0],), step, dtype=torch.long, device=self.y.device)
+
+    def _output(self, x, t):
+        return guided_output(self.model, x, t, self.y, guidance=self.opts.guidance, rescale=self.opts.rescale)
+
+    def ddpm_step(self, x, step, noise, guided):
+        """One reverse step t = step from x with the step's noise z (None at t = 0); guided: move the mean."""
+        opts, schedule, t = self.opts, self.schedule, self._t(step)
+        eps = schedule.predict_eps(x, t, self._output(x, t), opts.prediction)
+        shift = None
+        if guided:  # guidance.ViolationGuidance: move the mean against grad V at the step's clean estimate
+            x0 = schedule.predict_x0(x, t, eps, "eps")
+            x0 = clip_box(x0, self.clip) if opts.clip_x0 else x0
+            shift = self.guide.mean_shift(x0, self.y, schedule.noise_std(t, x, opts.variance))
+        return schedule.reverse_step(
+            x, t, eps, noise, variance=opts.variance, clip_x0=opts.clip_x0, clip=self.clip, mean_shift=shift
+        )
+
+    def ddpm(self, x, generator, progress, branch, timings):
+        """The K ddpm steps from x_{K-1} = x: (x_0, the guided chain's x_0 with branch, else None), not clipped.
+
+        Each step draws its z (t > 0) from `generator` before the step; with branch the guided chain splits off
+        the shared one at its first guided step and both take the same z from then on.
+        """
+        B, dev, K = self.y.shape[0], self.y.device, self.schedule.n_steps
+        x_guided, branch_s, tail_s = None, 0.0, 0.0
         for step in _progress(reversed(range(K)), progress, K):
-            noise = _randn((B, x_dim), generator, dev) if step > 0 else None
-            guided = guide is not None and guide.applies(step)
+            noise = _randn((B, x.shape[1]), generator, dev) if step > 0 else None
+            guided = self.guide is not None and self.guide.applies(step)
             if branch and guided:
                 t0 = time.perf_counter()
-                x_guided = ddpm_step(x if x_guided is None else x_guided, step, noise, True)
+                x_guided = self.ddpm_step(x if x_guided is None else x_guided, step, noise, True)
                 t1 = time.perf_counter()
-                x = ddpm_step(x, step, noise, False)
+                x = self.ddpm_step(x, step, noise, False)
                 branch_s, tail_s = branch_s + t1 - t0, tail_s + time.perf_counter() - t1
             else:
-                x = ddpm_step(x, step, noise, guided and not branch)
-        if branch:
-            if timings is not None:
-                timings["branch_s"] = timings.get("branch_s", 0.0) + branch_s
-                timings["tail_s"] = timings.get("tail_s", 0.0) + tail_s
-            return clip_box(x, clip), clip_box(x if x_guided is None else x_guided, clip)
-        return clip_box(x, clip)
+                x = self.ddpm_step(x, step, noise, guided and not branch)
+        if not branch:
+            return x, None
+        if timings is not None:
+            timings["branch_s"] = timings.get("branch_s", 0.0) + branch_s
+            timings["tail_s"] = timings.get("tail_s", 0.0) + tail_s
+        return x, x if x_guided is None else x_guided
 
-    times = torch.linspace(-1, K - 1, ddim_steps + 1).long().tolist()[::-1]  # [K-1, ..., -1]
-    for step, step_next in _progress(list(zip(times[:-1], times[1:])), progress, ddim_steps):
-        t = torch.full((B,), step, dtype=torch.long, device=dev)
-        out = guided_output(model, x, t, y, guidance=guidance, rescale=rescale)
-        x0 = schedule.predict_x0(x, t, out, prediction)
-        if clip_x0:
-            x0 = clip_box(x0, clip)
-            eps = schedule.eps_from_x0(x, t, x0)
-        else:
-            eps = schedule.predict_eps(x, t, out, prediction)
-        if step_next < 0:
-            x = x0
-        else:  # x_{t'} = sqrt(abar_{t'}) x0 + sqrt(1 - abar_{t'}) eps
-            x = schedule.sqrt_alpha_bars[step_next] * x0 + schedule.sqrt_one_minus_alpha_bars[step_next] * eps
-    return clip_box(x, clip)
+    def ddim(self, x, progress):
+        """Deterministic DDIM (eta = 0) from x_{K-1} = x over opts.ddim_steps steps: x_0 clipped to the box."""
+        opts, schedule = self.opts, self.schedule
+        times = torch.linspace(-1, schedule.n_steps - 1, opts.ddim_steps + 1).long().tolist()[::-1]  # [K-1, .., -1]
+        for step, step_next in _progress(list(zip(times[:-1], times[1:])), progress, opts.ddim_steps):
+            t = self._t(step)
+            out = self._output(x, t)
+            x0 = schedule.predict_x0(x, t, out, opts.prediction)
+            if opts.clip_x0:
+                x0 = clip_box(x0, self.clip)
+                eps = schedule.eps_from_x0(x, t, x0)
+            else:
+                eps = schedule.predict_eps(x, t, out, opts.prediction)
+            if step_next < 0:
+                x = x0
+            else:  # x_{t'} = sqrt(abar_{t'}) x0 + sqrt(1 - abar_{t'}) eps
+                x = schedule.sqrt_alpha_bars[step_next] * x0 + schedule.sqrt_one_minus_alpha_bars[step_next] * eps
+        return clip_box(x, self.clip)
