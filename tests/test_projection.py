@@ -7,7 +7,7 @@ import torch
 
 from trajdiff.generate import load_split, normalisation_from
 from trajdiff.problems import get_problem
-from trajdiff.projection import project, project_table
+from trajdiff.projection import AdamConstants, project, project_table
 from trajdiff.sampler import samples_table
 
 
@@ -249,3 +249,18 @@ def test_bad_projection_options_are_refused_by_name(bad, match, small_data):
     x0, pp = _infeasible_guesses(problem, norm, p, 2, 6)
     with pytest.raises(ValueError, match=match):
         project(problem, norm, x0, pp, steps=3, **bad)
+
+
+def test_adam_constants_are_the_old_betas_and_eps_keywords():
+    problem = get_problem("tabletop")
+    norm = problem.normaliser()
+    _, p = problem.sample_instances(2, 3)
+    x = problem.random_guesses(np.random.default_rng(1), 4)
+    pp = np.repeat(p, 2, 0)
+    kw = dict(steps=15, lr=0.05)
+    old = project(problem, norm, x, pp, betas=(0.8, 0.99), eps=1e-6, **kw)
+    new = project(problem, norm, x, pp, adam=AdamConstants((0.8, 0.99), 1e-6), **kw)
+    assert np.array_equal(old.x, new.x) and np.array_equal(old.steps_taken, new.steps_taken)
+    assert not np.array_equal(project(problem, norm, x, pp, **kw).x, old.x)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'beta'"):
+        project(problem, norm, x, pp, beta=(0.9, 0.9))

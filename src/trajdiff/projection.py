@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from .config import PROJECTION_PRECISIONS
+from .config import PROJECTION_PRECISIONS, keyword_group, no_other_keywords
 from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .sampler import samples_table
 
@@ -33,6 +33,14 @@ class ProjectionResult:
     wall_s: float
 
 
+@dataclass(frozen=True)
+class AdamConstants:
+    """Adam's constants of the projection (Kingma & Ba, 2015): the moments' decay rates and the denominator's eps."""
+
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+
+
 def project(
     problem: Problem,
     norm: Normaliser,
@@ -42,12 +50,12 @@ def project(
     steps: int = 100,
     lr: float = 0.01,
     stop_below: float = 0.1 * FEASIBLE_TOL,
-    betas: tuple[float, float] = (0.9, 0.999),
-    eps: float = 1e-8,
     batch_size: int = 8192,
     precision: str = "fp64",
     stall_window: int = 0,
     stall_ratio: float = 0.5,
+    adam: AdamConstants | None = None,
+    **adam_keywords,
 ) -> ProjectionResult:
     """Minimise V in the model's normalised box with Adam, every sample on its own, all of them at once.
 
@@ -64,15 +72,13 @@ def project(
         batch_size: samples optimised together (memory); precision: "fp64" or "fp32", the arithmetic of the
         optimisation (the returned x and V are float64: V is evaluated again in float64 on the result);
         stall_window: W, 0 = never stop a sample before `steps` unless it is feasible; stall_ratio: in (0, 1].
+        adam: AdamConstants, or its fields as keywords (betas, eps).
     Returns:
         ProjectionResult (x in physical units, float64).
     """
-    if steps < 0 or lr <= 0 or not np.isfinite(lr):
-        raise ValueError(f"steps must be >= 0 and lr a positive number, got steps={steps}, lr={lr}")
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    if stall_window < 0 or not 0 < stall_ratio <= 1:
-        raise ValueError(f"stall_window must be >= 0 and stall_ratio in (0, 1], got {stall_window}, {stall_ratio}")
+    adam = keyword_group(AdamConstants, adam, adam_keywords)
+    no_other_keywords(adam_keywords, "project")
+    _check_options(steps, lr, precision, stall_window, stall_ratio)
     t0 = time.perf_counter()
     out, viol, taken = [], [], []
     for i in range(0, len(x), batch_size):
@@ -84,8 +90,8 @@ def project(
             steps=steps,
             lr=lr,
             stop_below=stop_below,
-            betas=betas,
-            eps=eps,
+            betas=adam.betas,
+            eps=adam.eps,
             dtype=PRECISIONS[precision],
             stall_window=stall_window,
             stall_ratio=stall_ratio,
@@ -95,6 +101,15 @@ def project(
     return ProjectionResult(
         cat(out, (0, problem.x_dim)), cat(viol, (0,)), cat(taken, (0,)).astype(np.int64), time.perf_counter() - t0
     )
+
+
+def _check_options(steps, lr, precision, stall_window, stall_ratio) -> None:
+    if steps < 0 or lr <= 0 or not np.isfinite(lr):
+        raise ValueError(f"steps must be >= 0 and lr a positive number, got steps={steps}, lr={lr}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if stall_window < 0 or not 0 < stall_ratio <= 1:
+        raise ValueError(f"stall_window must be >= 0 and stall_ratio in (0, 1], got {stall_window}, {stall_ratio}")
 
 
 def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps, dtype, stall_window, stall_ratio):
@@ -175,6 +190,25 @@ def project_table(
     df = raw.select(["problem_id", "model_seed", "sample_idx", "x", "violation"]).to_pandas()
     x0, p = np.stack(df.x.to_numpy()), np.stack([p_by_id[i] for i in df.problem_id])
     res = project(problem, norm, x0, p, **options)
+    table = _projected_samples(problem, df, res, p, arm)
+    table = table.append_column("raw_violation", pa.array(df.violation.to_numpy()))
+    table = table.append_column("projection_steps", pa.array(res.steps_taken))
+    metrics = _cost_metrics(raw_timing, res.wall_s / max(len(x0), 1))
+    dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
+    metrics |= {
+        "n": int(len(x0)),
+        "feasible_permille_raw": float((df.violation.to_numpy() < FEASIBLE_TOL).mean() * 1000),
+        "feasible_permille": float((res.violation < FEASIBLE_TOL).mean() * 1000),
+        "violation_mean": float(res.violation.mean()),
+        "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
+        "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
+        "steps_taken_mean": float(res.steps_taken.mean()),
+    }
+    return table, metrics
+
+
+def _projected_samples(problem: Problem, df, res: ProjectionResult, p: np.ndarray, arm: str) -> pa.Table:
+    """The projected samples as the arm's samples table, one block per model seed in the raw table's order."""
     blocks = []
     for seed, idx in df.groupby("model_seed", sort=False).indices.items():  # uniform: one block per seed
         rows = df.iloc[idx]
@@ -190,27 +224,20 @@ def project_table(
                 model_seed=int(seed),
             )
         )
-    table = pa.concat_tables(blocks)
-    table = table.append_column("raw_violation", pa.array(df.violation.to_numpy()))
-    table = table.append_column("projection_steps", pa.array(res.steps_taken))
-    dz = norm.x_to_unit(res.x) - norm.x_to_unit(x0)
-    raw_time, per_sample = raw_timing["sample_time_per_sample_s"], res.wall_s / max(len(x0), 1)
+    return pa.concat_tables(blocks)
+
+
+def _cost_metrics(raw_timing: dict, per_sample: float) -> dict:
+    """What a candidate of the arm costs: the base arm's sampling time plus `per_sample`, the projection's."""
+    raw_time = raw_timing["sample_time_per_sample_s"]
     # A base arm that is itself sampling-time (a guided arm) brings its own extra time on top of the unguided
     # sampling: the extra cost of this arm is both methods', against the unguided sampling time per sample.
     base_extra = raw_timing.get("extra_time_per_sample_s") or 0.0
     extra, plain_time = base_extra + per_sample, raw_time - base_extra
-    metrics = {
+    return {
         "sample_time_per_sample_s": raw_time + per_sample,  # what a user pays per candidate: sampling + S
         "projection_time_per_sample_s": per_sample,
         "projection_cost_ratio": per_sample / raw_time if raw_time > 0 else None,
         "extra_time_per_sample_s": extra,  # the names every sampling-time arm shares (the report's)
         "extra_cost_ratio": extra / plain_time if plain_time > 0 else None,
-        "n": int(len(x0)),
-        "feasible_permille_raw": float((df.violation.to_numpy() < FEASIBLE_TOL).mean() * 1000),
-        "feasible_permille": float((res.violation < FEASIBLE_TOL).mean() * 1000),
-        "violation_mean": float(res.violation.mean()),
-        "tf_rel_change_mean": float(np.mean(np.abs(res.x[:, 0] - x0[:, 0]) / x0[:, 0])),
-        "control_rms_change": float(np.sqrt(np.mean(dz[:, 1:] ** 2))),
-        "steps_taken_mean": float(res.steps_taken.mean()),
     }
-    return table, metrics
