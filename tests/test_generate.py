@@ -169,3 +169,20 @@ def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
     (bad / "solutions.parquet").write_bytes(b"PAR1 cut short")
     with pytest.raises(DataError, match="bad/solutions.parquet: not a readable Parquet file"):
         load_split(problem, bad, "train")
+
+
+def test_sizes_group_is_the_old_keywords(tmp_path):
+    from trajdiff.generate import GenerateSizes
+
+    problem = get_problem("tabletop")
+    kw = dict(n_train=2, n_val=0, n_test=1, starts=1, test_starts=1, seed=3, dedupe_tol=1e-3)
+    m1, _ = generate(problem, SolverSpec("tabletop"), tmp_path / "kw", workers=1, progress=False, **kw)
+    m2, _ = generate(
+        problem, SolverSpec("tabletop"), tmp_path / "sizes", workers=1, progress=False, sizes=GenerateSizes(**kw)
+    )
+    assert _digest(tmp_path / "kw") == _digest(tmp_path / "sizes") and m1["n_solves"] == m2["n_solves"] == 3
+    missing = {k: v for k, v in kw.items() if k != "dedupe_tol"}
+    with pytest.raises(TypeError, match="dedupe_tol"):  # a size is still required
+        generate(problem, SolverSpec("tabletop"), tmp_path / "x", workers=1, **missing)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'n_tests'"):
+        generate(problem, SolverSpec("tabletop"), tmp_path / "x", workers=1, n_tests=1, **kw)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
+from .config import keyword_group, no_other_keywords
 from .io import DataError, read_parquet, write_parquet
 from .problems import FEASIBLE_TOL, Normaliser, Problem
 from .solve import SolverSpec, solve_many
@@ -76,52 +78,101 @@ def params_from_table(problem: Problem, table: pd.DataFrame) -> np.ndarray:
     return problem.params_from_columns(table)
 
 
+@dataclass(frozen=True)
+class GenerateSizes:
+    """What the generate stage draws and keeps (params.yaml's generate.<problem>, less max_iter and tie_break).
+
+    Attributes:
+        n_train, n_val, n_test: instances per split; starts: random starts per train / val instance;
+        test_starts: random starts per test instance; seed: the instances' and the starts' seed;
+        dedupe_tol: two kept solutions of an instance within this (max |dx|) are one.
+    """
+
+    n_train: int
+    n_val: int
+    n_test: int
+    starts: int
+    test_starts: int
+    seed: int
+    dedupe_tol: float
+
+
 def generate(
     problem: Problem,
     spec: SolverSpec,
     out_dir: Path,
     *,
-    n_train: int,
-    n_val: int,
-    n_test: int,
-    starts: int,
-    test_starts: int,
-    seed: int,
-    dedupe_tol: float,
     workers: int,
     progress: bool = True,
     cluster: str | None = None,
+    sizes: GenerateSizes | None = None,
+    **keywords,
 ) -> tuple[dict, pa.Table]:
     """Run the whole generate stage for one problem; writes its parquet files atomically.
 
     Writes out_dir/problems.parquet, solutions.parquet and attempts.parquet (every start:
     status, iterations, objective, V, kept), all independent of the worker count.
+
+    Args:
+        problem, spec: the problem and its solver; out_dir: where the parquet files go.
+        workers: solver processes; progress: a progress bar; cluster: a dask scheduler address, or None.
+        sizes: GenerateSizes, or its fields as keywords (n_train, n_val, n_test, starts, test_starts, seed,
+            dedupe_tol; each required).
     Returns:
         metrics dict and the per-solve timings (CPU and wall seconds, measured in the worker).
+    Raises:
+        TypeError: a missing size or an unknown keyword.
     """
+    sizes = keyword_group(GenerateSizes, sizes, keywords)
+    no_other_keywords(keywords, "generate")
     t0 = time.perf_counter()
-    instances = split_instances(problem, seed=seed, n_train=n_train, n_val=n_val, n_test=n_test)
-    ids, start_idx, guesses = random_starts(problem, instances, starts=starts, test_starts=test_starts, seed=seed)
+    n = {"n_train": sizes.n_train, "n_val": sizes.n_val, "n_test": sizes.n_test}
+    instances = split_instances(problem, seed=sizes.seed, **n)
+    ids, start_idx, guesses = random_starts(
+        problem, instances, starts=sizes.starts, test_starts=sizes.test_starts, seed=sizes.seed
+    )
     p_by_id = dict(zip(instances.problem_id, instances.p))
     params = np.stack([p_by_id[i] for i in ids])
     results = solve_many(
         spec, params, guesses, workers=workers, desc=f"generate {problem.name}", progress=progress, cluster=cluster
     )
+    x, success = np.stack([r.x for r in results]), np.array([r.success for r in results])
+    V, keep = _kept_solves(problem, x, success, params)
+    kept = dedupe_mask(ids, x, keep, sizes.dedupe_tol)
+    sel = np.flatnonzero(kept)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_parquet(instances_table(problem, instances), out_dir / "problems.parquet")
+    write_parquet(_solutions_table(ids, start_idx, x, results, sel), out_dir / "solutions.parquet")
+    write_parquet(_attempts_table(spec, ids, start_idx, results, V, kept), out_dir / "attempts.parquet")
+    cpu = np.array([r.cpu_s for r in results])
+    metrics = _metrics(instances, ids[sel], results, keep, cpu, wall=time.perf_counter() - t0, workers=workers)
+    metrics |= _tie_break_metrics(spec, results)
+    timings = pa.table(
+        {"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])}
+    )
+    return metrics, timings
 
-    x = np.stack([r.x for r in results])
-    success = np.array([r.success for r in results])
+
+def _kept_solves(problem: Problem, x: np.ndarray, success: np.ndarray, params: np.ndarray):
+    """V of every solve (NaN for a non-finite x) and the solves kept before dedupe: converged, feasible, t_f ok."""
     V = violation_of(problem, np.nan_to_num(x, nan=0.0), params)
     V[~np.isfinite(x).all(1)] = np.nan
     tf_ok = x[:, 0] <= problem.tf_filter + 1e-9
-    keep = success & (V < FEASIBLE_TOL) & tf_ok
-    kept = dedupe_mask(ids, x, keep, dedupe_tol)
+    return V, success & (V < FEASIBLE_TOL) & tf_ok
 
+
+def _tie_break_status(results) -> np.ndarray:
+    return np.array([r.tie_break for r in results])
+
+
+def _attempts_table(spec: SolverSpec, ids, start_idx, results, V, kept) -> pa.Table:
+    """attempts.parquet: every start, its solve and whether it was kept."""
     attempts = pa.table(
         {
             "problem_id": ids.astype(np.int64),
             "start_idx": start_idx.astype(np.int64),
             "status": [r.status for r in results],
-            "success": success,
+            "success": np.array([r.success for r in results]),
             "objective": np.array([r.objective for r in results]),
             "iterations": np.array([r.iterations for r in results], np.int64),
             "violation": V,
@@ -129,10 +180,14 @@ def generate(
         }
     )
     if spec.tie_break != "none":  # the second phase's status per start ("" where phase 1 failed)
-        tie_break = np.array([r.tie_break for r in results])
+        tie_break = _tie_break_status(results)
         attempts = attempts.append_column("tie_break_status", pa.array(tie_break.tolist(), pa.string()))
-    sel = np.flatnonzero(kept)
-    solutions = pa.table(
+    return attempts
+
+
+def _solutions_table(ids, start_idx, x, results, sel) -> pa.Table:
+    """solutions.parquet: the kept solves `sel`."""
+    return pa.table(
         {
             "problem_id": ids[sel].astype(np.int64),
             "start_idx": start_idx[sel].astype(np.int64),
@@ -142,23 +197,21 @@ def generate(
             "status": [results[i].status for i in sel],
         }
     )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_parquet(instances_table(problem, instances), out_dir / "problems.parquet")
-    write_parquet(solutions, out_dir / "solutions.parquet")
-    write_parquet(attempts, out_dir / "attempts.parquet")
 
-    cpu = np.array([r.cpu_s for r in results])
-    wall = time.perf_counter() - t0
+
+def _metrics(instances: pd.DataFrame, kept_ids, results, keep, cpu, *, wall: float, workers: int) -> dict:
+    """The stage's metrics: rates, solutions per instance, solve times (kept_ids: the instance of each solution)."""
+    success = np.array([r.success for r in results])
     split_of = dict(zip(instances.problem_id, instances.split))
-    per_inst = pd.Series(ids[sel]).value_counts()
+    per_inst = pd.Series(kept_ids).value_counts()
     train_ids = [i for i, s in split_of.items() if s == "train"]
-    metrics = {
+    return {
         "n_instances": int(len(instances)),
         "n_solves": int(len(results)),
         "success_rate": float(success.mean()) if len(results) else 0.0,
         "kept_rate": float(keep.mean()) if len(results) else 0.0,
-        "n_solutions": int(len(sel)),
-        "n_train_solutions": int(sum(split_of[i] == "train" for i in ids[sel])),
+        "n_solutions": int(len(kept_ids)),
+        "n_train_solutions": int(sum(split_of[i] == "train" for i in kept_ids)),
         "solutions_per_instance": float(per_inst.reindex(list(split_of), fill_value=0).mean()),
         "train_instances_without_solution": int(sum(1 for i in train_ids if i not in per_inst.index)),
         "solve_cpu_median_s": float(np.median(cpu)),
@@ -167,16 +220,20 @@ def generate(
         "solves_per_s": len(results) / wall,
         "workers": workers,
     }
-    if spec.tie_break != "none":
-        ran = tie_break != ""
-        metrics["tie_break"] = spec.tie_break
-        metrics["tie_break_success_rate"] = (
+
+
+def _tie_break_metrics(spec: SolverSpec, results) -> dict:
+    """With a tie-break phase: its name and the share of the starts it ran on that it did not fail."""
+    if spec.tie_break == "none":
+        return {}
+    tie_break = _tie_break_status(results)
+    ran = tie_break != ""
+    return {
+        "tie_break": spec.tie_break,
+        "tie_break_success_rate": (
             float(np.mean([not t.startswith("failed") for t in tie_break[ran]])) if ran.any() else 0.0
-        )
-    timings = pa.table(
-        {"problem_id": ids, "start_idx": start_idx, "cpu_s": cpu, "wall_s": np.array([r.wall_s for r in results])}
-    )
-    return metrics, timings
+        ),
+    }
 
 
 def _read_checked(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
