@@ -291,3 +291,23 @@ def test_cli_refuses_guidance_without_a_model_or_with_ddim(extra, tmp_path, capl
     obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
     code = main(["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--guide-steps", "20", *extra])
     assert code == 2 and "--guide-steps needs a model" in caplog.text
+
+
+def test_option_groups_are_the_old_keywords():
+    """OnlineProjection / OnlineSampling stand for project_* and the sampling keywords; typos are errors."""
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    old = solve_online(problem, p, model_path=None, n_samples=2, project_steps=5, project_lr=0.05, seed=2)
+    new = solve_online(
+        problem,
+        p,
+        model_path=None,
+        n_samples=2,
+        seed=2,
+        projection=online.OnlineProjection(steps=5, lr=0.05),
+        sampling=online.OnlineSampling(guidance=1.0),  # unused for uniform guesses
+    )
+    np.testing.assert_array_equal(old.candidates, new.candidates)
+    assert (old.project_steps, old.project_lr) == (new.project_steps, new.project_lr) == (5, 0.05)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'steps'"):  # only the old project_* names
+        solve_online(problem, p, model_path=None, n_samples=1, steps=5)

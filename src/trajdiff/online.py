@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import SamplingParams
+from .config import SamplingParams, keyword_group, no_other_keywords
 from .diffusion.schedule import DDPMSchedule
 from .models import load_trained
 from .problems import FEASIBLE_TOL, Normaliser, Problem, get_problem
@@ -144,6 +144,41 @@ def make_params(problem: Problem, *, goal=None, obstacles) -> np.ndarray:
     return problem.params_from_user(goal=goal, obstacles=obs)
 
 
+@dataclass(frozen=True)
+class OnlineSampling:
+    """The model's sampling in solve_online (see SamplingParams); unused for uniform guesses.
+
+    Attributes:
+        guidance: the CFG weight w; sampler: "ddpm" or "ddim"; ddim_steps: its steps; use_ema: the EMA weights of
+        a model file; precision: the denoiser's; guide: violation guidance of the last reverse steps,
+        {"last_steps", "scale", "max_move"} (the ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
+    """
+
+    guidance: float = 4.0
+    sampler: str = "ddpm"
+    ddim_steps: int = 50
+    use_ema: bool = True
+    precision: str = "fp32"
+    guide: dict | None = None
+
+
+@dataclass(frozen=True)
+class OnlineProjection:
+    """The terminal projection of the candidates in solve_online (trajdiff.projection.project).
+
+    Attributes:
+        steps: Adam steps at most (0: no projection; the pipeline's params: 300); lr: Adam step size in the
+        normalised box (> 0; the pipeline's params: 0.03); precision: "fp32" (the pipeline's params) or "fp64".
+    """
+
+    steps: int = 0
+    lr: float = 0.03
+    precision: str = "fp32"
+
+
+PROJECTION_KEYWORDS = {"project_steps": "steps", "project_lr": "lr", "project_precision": "precision"}
+
+
 def solve_online(
     problem: Problem,
     p: np.ndarray,
@@ -151,21 +186,17 @@ def solve_online(
     model_path: Path | LoadedModel | None,
     n_samples: int = 16,
     workers: int = 1,
-    guidance: float = 4.0,
-    sampler: str = "ddpm",
-    ddim_steps: int = 50,
-    use_ema: bool = True,
     seed: int = 0,
     dedupe_tol: float = 1e-3,
     threads: int = 1,
-    precision: str = "fp32",
-    project_steps: int = 0,
-    project_lr: float = 0.03,
-    project_precision: str = "fp32",
-    guide: dict | None = None,
+    sampling: OnlineSampling | None = None,
+    projection: OnlineProjection | None = None,
+    **keywords,
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
+    The steps: the instance -> candidates (_candidates) -> their refinement by the projection (_refine) -> the
+    solves (_solves) -> the distinct optima (_distinct_optima) and the candidates' feasibility (_before_solve).
     With project_steps > 0 the candidates first take the terminal projection (`trajdiff.projection.project`:
     Adam on V in the model's normalised box, or the problem's default box for uniform guesses), and the
     solves start from the projected candidates; project_steps == 0 is the plain call, bit for bit.
@@ -176,92 +207,130 @@ def solve_online(
         problem: the problem; p: the instance's parameters [P] (see make_params).
         model_path: a train-stage model file, a LoadedModel (no loading in the call: load_s == 0; its weights are
             the ones it was loaded with, whatever use_ema says), or None for uniform guesses.
-        n_samples: candidates; workers: solver processes; guidance, sampler, ddim_steps, use_ema, seed,
-            precision: the sampling (see SamplingParams); threads: torch intra-op threads.
+        n_samples: candidates; workers: solver processes; seed: the sampling's; threads: torch intra-op threads.
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
-        project_steps: projection Adam steps at most (0: no projection; the pipeline's params: 300).
-        project_lr: projection Adam step size in the normalised box (> 0; the pipeline's params: 0.03).
-        project_precision: "fp32" (the pipeline's params) or "fp64", the arithmetic of the projection's steps.
-        guide: violation guidance of the last reverse steps, {"last_steps", "scale", "max_move"} (a model and the
-            ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
+        sampling: OnlineSampling, or its fields as keywords (guidance, sampler, ddim_steps, use_ema, precision,
+            guide).
+        projection: OnlineProjection, or its fields as the keywords project_steps, project_lr, project_precision.
     Returns:
         OnlineResult; its times are wall seconds from the call's start (model loading included).
     Raises:
         ValueError: project_steps < 0, project_lr not a positive number, or project_precision not fp32 / fp64.
+        TypeError: an unknown keyword.
     """
-    if project_steps < 0 or not (project_lr > 0 and np.isfinite(project_lr)):
-        raise ValueError(
-            f"project_steps must be >= 0 and project_lr a positive number, got {project_steps}, {project_lr}"
-        )
-    if project_precision not in PRECISIONS:
-        raise ValueError(f"project_precision must be one of {list(PRECISIONS)}, got {project_precision!r}")
+    sampling = keyword_group(OnlineSampling, sampling, keywords)
+    projection = keyword_group(OnlineProjection, projection, keywords, rename=PROJECTION_KEYWORDS)
+    no_other_keywords(keywords, "solve_online")
+    _check_projection(projection)
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    gen, load_s = torch.Generator().manual_seed(seed), 0.0
+    x0, norm, load_s = _candidates(problem, p, model_path, n_samples, seed, sampling)
+    sample_s = time.perf_counter() - t0
+    proj = _refine(problem, norm, p, x0, projection)
+    x0, project_s = (x0, 0.0) if proj is None else (proj.x, time.perf_counter() - t0 - sample_s)
+    found = _solves(problem, p, x0, workers, t0)
+    optima, first = _distinct_optima(problem, p, found, dedupe_tol)
+    n_conv = sum(1 for _, r in found if r.success)
+    result = OnlineResult(
+        optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0, load_s=load_s
+    )
+    if proj is not None:
+        result.project_steps, result.project_lr, result.project_s = projection.steps, projection.lr, project_s
+    guide = sampling.guide
+    guided = model_path is not None and bool(guide) and guide.get("last_steps", 0) > 0
+    if proj is not None or guided:
+        _before_solve(result, problem, p, proj, guide if guided else None)
+    return result
+
+
+def _check_projection(projection: OnlineProjection) -> None:
+    if projection.steps < 0 or not (projection.lr > 0 and np.isfinite(projection.lr)):
+        raise ValueError(
+            f"project_steps must be >= 0 and project_lr a positive number, got {projection.steps}, {projection.lr}"
+        )
+    if projection.precision not in PRECISIONS:
+        raise ValueError(f"project_precision must be one of {list(PRECISIONS)}, got {projection.precision!r}")
+
+
+def _candidates(problem: Problem, p, model_path, n_samples: int, seed: int, sampling: OnlineSampling):
+    """The instance's candidates, physical [n_samples, D]: uniform guesses, or the model's samples.
+
+    Returns:
+        (candidates, the normaliser of the box they live in, the wall seconds of loading the model file).
+    """
+    t0, gen = time.perf_counter(), torch.Generator().manual_seed(seed)
     if model_path is None:
         norm = problem.normaliser()
-        x0 = uniform_samples(problem, norm, 1, n_samples, gen)
-        sample_s = time.perf_counter() - t0
-    else:
-        loaded = (
-            model_path
-            if isinstance(model_path, LoadedModel)
-            else LoadedModel.load(model_path, problem, use_ema=use_ema)
-        )
-        model, schedule, norm, config = loaded.model, loaded.schedule, loaded.norm, loaded.config
-        load_s = 0.0 if loaded is model_path else time.perf_counter() - t0
-        cfg = SamplingParams(
-            guidance={problem.name: guidance},
-            rescale=0.0,
-            sampler=sampler,
-            ddim_steps=ddim_steps,
-            use_ema=use_ema,
-            batch_size=max(n_samples, 1),
-            seed=seed,
-            precision=precision,
-        )
-        x0, _ = model_samples(
-            problem,
-            model,
-            schedule,
-            norm,
-            p[None],
-            n_samples=n_samples,
-            prediction=config["model"]["prediction"],
-            cfg=cfg,
-            generator=gen,
-            progress=False,
-            guide=guide,
-        )
-        sample_s = time.perf_counter() - t0
-    proj, project_s = None, 0.0
-    if project_steps > 0:
-        proj = project(
-            problem,
-            norm,
-            x0,
-            np.repeat(p[None], len(x0), 0),
-            steps=project_steps,
-            lr=project_lr,
-            precision=project_precision,
-        )
-        x0 = proj.x
-        project_s = time.perf_counter() - t0 - sample_s
+        return uniform_samples(problem, norm, 1, n_samples, gen), norm, 0.0
+    loaded = (
+        model_path
+        if isinstance(model_path, LoadedModel)
+        else LoadedModel.load(model_path, problem, use_ema=sampling.use_ema)
+    )
+    load_s = 0.0 if loaded is model_path else time.perf_counter() - t0
+    cfg = SamplingParams(
+        guidance={problem.name: sampling.guidance},
+        rescale=0.0,
+        sampler=sampling.sampler,
+        ddim_steps=sampling.ddim_steps,
+        use_ema=sampling.use_ema,
+        batch_size=max(n_samples, 1),
+        seed=seed,
+        precision=sampling.precision,
+    )
+    x0, _ = model_samples(
+        problem,
+        loaded.model,
+        loaded.schedule,
+        loaded.norm,
+        p[None],
+        n_samples=n_samples,
+        prediction=loaded.config["model"]["prediction"],
+        cfg=cfg,
+        generator=gen,
+        progress=False,
+        guide=sampling.guide,
+    )
+    return x0, loaded.norm, load_s
+
+
+def _refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjection):
+    """The candidates' terminal projection (a ProjectionResult), or None without one (steps == 0)."""
+    if projection.steps == 0:
+        return None
+    return project(
+        problem,
+        norm,
+        x0,
+        np.repeat(p[None], len(x0), 0),
+        steps=projection.steps,
+        lr=projection.lr,
+        precision=projection.precision,
+    )
+
+
+def _solves(problem: Problem, p, x0, workers: int, t0: float) -> list[tuple[float, object]]:
+    """A solve from each candidate: [(wall seconds since t0 when it finished, its result)], in finishing order."""
     found: list[tuple[float, object]] = []
     if workers == 1:
         solver = problem.build_solver()
         for x in x0:
             r = solver.solve(p, x)
             found.append((time.perf_counter() - t0, r))
-    else:
-        spec = SolverSpec.for_problem(problem)
-        with ProcessPoolExecutor(
-            workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(spec,)
-        ) as pool:
-            futures = {pool.submit(_solve_chunk, [(p, x)]) for x in x0}
-            while futures:
-                done, futures = wait(futures, return_when=FIRST_COMPLETED)
-                found += [(time.perf_counter() - t0, f.result()[0]) for f in done]
+        return found
+    spec = SolverSpec.for_problem(problem)
+    with ProcessPoolExecutor(
+        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(spec,)
+    ) as pool:
+        futures = {pool.submit(_solve_chunk, [(p, x)]) for x in x0}
+        while futures:
+            done, futures = wait(futures, return_when=FIRST_COMPLETED)
+            found += [(time.perf_counter() - t0, f.result()[0]) for f in done]
+    return found
+
+
+def _distinct_optima(problem: Problem, p, found, dedupe_tol: float) -> tuple[list[Optimum], float | None]:
+    """The distinct feasible optima of the solves (best objective first), and when the first feasible one came."""
     optima, first = [], None
     with torch.no_grad():
         for when, r in sorted(found, key=lambda item: item[0]):
@@ -275,25 +344,22 @@ def solve_online(
             # solutions are one local optimum when their objectives agree to dedupe_tol.
             if all(abs(o.objective - r.x[0]) >= dedupe_tol for o in optima):
                 optima.append(Optimum(r.x, float(r.x[0]), v, when))
-    n_conv = sum(1 for _, r in found if r.success)
     optima.sort(key=lambda o: o.objective)
-    result = OnlineResult(
-        optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0, load_s=load_s
-    )
-    guided = model_path is not None and bool(guide) and guide.get("last_steps", 0) > 0
+    return optima, first
+
+
+def _before_solve(result: OnlineResult, problem: Problem, p, proj, guide: dict | None) -> None:
+    """The candidates' V and feasibility before any solve, into result (with a projection or a guidance)."""
+    x0 = result.candidates
     if proj is not None:
-        result.project_steps, result.project_lr, result.project_s = project_steps, project_lr, project_s
-    if proj is not None or guided:
-        if proj is not None:
-            v = proj.violation
-        else:
-            with torch.no_grad():
-                v = problem.violation(torch.as_tensor(x0), torch.as_tensor(np.repeat(p[None], len(x0), 0))).numpy()
-        n_ok = int((v < FEASIBLE_TOL).sum())
-        result.guide = dict(guide) if guided else None
-        result.candidate_violation, result.n_feasible_before_solve = v, n_ok
-        result.time_to_first_feasible_candidate_s = sample_s + project_s if n_ok else None
-    return result
+        v = proj.violation
+    else:
+        with torch.no_grad():
+            v = problem.violation(torch.as_tensor(x0), torch.as_tensor(np.repeat(p[None], len(x0), 0))).numpy()
+    n_ok = int((v < FEASIBLE_TOL).sum())
+    result.guide = dict(guide) if guide else None
+    result.candidate_violation, result.n_feasible_before_solve = v, n_ok
+    result.time_to_first_feasible_candidate_s = result.sample_s + result.project_s if n_ok else None
 
 
 def plot_result(problem: Problem, p: np.ndarray, result: OnlineResult, path: Path) -> Path:
@@ -321,4 +387,13 @@ def plot_result(problem: Problem, p: np.ndarray, result: OnlineResult, path: Pat
     return save_figure(fig, path)
 
 
-__all__ = ["OnlineResult", "Optimum", "get_problem", "make_params", "plot_result", "solve_online"]
+__all__ = [
+    "OnlineProjection",
+    "OnlineResult",
+    "OnlineSampling",
+    "Optimum",
+    "get_problem",
+    "make_params",
+    "plot_result",
+    "solve_online",
+]
