@@ -43,6 +43,11 @@ def main() -> None:
             run.log_metrics(result["metrics"])
             run.log_series(result["history"])
             run.log_artifact(paths["plot"])
+            if result["constrained"]:  # the violation term per diffusion-step bucket: diag_<column> series
+                run.log_series(
+                    [{("diag_" + k if k != "step" else k): v for k, v in r.items()} for r in result["diag_history"]]
+                )
+                run.log_artifact(paths["diag_plot"])
             run.log_artifact(paths["model"], "model")
 
     train_models(params, jobs, workers=train_workers(rt.train_workers, threads), on_done=log)

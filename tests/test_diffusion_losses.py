@@ -124,6 +124,28 @@ def test_hybrid_loss_curve_by_hand(prediction, mu_lag):
     assert got["loss"].item() == pytest.approx(got["l_diff"].item() + 0.1 * got["ratio_mean"].item(), rel=1e-6)
 
 
+@pytest.mark.parametrize("mu_mode", ["curve", "per_sample"])
+def test_rows_are_the_loss_per_row_and_change_nothing(mu_mode):
+    """rows=True: the same loss and draws; per-row t, sq_err (mean = L_diff), and over kept rows t, V, mu, V / mu."""
+    x0, y = data()
+    kw = dict(prediction="v", p_uncond=P, violation_fn=quad, lam=0.3, mu_curve=CURVE, mu_mode=mu_mode, mu_draws=3)
+    gen = lambda: torch.Generator().manual_seed(SEED)  # noqa: E731
+    g_plain, g = gen(), gen()
+    plain = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=g_plain, **kw)
+    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=g, rows=True, **kw)
+    assert "rows" not in plain and all(torch.equal(plain[k], got[k]) for k in plain)
+    assert torch.equal(g.get_state(), g_plain.get_state())  # the same draws, no more
+    t, _, drop, _, _ = draws(SEED, P)
+    rows = got["rows"]
+    assert rows["lam"] == 0.3 and torch.equal(rows["t"], t) and torch.equal(rows["t_kept"], t[~drop])
+    assert rows["sq_err"].mean().item() == pytest.approx(got["l_diff"].item(), rel=1e-6)
+    assert rows["ratio"].mean().item() == got["ratio_mean"].item() and rows["v"].mean().item() == got["l_vio"].item()
+    assert torch.allclose(rows["ratio"], rows["v"] / rows["mu"].clamp_min(1e-3))
+    assert rows["ratio"].requires_grad and rows["sq_err"].requires_grad and not rows["mu"].requires_grad
+    vanilla = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=gen(), p_uncond=P, rows=True)
+    assert vanilla["rows"]["lam"] == 0.0 and len(vanilla["rows"]["t_kept"]) == 0 and len(vanilla["rows"]["t"]) == B
+
+
 def test_floor_fraction():
     curve = torch.where(torch.arange(K) < 5, torch.tensor(1e-5), torch.tensor(2.0))
     x0, y = data()

@@ -110,3 +110,40 @@ def test_the_model_file_holds_what_sampling_needs_and_loads_into_the_network_it_
     write_torch(state, tmp_path / "bad.pt")
     with pytest.raises(IncompatibleModelError, match=r"bad.pt: its weights do not fit .*Missing key"):
         load_trained(tmp_path / "bad.pt", problem, use_ema=True)
+
+
+def test_a_constrained_model_writes_its_diagnostics_and_the_same_weights_without_them(
+    small_data, tmp_path, monkeypatch
+):
+    """metrics/train/P/V-S_diag.csv and plots/train/P/V-S_diag.png; DIAG_EVERY 0 (off) trains the same weights."""
+    import numpy as np
+    import pandas as pd
+
+    from trajdiff import training
+    from trajdiff.diffusion.diagnostics import diag_columns
+
+    out = {}
+    for every in (2, 0):
+        root = _workspace(tmp_path / f"every{every}", small_data)
+        raw = yaml.safe_load((root / "params.yaml").read_text())
+        raw.update(variants=["constrained"], seeds=[0])
+        raw["train"]["epochs"] = 6  # 18 rows, batch 32: one step per epoch
+        (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+        (root / "gt/tabletop").mkdir(parents=True)  # the train stage reads mu_GT's curve for any term
+        K = raw["model"]["diffusion_steps"]
+        pd.DataFrame({"t": np.arange(K), "mean": np.linspace(0.1, 5.0, K)}).to_parquet(
+            root / "gt/tabletop/curve.parquet"
+        )
+        monkeypatch.chdir(root)
+        monkeypatch.setattr(training, "DIAG_EVERY", every)
+        job, done = TrainJob("tabletop", "constrained", 0, 1), {}
+        train_models(load_params("params.yaml"), [job], workers=1, on_done=lambda j, res, done=done: done.update(res))
+        out[every] = (done, torch.load(job.paths()["model"], weights_only=True)["model"], root)
+    done, weights, root = out[2]
+    assert [r["step"] for r in done["diag_history"]] == [2, 4, 6] and done["constrained"]
+    lines = (root / "metrics/train/tabletop/constrained-0_diag.csv").read_text().splitlines()
+    assert lines[0] == ",".join(diag_columns()) and [ln.split(",")[0] for ln in lines[1:]] == ["2", "4", "6"]
+    assert (root / "plots/train/tabletop/constrained-0_diag.png").read_bytes()[:4] == b"\x89PNG"
+    off_done, off_weights, off_root = out[0]
+    assert off_done["diag_history"] == [] and all(torch.equal(weights[k], off_weights[k]) for k in weights)
+    assert (off_root / "metrics/train/tabletop/constrained-0_diag.csv").read_text().count("\n") == 1  # header only

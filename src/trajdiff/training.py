@@ -14,6 +14,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .diffusion.checkpoint import discard_stale_checkpoint
+from .diffusion.diagnostics import diag_columns, draw_diagnostics
 from .diffusion.losses import HybridLoss
 from .diffusion.precision import PrecisionChoice, resolve_precision
 from .diffusion.schedule import DDPMSchedule
@@ -25,6 +26,7 @@ from .runtime import device, problem_from, set_threads
 
 logger = logging.getLogger(__name__)
 CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "grad_norm")
+DIAG_EVERY = 100  # steps between the violation term's diagnostic rows (train.diag_every, when params have it)
 
 
 @dataclass(frozen=True)
@@ -42,13 +44,17 @@ class TrainJob:
         return f"{self.variant}-{self.seed}"
 
     def paths(self) -> dict[str, Path]:
-        """model (models/P/V-S.pt), checkpoint, metrics (.json), curve (.csv) and plot (.png) of this model."""
+        """model (models/P/V-S.pt), checkpoint, metrics (.json), curve (.csv) and plot (.png) of this model, and
+        (written for every model with a violation term) its diagnostics' table (V-S_diag.csv) and figure (_diag.png)."""
+        metrics, plots = Path("metrics/train") / self.problem, Path("plots/train") / self.problem
         return {
             "model": Path("models") / self.problem / f"{self.name}.pt",
             "checkpoint": Path("checkpoints") / self.problem / f"{self.name}.pt",
-            "metrics": Path("metrics/train") / self.problem / f"{self.name}.json",
-            "curve": Path("metrics/train") / self.problem / f"{self.name}.csv",
-            "plot": Path("plots/train") / self.problem / f"{self.name}.png",
+            "metrics": metrics / f"{self.name}.json",
+            "curve": metrics / f"{self.name}.csv",
+            "plot": plots / f"{self.name}.png",
+            "diag": metrics / f"{self.name}_diag.csv",
+            "diag_plot": plots / f"{self.name}_diag.png",
         }
 
 
@@ -160,55 +166,18 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         progress: a tqdm bar of the steps (off in worker processes).
         report: None, or report(name, step, total) at the start, every log_every steps and at the end.
     Returns:
-        {"metrics", "history", "stage_params", "inputs", "constrained"}: what the caller logs to MLflow.
+        {"metrics", "history", "diag_history", "stage_params", "inputs", "constrained"}: what the caller logs to
+        MLflow (diag_history: the violation term's diagnostic rows, empty for a vanilla model).
     """
     set_threads(job.threads)
-    dev = device(params)
     problem, norm, data = load_training_data(params, job.problem)
-    tp, mp, term, paths = (
-        params.train.for_problem(job.problem),
-        params.model,
-        params.loss_term(job.variant),
-        job.paths(),
-    )
+    tp, mp, term = params.train.for_problem(job.problem), params.model, params.loss_term(job.variant)
     precision = job.precision or train_precision(params, job.problem, job.threads).precision
     tp = tp.model_copy(update={"precision": precision})  # the model file records the precision it trained at
-    loss_params = term.model_dump() if term is not None else {}
-    config = {
-        "problem": job.problem,
-        "variant": job.variant,
-        "seed": job.seed,
-        "model": mp.model_dump(),
-        "train": tp.model_dump(),
-        "loss": loss_params,
-        "problem_options": params.problem[job.problem].model_dump(),
-        "n_train": len(data.x_train),
-        "n_val": len(data.x_val),
-    }
+    config = job_config(params, job, tp, data)
     curve = Path("gt") / job.problem / "curve.parquet"
     uses_curve = term is not None and term.mu_mode == "curve"
-    key = training_resume_key(  # the thread count is in the key: it sets the numerics, the model file omits it
-        problem=problem,
-        config={**config, "threads": job.threads},
-        tensors=(data.x_train, data.y_train, data.x_val, data.y_val),
-        curve=curve if uses_curve else None,
-    )
-    discard_stale_checkpoint(paths["checkpoint"], key)
-    trainer = build_trainer(
-        problem,
-        norm,
-        data,
-        model_params=mp,
-        train_params=tp,
-        term=term,
-        seed=job.seed,
-        gt_dir=curve.parent,
-        device=str(dev),
-        checkpoint_path=str(paths["checkpoint"]),
-        extra_state={"resume_key": key},
-    )
-    if trainer.state.epoch >= tp.epochs:  # a sweep over another arm's params: this model is reused, not retrained
-        logger.info("%s/%s: its finished checkpoint matches params, data and code: reused", job.problem, job.name)
+    trainer = _job_trainer(params, job, (problem, norm, data), tp, config, curve if uses_curve else None)
     on_log = None
     if report is not None:
         report(job.name, trainer.state.step, trainer.total_steps)
@@ -216,6 +185,73 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     summary = trainer.fit(progress=progress, on_log=on_log)
     if report is not None:
         report(job.name, summary["steps"], trainer.total_steps)
+    metrics = write_model_files(job, trainer, summary, config=config, norm=norm)
+    return {
+        "metrics": metrics,
+        "history": summary["history"],
+        "diag_history": summary["diag_history"],
+        "stage_params": {"model": mp.model_dump(), "train": tp.model_dump(), "loss": config["loss"]},
+        "inputs": [Path("data") / job.problem] + ([curve] if uses_curve else []),
+        "constrained": term is not None,
+    }
+
+
+def job_config(params, job: TrainJob, tp, data: TrainData) -> dict:
+    """The model file's "config" (and the resume key's params): job, model, train (tp, resolved), loss, sizes."""
+    term = params.loss_term(job.variant)
+    return {
+        "problem": job.problem,
+        "variant": job.variant,
+        "seed": job.seed,
+        "model": params.model.model_dump(),
+        "train": tp.model_dump(),
+        "loss": term.model_dump() if term is not None else {},
+        "problem_options": params.problem[job.problem].model_dump(),
+        "n_train": len(data.x_train),
+        "n_val": len(data.x_val),
+    }
+
+
+def _job_trainer(params, job: TrainJob, loaded, tp, config: dict, curve: Path | None) -> Trainer:
+    """The job's Trainer on its checkpoint, a stale one (other params, data or code: the resume key) discarded.
+
+    loaded: (problem, normaliser, TrainData).  curve: mu_GT's curve file when the loss reads it, else None.
+    """
+    problem, norm, data = loaded
+    paths = job.paths()
+    key = training_resume_key(  # the thread count is in the key: it sets the numerics, the model file omits it
+        problem=problem,
+        config={**config, "threads": job.threads},
+        tensors=(data.x_train, data.y_train, data.x_val, data.y_val),
+        curve=curve,
+    )
+    discard_stale_checkpoint(paths["checkpoint"], key)
+    trainer = build_trainer(
+        problem,
+        norm,
+        data,
+        model_params=params.model,
+        train_params=tp,
+        term=params.loss_term(job.variant),
+        seed=job.seed,
+        gt_dir=Path("gt") / job.problem,
+        device=str(device(params)),
+        checkpoint_path=str(paths["checkpoint"]),
+        extra_state={"resume_key": key},
+        diag_every=getattr(tp, "diag_every", DIAG_EVERY),
+    )
+    if trainer.state.epoch >= tp.epochs:  # a sweep over another arm's params: this model is reused, not retrained
+        logger.info("%s/%s: its finished checkpoint matches params, data and code: reused", job.problem, job.name)
+    return trainer
+
+
+def write_model_files(job: TrainJob, trainer: Trainer, summary: dict, *, config: dict, norm) -> dict:
+    """Write the model file, its metrics (.json), loss curve (.csv, .png) and, with a violation term, diagnostics.
+
+    Returns:
+        the metrics dict written.
+    """
+    paths = job.paths()
     raw, ema = trainer.state_dicts()
     write_torch(  # the optimizer's state is training state: it stays in the checkpoint (half the file, 2x the load)
         {
@@ -236,27 +272,43 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         "threads": job.threads,
         "final": summary["final"],
         "val": summary["val"],
-        "n_train": len(data.x_train),
-        "n_val": len(data.x_val),
+        "n_train": config["n_train"],
+        "n_val": config["n_val"],
     }
     write_json(metrics, paths["metrics"])
-    rows = summary["history"]
-    lines = [",".join(CURVE_COLUMNS)] + [",".join(f"{r.get(c, 0.0):.6g}" for c in CURVE_COLUMNS) for r in rows]
-    write_bytes_atomic(("\n".join(lines) + "\n").encode(), paths["curve"])
+    title, constrained = f"{job.problem}-{job.name}", trainer.loss.constrained
+    write_curve(summary["history"], paths["curve"], paths["plot"], title=title, constrained=constrained)
+    if constrained:  # header only when no diagnostic step came (fewer than diag_every steps, or diag_every 0)
+        write_diagnostics(
+            summary["diag_history"], paths["diag"], paths["diag_plot"], title=title, edges=trainer.diag_edges
+        )
+    return metrics
+
+
+def _write_csv(rows: list[dict], columns, path: Path) -> None:
+    lines = [",".join(columns)] + [",".join(f"{r.get(c, 0.0):.6g}" for c in columns) for r in rows]
+    write_bytes_atomic(("\n".join(lines) + "\n").encode(), path)
+
+
+def write_curve(rows: list[dict], csv: Path, plot: Path, *, title: str, constrained: bool) -> None:
+    """The loss curve, log windows' means: CURVE_COLUMNS as csv, L_diff (and V / mu_GT when constrained) as png."""
+    _write_csv(rows, CURVE_COLUMNS, csv)
     fig = new_figure(figsize=(5, 3))
     ax = fig.add_subplot()
     ax.plot([r["step"] for r in rows], [r["l_diff"] for r in rows], label="L_diff")
-    if term is not None:
+    if constrained:
         ax.plot([r["step"] for r in rows], [r["ratio_mean"] for r in rows], label="V / mu_GT")
-    ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(f"{job.problem}-{job.name}")
-    save_figure(fig, paths["plot"])
-    return {
-        "metrics": metrics,
-        "history": rows,
-        "stage_params": {"model": mp.model_dump(), "train": tp.model_dump(), "loss": loss_params},
-        "inputs": [Path("data") / job.problem] + ([curve] if uses_curve else []),
-        "constrained": term is not None,
-    }
+    ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(title)
+    save_figure(fig, plot)
+
+
+def write_diagnostics(rows: list[dict], csv: Path, plot: Path, *, title: str, edges) -> None:
+    """The violation term's diagnostic rows (diffusion.diagnostics.diag_row): diag_columns as csv (nan where a
+    bucket saw no rows), V / mu_GT, mu_GT and the gradient-norm ratio per bucket as png."""
+    _write_csv(rows, diag_columns(edges), csv)
+    fig = new_figure(figsize=(12, 3.4))
+    draw_diagnostics(fig, rows, edges, title=title)
+    save_figure(fig, plot)
 
 
 def train_workers(requested: int, threads: int, cores: int | None = None) -> int:

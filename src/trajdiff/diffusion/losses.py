@@ -122,6 +122,102 @@ def mu_per_sample(schedule, x0, t_mu, noise, y, violation_fn, clip=None):
     return violation_fn(clip_box(x_gt, clip), y.repeat_interleave(M, 0)).view(n, M).mean(1)
 
 
+@dataclass
+class ForwardPass:
+    """One batch's first draws and its L_diff pass: x0 [B, D], y [B, d_y], t [B], noise [B, D], drop [B] bool,
+    x_t [B, D] the forward sample, out [B, D] the model's output, target [B, D] (eps or v)."""
+
+    x0: torch.Tensor
+    y: torch.Tensor
+    t: torch.Tensor
+    noise: torch.Tensor
+    drop: torch.Tensor
+    x_t: torch.Tensor
+    out: torch.Tensor
+    target: torch.Tensor
+
+
+def diffusion_pass(model, schedule, x0, y, *, generator, prediction, p_uncond) -> ForwardPass:
+    """Draw t ~ U{0..K-1} per row, eps and the drop mask ~ Bernoulli(p_uncond) (in this order), run the model.
+
+    x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps (paper Eq. forward sample); out = model(x_t, t, y or null).
+    """
+    (B, D), dev = x0.shape, x0.device
+    t = torch.randint(0, schedule.n_steps, (B,), generator=generator, device=generator.device).to(dev)
+    noise = _randn((B, D), generator, dev)
+    drop = (torch.rand(B, generator=generator, device=generator.device) < p_uncond).to(dev)
+    x_t = schedule.q_sample(x0, t, noise)
+    out = model(x_t, t, y, drop)
+    return ForwardPass(x0, y, t, noise, drop, x_t, out, schedule.target(x0, noise, t, prediction))
+
+
+def violation_rows(model, schedule, fp: ForwardPass, keep, z, mu_noise, *, violation_fn, mu_curve, opts, **kw):
+    """V / mu_GT of the kept rows: V of x~_{t-1} (one_step_violation), mu_GT at step max(t - mu_lag, 0).
+
+    Args:
+        fp: the batch's ForwardPass.  keep: [B] bool, the rows whose condition was kept.  z: [B, D] reverse-step
+            noise.  mu_noise: [B, M, D] mu-draws (per_sample) or None.  kw: prediction and clip (as hybrid_loss).
+    Returns:
+        dict of [n] tensors over the n kept rows: t_kept, v (raw V, differentiable), mu (mu_GT, unfloored, no
+        gradient), ratio = v / max(mu, mu_floor) (differentiable).
+    """
+    prediction, clip = kw["prediction"], kw["clip"]
+    t = fp.t[keep]
+    v = one_step_violation(
+        model, schedule, fp.x_t[keep], t, fp.y[keep], fp.out[keep], z[keep], violation_fn, opts, prediction, clip
+    )
+    t_mu = (t - opts.mu_lag).clamp_min(0)
+    if opts.mu_mode == "curve":
+        mu = mu_from_curve(mu_curve, t_mu)
+    else:
+        mu = mu_per_sample(schedule, fp.x0[keep], t_mu, mu_noise[keep], fp.y[keep], violation_fn, clip)
+    return dict(t_kept=t, v=v, mu=mu, ratio=v / mu.clamp_min(opts.mu_floor))
+
+
+def _loss_rows(fp: ForwardPass, lam: float) -> dict:
+    """The per-row tensors of the diagnostics (diffusion.diagnostics), kept rows still empty: t [B], sq_err [B]
+    (the row's mean squared error: L_diff = mean(sq_err), differentiable), lam and the empty kept-row tensors."""
+    empty = fp.out.new_zeros(0)
+    rows = dict(t=fp.t, sq_err=(fp.out - fp.target).pow(2).mean(1), lam=lam)
+    return {**rows, "t_kept": fp.t[:0], "v": empty, "mu": empty, "ratio": empty}
+
+
+def _term_draws(x0, generator, opts):
+    """The violation term's draws, after diffusion_pass's: z [B, D], then mu-draws [B, M, D] (per_sample) or None."""
+    (B, D), dev = x0.shape, x0.device
+    z = _randn((B, D), generator, dev)
+    return z, (_randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None)
+
+
+def _add_violation_term(result: dict, model, schedule, fp: ForwardPass, generator, *, rows: bool, **term_fns):
+    """Add lam * mean(V / mu_GT) over the kept rows to hybrid_loss's `result` (in place), drawing z and mu's noise
+    first (as long as a violation term is on, even when every condition is dropped and the term is zero).
+
+    term_fns: violation_fn, mu_curve, opts, prediction, clip (violation_rows).
+    """
+    opts = term_fns["opts"]
+    z, mu_noise = _term_draws(fp.x0, generator, opts)
+    keep = ~fp.drop
+    if not bool(keep.any()):
+        return
+    kept = violation_rows(model, schedule, fp, keep, z, mu_noise, **term_fns)
+    ratio_mean = kept["ratio"].mean()
+    result.update(
+        loss=result["l_diff"] + opts.lam * ratio_mean,
+        l_vio=kept["v"].mean(),
+        ratio_mean=ratio_mean,
+        floor_frac=(kept["mu"] < opts.mu_floor).to(fp.x0.dtype).mean(),
+    )
+    if rows:
+        result["rows"].update(kept)
+
+
+def _term_options(options, term) -> ViolationTermOptions:
+    if options is not None and term:
+        raise ValueError("give the violation-term options either as options= or as keywords, not both")
+    return options if options is not None else ViolationTermOptions.of(**term)
+
+
 def hybrid_loss(
     model,
     schedule,
@@ -135,6 +231,7 @@ def hybrid_loss(
     mu_curve=None,
     options: ViolationTermOptions | None = None,
     clip=None,
+    rows: bool = False,
     **term,
 ):
     """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term.
@@ -156,54 +253,27 @@ def hybrid_loss(
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
         options: ViolationTermOptions built once (HybridLoss does), or
         clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
+        rows: also return "rows", the per-row tensors of the diagnostics (t, sq_err, lam, and over the kept rows
+            t_kept, v, mu, ratio: violation_rows); the loss and its draws are the same either way.
         **term: its fields as keywords (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
     Returns:
         dict of scalar tensors: loss, l_diff, l_vio (mean raw V over kept rows), ratio_mean (mean V / mu),
         floor_frac (fraction of kept rows where the floor binds); the last three are zeros when vanilla.
     """
     _check_prediction(prediction)
-    if options is not None and term:
-        raise ValueError("give the violation-term options either as options= or as keywords, not both")
-    opts = options if options is not None else ViolationTermOptions.of(**term)
-    K, (B, D), dev = schedule.n_steps, x0.shape, x0.device
+    opts = _term_options(options, term)
     if violation_fn is not None and opts.mu_mode == "curve":
-        mu_curve = _checked_curve(mu_curve, K, x0)
-
-    t = torch.randint(0, K, (B,), generator=generator, device=generator.device).to(dev)
-    noise = _randn((B, D), generator, dev)
-    drop = (torch.rand(B, generator=generator, device=generator.device) < p_uncond).to(dev)
-
-    # L_diff: x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) eps (paper Eq. forward sample)
-    x_t = schedule.q_sample(x0, t, noise)
-    out = model(x_t, t, y, drop)
-    l_diff = F.mse_loss(out, schedule.target(x0, noise, t, prediction))
+        mu_curve = _checked_curve(mu_curve, schedule.n_steps, x0)
+    fp = diffusion_pass(model, schedule, x0, y, generator=generator, prediction=prediction, p_uncond=p_uncond)
+    l_diff = F.mse_loss(fp.out, fp.target)
     zero = l_diff.new_zeros(())
-    vanilla = dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
-    if violation_fn is None:
-        return vanilla
-
-    z = _randn((B, D), generator, dev)
-    mu_noise = _randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None
-    keep = ~drop
-    if not bool(keep.any()):
-        return vanilla
-    v = one_step_violation(
-        model, schedule, x_t[keep], t[keep], y[keep], out[keep], z[keep], violation_fn, opts, prediction, clip
-    )
-    t_mu = (t[keep] - opts.mu_lag).clamp_min(0)
-    if opts.mu_mode == "curve":
-        mu = mu_from_curve(mu_curve, t_mu)
-    else:
-        mu = mu_per_sample(schedule, x0[keep], t_mu, mu_noise[keep], y[keep], violation_fn, clip)
-    ratio = v / mu.clamp_min(opts.mu_floor)
-    ratio_mean = ratio.mean()
-    return dict(
-        loss=l_diff + opts.lam * ratio_mean,
-        l_diff=l_diff,
-        l_vio=v.mean(),
-        ratio_mean=ratio_mean,
-        floor_frac=(mu < opts.mu_floor).to(x0.dtype).mean(),
-    )
+    result = dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
+    if rows:
+        result["rows"] = _loss_rows(fp, opts.lam if violation_fn is not None else 0.0)
+    if violation_fn is not None:
+        term_fns = dict(violation_fn=violation_fn, mu_curve=mu_curve, opts=opts, prediction=prediction, clip=clip)
+        _add_violation_term(result, model, schedule, fp, generator, rows=rows, **term_fns)
+    return result
 
 
 class HybridLoss:
@@ -273,8 +343,9 @@ class HybridLoss:
             self.clip = tuple(b.to(device) for b in self.clip)
         return self
 
-    def __call__(self, model, x0, y, *, generator) -> dict:
-        """hybrid_loss(model, schedule, x0, y, ...) with the fixed options: dict of scalar tensors."""
+    def __call__(self, model, x0, y, *, generator, rows: bool = False) -> dict:
+        """hybrid_loss(model, schedule, x0, y, ...) with the fixed options: dict of scalar tensors (and with
+        rows=True the per-row tensors of the diagnostics, "rows")."""
         return hybrid_loss(
             model,
             self.schedule,
@@ -287,4 +358,5 @@ class HybridLoss:
             p_uncond=self.p_uncond,
             options=self.opts,
             clip=self.clip,
+            rows=rows,
         )

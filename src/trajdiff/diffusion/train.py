@@ -13,6 +13,7 @@ import torch
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .denoiser import EMA
+from .diagnostics import BUCKET_EDGES, bucket_sums, diag_row, gradient_norms
 from .losses import HybridLoss
 from .precision import AutocastModel, grad_scaler
 
@@ -94,6 +95,8 @@ class TrainState:
     val_history: list = field(default_factory=list)  # one dict (raw and EMA losses) per validation
     acc: dict = field(default_factory=lambda: dict.fromkeys(LOG_KEYS + ("grad_norm",), 0.0))
     acc_n: int = 0
+    diag_history: list = field(default_factory=list)  # one diagnostics.diag_row per diag_every steps
+    diag_acc: list = field(default_factory=list)  # flattened bucket_sums since the last diagnostic row ([]: none)
 
 
 class Trainer:
@@ -113,6 +116,10 @@ class Trainer:
         checkpoint_path: resume from it if it exists; written atomically every `checkpoint_every_epochs` epochs,
             every `checkpoint_every_steps` steps (None: off), after the last epoch and when stopped by max_steps.
             Holds model, EMA, optimizer, generator, scaler, TrainState and `extra_state` (the caller's dict).
+        diag_every: with a violation term, every `diag_every` steps a diagnostic row (diffusion.diagnostics): per
+            bucket of t the window's mean V / mu_GT and mu_GT, and the current batch's gradient norms of the term
+            and of L_diff; 0 = off. Its extra backward passes use the step's graph and draw nothing, so the
+            weights are bit-identical with it on or off. The buckets: diagnostics.BUCKET_EDGES.
     """
 
     def __init__(
@@ -128,6 +135,7 @@ class Trainer:
         checkpoint_path=None,
         checkpoint_every_steps: int | None = None,
         extra_state: dict | None = None,
+        diag_every: int = 0,
     ):
         self.model, self.schedule, self.p, self.device = model.to(device), schedule.to(device), params, device
         self.loss, self.data = loss.to(device), data.to(device)
@@ -145,6 +153,7 @@ class Trainer:
         self.checkpoint_path, self.checkpoint_every_steps = checkpoint_path, checkpoint_every_steps
         self.extra_state = extra_state
         self._ema_model = None
+        self.diag_every, self.diag_edges = (diag_every if loss.constrained else 0), BUCKET_EDGES
         if checkpoint_path is not None and os.path.exists(checkpoint_path):
             self.load(checkpoint_path)
 
@@ -152,26 +161,26 @@ class Trainer:
     def step(self, idx: torch.Tensor) -> list[float]:
         """One Adam step on the rows idx; returns [LOG_KEYS..., grad_norm] as floats (one device sync).
 
+        With diag_every, the step's per-bucket sums join the same sync, and on every diag_every-th step the two loss
+        parts' gradient norms are taken on this batch's graph before its backward (_diagnose).
         Raises:
             FloatingPointError: non-finite loss or gradient norm (the step number in the message).
         """
-        st, opt = self.state, self.opt
-        out = self.loss(self.net, self.data.x_train[idx], self.data.y_train[idx], generator=self.gen)
-        for group in opt.param_groups:
-            group["lr"] = lr_at(
-                st.step,
-                self.total_steps,
-                lr=self.p.lr,
-                schedule=self.p.lr_schedule,
-                warmup_steps=self.p.warmup_steps,
-                lr_min_ratio=self.p.lr_min_ratio,
-            )
+        st, opt, track = self.state, self.opt, self.diag_every > 0
+        out = self.loss(self.net, self.data.x_train[idx], self.data.y_train[idx], generator=self.gen, rows=track)
+        self._set_lr()
         opt.zero_grad(set_to_none=True)
+        grads = self._diagnose(out) if track and (st.step + 1) % self.diag_every == 0 else None
         self.scaler.scale(out["loss"]).backward()
         self.scaler.unscale_(opt)
         clip = self.p.grad_clip if self.p.grad_clip else math.inf
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip)
-        vals = torch.stack([out[k].detach() for k in LOG_KEYS] + [gnorm.detach()]).tolist()
+        logged = torch.stack([out[k].detach() for k in LOG_KEYS] + [gnorm.detach()])
+        if track:  # float(): exact for bf16 / fp16 values, so the logged floats are those of the plain stack
+            sums = bucket_sums(out["rows"], self.loss.opts.mu_floor, self.diag_edges)
+            logged = torch.cat([logged.float(), sums.flatten()])
+        values = logged.tolist()
+        vals, sums = values[: len(LOG_KEYS) + 1], values[len(LOG_KEYS) + 1 :]
         # fp16: an overflowing gradient is the scaler's business (it skips the step and backs off)
         if not all(math.isfinite(v) for v in (vals[:-1] if self.scaler.is_enabled() else vals)):
             raise FloatingPointError(
@@ -185,7 +194,32 @@ class Trainer:
         for k, v in zip(st.acc, vals):
             st.acc[k] += v
         st.acc_n += 1
+        if track:
+            self._accumulate_diag(sums, grads)
         return vals
+
+    def _set_lr(self) -> None:
+        for group in self.opt.param_groups:
+            group["lr"] = lr_at(
+                self.state.step,
+                self.total_steps,
+                lr=self.p.lr,
+                schedule=self.p.lr_schedule,
+                warmup_steps=self.p.warmup_steps,
+                lr_min_ratio=self.p.lr_min_ratio,
+            )
+
+    def _diagnose(self, out: dict) -> dict:
+        """gradient_norms of this batch's term and L_diff (unscaled, the graph kept for the step's backward)."""
+        return gradient_norms(out["rows"], self.model.parameters(), self.diag_edges)
+
+    def _accumulate_diag(self, sums: list[float], grads: dict | None) -> None:
+        """Add a step's bucket sums to the window; with grads (a diagnostic step) close the window into a row."""
+        st = self.state
+        st.diag_acc = [a + b for a, b in zip(st.diag_acc, sums)] if st.diag_acc else list(sums)
+        if grads is not None:
+            st.diag_history.append(diag_row(st.step, st.diag_acc, grads, self.diag_edges))
+            st.diag_acc = []
 
     def _log_window(self) -> dict:
         st = self.state
@@ -257,7 +291,7 @@ class Trainer:
         every `val_every` epochs (and the last) the raw and EMA validation losses are recorded.
         Returns:
             dict: steps, epochs, completed, final (last window means), val (last validation), wall_time_s,
-            optimizer_lr (of the last step), history, val_history.
+            optimizer_lr (of the last step), history, val_history, diag_history (empty when diagnostics are off).
         """
         st, p = self.state, self.p
         t_start, wall0 = time.time(), st.wall
@@ -327,4 +361,5 @@ class Trainer:
             optimizer_lr=self.opt.param_groups[0]["lr"],
             history=list(st.history),
             val_history=list(st.val_history),
+            diag_history=list(st.diag_history),
         )
