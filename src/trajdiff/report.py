@@ -265,15 +265,34 @@ def claims(
     given, pairs, tgiven = given or {}, pairs or {}, tgiven or {}
     (A, B), U = PRIMARY, BASELINE
     c, v = t1.get(A, {}), t1.get(B, {})
-    out = {}
     b = boot.get("q25")
-    out["a"] = (
-        _directional(b, True),
-        f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
-        + (_ci_text(b) if b else "no bootstrap")
-        + _extra_text(given.get("q25"), pairs.get("q25")),
-    )
-    b = boot.get("feasible_permille")
+    out = {
+        "a": (
+            _directional(b, True),
+            f"q25 of V: constrained {num(c.get('q25'), 3)} vs vanilla {num(v.get('q25'), 3)}; "
+            + (_ci_text(b) if b else "no bootstrap")
+            + _extra_text(given.get("q25"), pairs.get("q25")),
+        ),
+        "b": _claim_b(c, v, boot.get("feasible_permille"), given, pairs),
+    }
+    med = {m: (t2.get(m) or {}).get("time_median") for m in (A, B, U)}
+    few = [m for m in med if (t2.get(m) or {}).get("n_converged", 0) < MIN_CONVERGED]
+    few_text = f" — too few converged warm starts (< {MIN_CONVERGED}) for {', '.join(few)}" if few else ""
+    medians = "median total time: " + ", ".join(f"{m} {num(med[m], 4)} s" for m in med)
+    if not t2:
+        out["c"] = out["d"] = ("inconclusive", "no warm-start results")
+        return _claim_dicts(out)
+    out["c"] = ("inconclusive", medians + few_text) if few else _claim_c(medians, tboot, tgiven)
+    out["d"] = ("inconclusive", medians + few_text) if set(few) & {A, B} else _claim_d(med, tboot, tgiven)
+    return _claim_dicts(out)
+
+
+def _claim_dicts(out: dict) -> dict:
+    return {k: {"claim": CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}
+
+
+def _claim_b(c: dict, v: dict, b: dict | None, given: dict, pairs: dict) -> tuple[str, str]:
+    """Claim (b), the feasible ratio: (verdict, text)."""
     text = (
         f"feasible ratio: constrained {num(c.get('feasible_permille'), 1)}‰ "
         f"vs vanilla {num(v.get('feasible_permille'), 1)}‰; "
@@ -283,48 +302,40 @@ def claims(
     )
     if b and b.get("lo") == b.get("hi") == 0:
         text += " (no feasible samples to compare)"
-    out["b"] = (_directional(b, False), text)
+    return _directional(b, False), text
 
-    med = {m: (t2.get(m) or {}).get("time_median") for m in (A, B, U)}
-    few = [m for m in med if (t2.get(m) or {}).get("n_converged", 0) < MIN_CONVERGED]
-    few_text = f" — too few converged warm starts (< {MIN_CONVERGED}) for {', '.join(few)}" if few else ""
-    medians = "median total time: " + ", ".join(f"{m} {num(med[m], 4)} s" for m in med)
-    if not t2:
-        out["c"] = out["d"] = ("inconclusive", "no warm-start results")
-    elif few:
-        out["c"] = ("inconclusive", medians + few_text)
-    else:
-        bc, bv = tboot.get(f"{A}_vs_{U}"), tboot.get(f"{B}_vs_{U}")
-        verdicts = {_directional(bc, True), _directional(bv, True)}
-        verdict = (
-            "supported"
-            if verdicts == {"supported"}
-            else "not supported"
-            if "not supported" in verdicts
-            else "inconclusive"
-        )
-        out["c"] = (
-            verdict,
-            f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}"
-            + _extra_text(tgiven.get(f"{A}_vs_{U}"), None, " s"),
-        )
-    if t2 and set(few) & {A, B}:
-        out["d"] = ("inconclusive", medians + few_text)
-    elif t2:
-        lo_med = min(med[A], med[B])
-        rel = abs(med[A] - med[B]) / lo_med
-        b = tboot.get(f"{A}_vs_{B}")
-        ci_rel = max(abs(b["lo"]), abs(b["hi"])) / lo_med if b and b.get("lo") is not None else float("inf")
-        verdict = "not supported" if rel > SIMILAR_TOL else "supported" if ci_rel <= SIMILAR_TOL else "inconclusive"
-        text = (
-            f"medians constrained {num(med[A], 4)} s vs vanilla {num(med[B], 4)} s differ by "
-            f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
-            f"{num(100 * ci_rel, 1)} %"
-            + ("" if b is None else f"; {_ci_text(b, ' s')}")
-            + _extra_text(tgiven.get(f"{A}_vs_{B}"), None, " s")
-        )
-        out["d"] = (verdict, text)
-    return {k: {"claim": CLAIMS[k], "verdict": vd, "text": t} for k, (vd, t) in out.items()}
+
+def _claim_c(medians: str, tboot: dict, tgiven: dict) -> tuple[str, str]:
+    """Claim (c), both diffusion models faster than uniform, with enough converged warm starts: (verdict, text)."""
+    (A, B), U = PRIMARY, BASELINE
+    bc, bv = tboot.get(f"{A}_vs_{U}"), tboot.get(f"{B}_vs_{U}")
+    verdicts = {_directional(bc, True), _directional(bv, True)}
+    verdict = (
+        "supported" if verdicts == {"supported"} else "not supported" if "not supported" in verdicts else "inconclusive"
+    )
+    return (
+        verdict,
+        f"{medians}; constrained − uniform: {_ci_text(bc, ' s')}; vanilla − uniform: {_ci_text(bv, ' s')}"
+        + _extra_text(tgiven.get(f"{A}_vs_{U}"), None, " s"),
+    )
+
+
+def _claim_d(med: dict, tboot: dict, tgiven: dict) -> tuple[str, str]:
+    """Claim (d), similar warm-start times, with enough converged warm starts: (verdict, text)."""
+    A, B = PRIMARY
+    lo_med = min(med[A], med[B])
+    rel = abs(med[A] - med[B]) / lo_med
+    b = tboot.get(f"{A}_vs_{B}")
+    ci_rel = max(abs(b["lo"]), abs(b["hi"])) / lo_med if b and b.get("lo") is not None else float("inf")
+    verdict = "not supported" if rel > SIMILAR_TOL else "supported" if ci_rel <= SIMILAR_TOL else "inconclusive"
+    text = (
+        f"medians constrained {num(med[A], 4)} s vs vanilla {num(med[B], 4)} s differ by "
+        f"{num(100 * rel, 1)} % of the smaller (limit {SIMILAR_TOL:.0%}); the 95 % CI of the difference reaches "
+        f"{num(100 * ci_rel, 1)} %"
+        + ("" if b is None else f"; {_ci_text(b, ' s')}")
+        + _extra_text(tgiven.get(f"{A}_vs_{B}"), None, " s")
+    )
+    return verdict, text
 
 
 def markdown_claims(all_claims: dict) -> str:
@@ -351,14 +362,26 @@ def render_markdown(
     Returns:
         the markdown text.
     """
-    t1 = {p: {m: d["table1"] for m, d in summary[p].items() if d.get("table1")} for p in problems}
-    t2 = {p: {m: d["table2"] for m, d in summary[p].items() if d.get("table2")} for p in problems}
     out = [
         f"# trajdiff report — profile `{summary['profile']}`",
         "",
         "Reproduction of *Aligning Diffusion Model with Problem Constraints for Trajectory Optimization*. "
         "Each of our rows sits above the paper's row (spec §7).",
         "",
+        *_table1_section(summary, problems),
+        *_table2_section(summary, problems, solver),
+        *_claims_section(all_claims, extra),
+        *_val_section(summary, problems),
+        "## Figures",
+        "",
+    ]
+    out += [f"### {cap}\n\n![{cap}]({rel})\n" for cap, rel in figures.items()]
+    return "\n".join(out)
+
+
+def _table1_section(summary: dict, problems) -> list[str]:
+    t1 = {p: {m: d["table1"] for m, d in summary[p].items() if d.get("table1")} for p in problems}
+    return [
         "## Table 1 — constraint violation of raw samples",
         "",
         "Pooled over all model seeds and unseen test problems; feasible means V < 1e-3.",
@@ -371,6 +394,12 @@ def render_markdown(
         "",
         markdown_seeds_terms(summary, problems),
         "",
+    ]
+
+
+def _table2_section(summary: dict, problems, solver: str) -> list[str]:
+    t2 = {p: {m: d["table2"] for m, d in summary[p].items() if d.get("table2")} for p in problems}
+    return [
         "## Table 2 — warm-start time to a local optimum",
         "",
         f"Time = sampling time per sample + solver wall time, statistics over converged runs (ours: "
@@ -392,6 +421,11 @@ def render_markdown(
         "",
         markdown_candidates({p: summary.get("candidates", {}).get(p, {}) for p in problems}, problems),
         "",
+    ]
+
+
+def _claims_section(all_claims: dict, extra: str) -> list[str]:
+    return [
         "## Claims",
         "",
         "A directional claim is *supported* only if the 95 % CI of the two-level paired bootstrap (model seeds "
@@ -402,6 +436,11 @@ def render_markdown(
         markdown_claims(all_claims),
         "",
         *([extra, ""] if extra else []),
+    ]
+
+
+def _val_section(summary: dict, problems) -> list[str]:
+    return [
         "## How the recipe was decided: the validation numbers",
         "",
         "Every recipe choice is judged on val problems (instances disjoint from train and test); the test "
@@ -410,8 +449,4 @@ def render_markdown(
         "",
         markdown_val(summary.get("val", {}), problems),
         "",
-        "## Figures",
-        "",
     ]
-    out += [f"### {cap}\n\n![{cap}]({rel})\n" for cap, rel in figures.items()]
-    return "\n".join(out)
