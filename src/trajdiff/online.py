@@ -195,12 +195,11 @@ def solve_online(
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
-    The steps: the instance -> candidates (_candidates) -> their refinement by the projection (_refine) -> the
-    solves (_solves) -> the distinct optima (_distinct_optima) and the candidates' feasibility (_before_solve).
-    With project_steps > 0 the candidates first take the terminal projection (`trajdiff.projection.project`:
-    Adam on V in the model's normalised box, or the problem's default box for uniform guesses), and the
-    solves start from the projected candidates; project_steps == 0 is the plain call, bit for bit.
-    With workers == 1 the solves run in this process, in order (no start-up cost); with more,
+    The steps: instance -> _candidates -> _refine (the projection) -> _solves -> _distinct_optima (and
+    _before_solve: the candidates' feasibility). With project_steps > 0 the candidates first take the terminal
+    projection (`trajdiff.projection.project`: Adam on V in the model's normalised box, or the problem's default
+    box for uniform guesses), and the solves start from the projected candidates; project_steps == 0 is the plain
+    call, bit for bit. With workers == 1 the solves run in this process, in order (no start-up cost); with more,
     in a process pool and the first feasible solution is taken as soon as any solve finishes.
 
     Args:
@@ -209,8 +208,7 @@ def solve_online(
             the ones it was loaded with, whatever use_ema says), or None for uniform guesses.
         n_samples: candidates; workers: solver processes; seed: the sampling's; threads: torch intra-op threads.
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
-        sampling: OnlineSampling, or its fields as keywords (guidance, sampler, ddim_steps, use_ema, precision,
-            guide).
+        sampling: OnlineSampling, or its fields as keywords (guidance, sampler, ddim_steps, use_ema, precision, guide).
         projection: OnlineProjection, or its fields as the keywords project_steps, project_lr, project_precision.
     Returns:
         OnlineResult; its times are wall seconds from the call's start (model loading included).
