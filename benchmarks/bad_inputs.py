@@ -1,4 +1,5 @@
-"""Issue #13's 74 bad inputs, re-run on a tiny scratch project: does each get a clear error, and is nothing lost?"""
+"""Bad inputs (issue #13's 74, and the corrupt or wrongly shaped files of #27) re-run on a tiny scratch project: does
+each get a clear error (naming the file, and for a pipeline file the stage to re-run), and is nothing lost?"""
 
 from __future__ import annotations
 
@@ -32,12 +33,15 @@ SAMPLE = ["stages/sample.py", "--problem", "tabletop", "--method", "vanilla", "-
 SAMPLE_C = ["stages/sample.py", "--problem", "tabletop", "--method", "constrained", "--seed", "0", *VAL]
 UNIFORM = ["stages/sample.py", "--problem", "tabletop", "--method", "uniform", *VAL]
 EVALUATE = ["stages/evaluate.py", "--problem", "tabletop", "--split", "val"]
+WARMSTART = ["stages/warmstart.py", "--problem", "tabletop"]
+REGISTER = ["stages/register.py", "--problem", "tabletop"]
+SAMPLE_T = SAMPLE[: -len(VAL)] + ["--split", "test"]
 GOAL = ["--goal", "9", "9"]
 OBSTACLES = ["--obstacle", "6.5", "6.5", "0.6", "--obstacle", "7.5", "5.2", "0.5", "--obstacle", "5.3", "7.6", "0.4"]
 OBST4 = ["--obstacle", "8", "8", "0.3"]
 SOLVE = ["-m", "trajdiff", "solve", "--problem", "tabletop", "--model", MODEL, "--samples", "2", "--png", ""]
 SAMPLES = [c[: -len(VAL)] + ["--split", split] for c in (SAMPLE, SAMPLE_C, UNIFORM) for split in ("val", "test")]
-SETUP = (GENERATE, GT, TRAIN, *SAMPLES)  # the scratch project's outputs every case starts from
+SETUP = (GENERATE, GT, TRAIN, *SAMPLES, EVALUATE, WARMSTART)  # the scratch project's outputs every case starts from
 TRAIN_OUTS = ("models/", "plots/train/", "metrics/train/", "checkpoints/")  # what a recovering train run rewrites
 LOG_PREFIX = re.compile(r"^\d\d:\d\d:\d\d [A-Z]+ [\w.]+: ")  # setup_logging's "12:00:00 ERROR trajdiff.cli: "
 OTHER_WARNING = re.compile(r"^\d\d:\d\d:\d\d WARNING (?!trajdiff|py\.warnings|__main__)")
@@ -95,6 +99,22 @@ def write(rel: str, data: bytes):
 def truncate(rel: str):
     """Cut a file to half its size (a copy or a download that stopped)."""
     return lambda proj: _put(proj / rel, (proj / rel).read_bytes()[: (proj / rel).stat().st_size // 2])
+
+
+def zero_middle(rel: str):
+    """Zero the middle third of a file: corrupt, not cut (a bad disk or copy), the size unchanged."""
+
+    def edit(proj: Path) -> None:
+        data = (proj / rel).read_bytes()
+        n = len(data) // 3
+        _put(proj / rel, data[:n] + bytes(n) + data[2 * n :])
+
+    return edit
+
+
+def rename_column(rel: str, old: str, new: str):
+    """Rename one column of a Parquet file (a file of another version, or edited by hand)."""
+    return frame(rel, lambda df: df.rename(columns={old: new}))
 
 
 def remove(rel: str):
@@ -166,10 +186,15 @@ class Case:
     env: dict = field(default_factory=dict)
     timeout: float = 60.0
     limit_s: float | None = None  # a clear error must also come within this many seconds
+    rerun: str = ""  # the stage a clear message must tell the user to re-run (dvc repro <rerun>)
 
 
 P, F, S, M = "params", "files", "solve", "mlflow"
 SOLS, CKPT = "data/tabletop/solutions.parquet", "checkpoints/tabletop/vanilla-0.pt"
+PROBS, ATTEMPTS, CURVE = "data/tabletop/problems.parquet", "data/tabletop/attempts.parquet", "gt/tabletop/curve.parquet"
+VAL_S, TEST_S = "samples/val/tabletop/vanilla-0.parquet", "samples/test/tabletop/vanilla-0.parquet"
+G, V0, V0T, TR, GTS = ("generate@tabletop", "sample@tabletop-vanilla-0-val", "sample@tabletop-vanilla-0-test",
+                       "train@tabletop", "gt_violation@tabletop")  # fmt: skip
 SOLVE_OK = SOLVE + GOAL + OBSTACLES + OBST4  # a valid call: each solve case changes one thing
 # fmt: off
 CASES = [
@@ -248,8 +273,40 @@ CASES = [
          write("checkpoints/tabletop/.vanilla-0.pt.tmp-4242", b"half"), "recover", TRAIN_OUTS,
          "checkpoints/tabletop/.vanilla-0.pt.tmp-4242"),
     Case(F, "checkpoint of other params", TRAIN, "discarding checkpoint", stale_checkpoint, "recover", TRAIN_OUTS),
-    Case(F, "samples parquet truncated", EVALUATE, "vanilla-0.parquet",
-         truncate("samples/val/tabletop/vanilla-0.parquet")),
+    Case(F, "samples parquet truncated", EVALUATE, "vanilla-0.parquet", truncate(VAL_S), rerun=V0),
+    # 19 corrupt (not cut) or wrongly shaped files, in each stage that reads them (#27): the file and its stage
+    Case(F, "samples parquet: middle zeroed", EVALUATE, "vanilla-0.parquet", zero_middle(VAL_S), rerun=V0),
+    Case(F, "samples parquet: violation renamed", EVALUATE, "violation", rename_column(VAL_S, "violation", "v"),
+         rerun=V0),
+    Case(F, "test samples parquet: middle zeroed", WARMSTART, "vanilla-0.parquet", zero_middle(TEST_S), rerun=V0T),
+    Case(F, "test samples parquet: x renamed", WARMSTART, "vanilla-0.parquet", rename_column(TEST_S, "x", "xs"),
+         rerun=V0T),
+    Case(F, "problems.parquet: obstacles renamed (sample val)", SAMPLE, "problems.parquet",
+         rename_column(PROBS, "obstacles", "obstacle"), rerun=G),
+    Case(F, "problems.parquet: obstacles renamed (sample test)", SAMPLE_T, "problems.parquet",
+         rename_column(PROBS, "obstacles", "obstacle"), rerun=G),
+    Case(F, "problems.parquet: goal renamed (sample test)", SAMPLE_T, "goal", rename_column(PROBS, "goal", "target"),
+         rerun=G),
+    Case(F, "problems.parquet: goal renamed (warmstart)", WARMSTART, "goal", rename_column(PROBS, "goal", "target"),
+         rerun=G),
+    Case(F, "problems.parquet: split renamed (train)", TRAIN, "split", rename_column(PROBS, "split", "role"),
+         rerun=G),
+    Case(F, "problems.parquet: obstacles renamed (gt_violation)", GT, "obstacles",
+         rename_column(PROBS, "obstacles", "obstacle"), rerun=G),
+    Case(F, "problems.parquet: middle zeroed (sample)", SAMPLE, "problems.parquet", zero_middle(PROBS), rerun=G),
+    Case(F, "attempts.parquet: objective renamed (evaluate)", EVALUATE, "objective",
+         rename_column(ATTEMPTS, "objective", "cost"), rerun=G),
+    Case(F, "attempts.parquet: middle zeroed (warmstart)", WARMSTART, "attempts.parquet", zero_middle(ATTEMPTS),
+         rerun=G),
+    Case(F, "solutions.parquet: x renamed (gt_violation)", GT, "solutions.parquet", rename_column(SOLS, "x", "sol"),
+         rerun=G),
+    Case(F, "model file: middle zeroed (sample)", SAMPLE, "vanilla-0.pt", zero_middle(MODEL), rerun=TR),
+    Case(F, "model file truncated (register)", REGISTER, "vanilla-0.pt", truncate(MODEL), rerun=TR),
+    Case(F, "model file of another problem (register)", REGISTER, "twocar",
+         model_state(lambda s: s["config"].update(problem="twocar"))),
+    Case(F, "curve.parquet: mean renamed (train)", TRAIN, "curve.parquet", rename_column(CURVE, "mean", "mu"),
+         rerun=GTS),
+    Case(F, "curve.parquet: middle zeroed (train)", TRAIN, "curve.parquet", zero_middle(CURVE), rerun=GTS),
     # 18 bad `trajdiff solve` arguments
     Case(S, "--goal 20 20 (off the table)", SOLVE + ["--goal", "20", "20"] + OBSTACLES + OBST4, "goal"),
     Case(S, "--goal nan 9", SOLVE + ["--goal", "nan", "9"] + OBSTACLES + OBST4, "goal"),
@@ -257,6 +314,7 @@ CASES = [
     Case(S, "--obstacle 9 9 0.3 (on the goal)", SOLVE + GOAL + OBSTACLES + ["--obstacle", "9", "9", "0.3"], "goal"),
     Case(S, "--samples 0", SOLVE_OK + ["--samples", "0"], "--samples"),
     Case(S, "--samples -3", SOLVE_OK + ["--samples", "-3"], "--samples"),
+    Case(S, "--samples 50000000 (more than memory)", SOLVE_OK + ["--samples", "50000000"], "GiB", timeout=120),
     Case(S, "--workers 0", SOLVE_OK + ["--workers", "0"], "--workers"),
     Case(S, "--obstacle 8 8 nan", SOLVE + GOAL + OBSTACLES + ["--obstacle", "8", "8", "nan"], "obstacle"),
     Case(S, "--obstacle 8 8 -0.3 (negative radius)", SOLVE + GOAL + OBSTACLES + ["--obstacle", "8", "8", "-0.3"],
@@ -320,7 +378,8 @@ def message_lines(stderr: str) -> list[str]:
 
 def judge(case: Case, rc: int | None, stderr: str, secs: float, proj: Path) -> str:
     msg = message_lines(stderr)
-    named = case.needle.lower() in "\n".join(msg).lower()
+    text = "\n".join(msg).lower()
+    named = case.needle.lower() in text and (not case.rerun or f"dvc repro {case.rerun}".lower() in text)
     if rc is None:
         return "HUNG"
     if "Traceback (most recent call last)" in stderr:
@@ -371,6 +430,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="where to write the markdown table")
     ap.add_argument("--workdir", type=Path, help="scratch directory (default: a new temporary one)")
     ap.add_argument("--only", default="", help="run only the cases whose input contains this text")
+    ap.add_argument("--category", default="", help="run only the cases of this category (params, files, solve, mlflow)")
     ap.add_argument("--keep", action="store_true", help="keep each case's project copy (its stderr is kept anyway)")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bad-inputs-"))
@@ -381,8 +441,8 @@ def main() -> None:
         set_up_project(base)
     server = never_answers()
     counts = {cat: sum(c.category == cat for c in CASES) for cat in (P, F, S, M)}
-    assert counts == {P: 37, F: 18, S: 18, M: 1}, counts  # the issue's 74: 37 params, 18 files, 18 solve, 1 MLflow
-    cases = [c for c in CASES if args.only in c.label]
+    assert counts == {P: 37, F: 37, S: 19, M: 1}, counts  # #13's 74 (37 params, 18 files, 18 solve, 1 MLflow) + #27's
+    cases = [c for c in CASES if args.only in c.label and args.category in ("", c.category)]
     rows = ["| # | category | input | exit | s | first line of the message | verdict | nothing lost |"]
     rows.append("|---|---|---|---|---|---|---|---|")
     verdicts: dict[str, int] = {}

@@ -7,7 +7,8 @@ import argparse
 from pathlib import Path
 
 from trajdiff.generate import SPLIT_OFFSETS
-from trajdiff.io import write_json
+from trajdiff.io import check_archive, write_json
+from trajdiff.models import load_trained
 from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import register_model, stage_run
 
@@ -20,6 +21,10 @@ def main() -> None:
     params = load_params()
     problem = problem_from(params, args.problem)
     _, example = problem.sample_instances(2, params.generate[args.problem].seed + SPLIT_OFFSETS["val"])
+    for variant in params.variants:  # every model file read and checked before anything is registered or written
+        for seed in params.seeds:
+            check_archive(model_file := Path("models") / args.problem / f"{variant}-{seed}.pt")
+            load_trained(model_file, problem, use_ema=True)
     registered = {}
     for variant in params.variants:
         for seed in params.seeds:

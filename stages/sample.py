@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow as pa
 
 from trajdiff.arms import ARMS, guided, refined
-from trajdiff.io import DataError, read_parquet, write_json, write_parquet
+from trajdiff.io import DataError, check_archive, read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project_table
@@ -44,11 +44,12 @@ def main() -> None:
     data = Path("data") / problem.name
     problems = read_parquet(data / "problems.parquet", required=problem_columns(problem))
     ids, p = split_problems(params, problem, problems, args.split)
-    norm = load_normaliser(data, problem)
     model = None
-    if trained:
+    if trained:  # first: a model of other params (n_steps, say) is named as such, not as the data's mismatch
         path = Path("models") / problem.name / f"{name}.pt"
+        check_archive(path)
         model = load_trained(path, problem, use_ema=params.sampling.use_ema, device=dev)
+    norm = load_normaliser(data, problem)
     sample_split(params, problem, args.method, seed, name, args.split, dev, model, (ids, p), norm)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 
 from trajdiff.arms import present, sample_files
-from trajdiff.io import read_json, read_parquet, write_json, write_parquet
+from trajdiff.io import problem_columns, read_json, read_parquet, write_json, write_parquet
 from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging, solver_spec
 from trajdiff.tracking import stage_run
 from trajdiff.warmstart import best_known, pick_starts, warm_start
@@ -30,6 +30,9 @@ def main() -> None:
         [read_parquet(samples_dir / f"{f}.parquet").drop(columns=extra, errors="ignore") for f in files],
         ignore_index=True,
     )
+    # every input read and checked before the solves and any output (a bad file: one line naming it and its stage)
+    problems = read_parquet(data / "problems.parquet", required=problem_columns(problem))
+    reference = best_known(read_parquet(data / "attempts.parquet"))
     starts = pick_starts(samples, n_problems=wp.n_problems, n_samples=wp.n_samples, order_seed=wp.order_seed)
     sample_time = {}  # (arm, seed) -> seconds per candidate: sampling, plus the projection of a refine arm
     for f in files:
@@ -46,9 +49,9 @@ def main() -> None:
             problem,
             solver_spec(params, args.problem),
             starts,
-            read_parquet(data / "problems.parquet"),
+            problems,
             sample_time,
-            best_known(read_parquet(data / "attempts.parquet")),
+            reference,
             workers=params.solver.workers,
             cluster=cluster_address(),
         )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -42,6 +43,53 @@ _weight = _bounded(float, 0)
 UNIFORM = "uniform"  # --model value: uniform random guesses instead of a model
 
 
+def available_memory() -> int | None:
+    """Bytes of memory this process can still take (Linux MemAvailable, else free physical pages), or None."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def request_bytes(n_samples: int, x_dim: int, width: int) -> int:
+    """A lower bound of the memory `trajdiff solve` takes for n_samples candidates sampled in one batch.
+
+    Per candidate: the denoiser's rows (two with classifier-free guidance), each with a few float32 activations
+    of the network's width and a few x-sized float32 states, and the float64 candidates, their projection and
+    the solver's solutions (a few x-sized copies).
+    """
+    return n_samples * (2 * (3 * width + 4 * x_dim) * 4 + 3 * x_dim * 8)
+
+
+def _model_width(path: Path) -> int:
+    """The denoiser width of a train-stage model file (its config), 0 when it cannot be read here (the load that
+    follows names the problem)."""
+    try:
+        from .diffusion.checkpoint import load_checkpoint
+
+        return int(load_checkpoint(path, mmap=True)["config"]["model"]["mlp_width"])
+    except Exception:
+        return 0
+
+
+def check_request(n_samples: int, x_dim: int, model: Path | None) -> str | None:
+    """Why the request cannot fit this machine's free memory (a one-line message with both sizes), or None."""
+    need, free = request_bytes(n_samples, x_dim, _model_width(model) if model else 0), available_memory()
+    if free is None or need <= free:
+        return None
+    gib = 2**30
+    return (
+        f"--samples {n_samples}: needs at least {need / gib:.1f} GiB of memory (candidates of {x_dim} numbers, "
+        f"sampled in one batch), more than the {free / gib:.1f} GiB free here; ask for fewer samples"
+    )
+
+
 def _solve(args) -> int:
     from .online import make_params, plot_result, solve_online
     from .problems import get_problem
@@ -65,6 +113,9 @@ def _solve(args) -> int:
             if not model.exists():
                 logger.error("model file not found: %s", model)
                 return 2
+        if refused := check_request(args.samples, problem.x_dim, model):
+            logger.error("%s", refused)
+            return 2
         if args.guide_steps > 0 and (model is None or args.sampler != "ddpm"):
             logger.error(
                 "--guide-steps needs a model (--model) and the ddpm sampler; got --model %s --sampler %s",
@@ -92,6 +143,11 @@ def _solve(args) -> int:
         )
     except (ValueError, TrackingError) as err:  # a bad model file or URI (named), or options the model cannot take
         logger.error("%s", err)
+        return 2
+    except (MemoryError, RuntimeError) as err:  # an allocation the estimate let through
+        if not isinstance(err, MemoryError) and "alloc" not in str(err).lower():
+            raise
+        logger.error("--samples %d: out of memory (%s); ask for fewer samples", args.samples, str(err)[:120])
         return 2
     print(result.table())  # the command's result, on stdout
     if args.png:

@@ -88,11 +88,38 @@ def expected_columns(path: str | Path) -> tuple[str, ...]:
     return COLUMNS.get(path.name, ())
 
 
+def problem_columns(problem) -> list[str]:
+    """The columns of problems.parquet that hold a problem's parameters (its Problem.param_columns: goal, obstacles)."""
+    import numpy as np
+
+    return list(problem.param_columns(np.zeros((0, problem.param_dim))))
+
+
 def check_columns(path: str | Path, names, required) -> None:
     """Raise DataError naming the file, the missing columns and those it holds, unless every required one is there."""
     missing = [c for c in required if c not in names]
     if missing:
         raise DataError(f"{path}: lacks columns {missing} (it holds {list(names)}); {rerun_hint(path)}")
+
+
+def check_archive(path: str | Path) -> None:
+    """Raise DataError naming a zip-format file (a torch model file) that is damaged: a member fails its CRC.
+
+    torch.load reads such a file without checking its checksums, so a model file corrupted in place (not cut)
+    would load and sample NaNs; a file that is not a zip is left to its loader to name.
+    """
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file() or not zipfile.is_zipfile(path):
+        return
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
+        raise DataError(f"{path}: a damaged archive ({err}); {rerun_hint(path)}") from None
+    if bad is not None:
+        raise DataError(f"{path}: damaged: its part {bad} fails its checksum; {rerun_hint(path)}")
 
 
 def read_parquet(path: str | Path, columns=None, *, exclude=(), required=()):
@@ -111,7 +138,7 @@ def read_parquet(path: str | Path, columns=None, *, exclude=(), required=()):
         raise DataError(f"{path} not found ({rerun_hint(path)})")
     try:
         names = pq.read_schema(path).names
-        check_columns(path, names, (*expected_columns(path), *required))
+        check_columns(path, names, dict.fromkeys((*expected_columns(path), *required)))
         if exclude:
             columns = [c for c in (columns or names) if c not in exclude]
         return pd.read_parquet(path, columns=columns)
