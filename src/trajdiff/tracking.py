@@ -141,6 +141,35 @@ def artifact_root() -> str:
     return (PROJECT_ROOT.resolve() / "mlruns").as_uri()
 
 
+def _relocate_store(old_root: Path) -> bool:
+    """Point the project's own mlflow.db, moved or copied with the project, at this project's mlruns.
+
+    The store keeps absolute artifact locations (experiment, runs, model versions): every text value that starts
+    with the old <project>/mlruns (as a path or a file: URI) is rewritten to start with this project's, so the
+    artifacts that moved with the project are found and new ones land here, not in the old (or the original)
+    project. Returns False (nothing changed) when the store is not the project's own sqlite file.
+    """
+    import sqlite3
+
+    db = PROJECT_ROOT.resolve() / "mlflow.db"
+    if tracking_uri() != f"sqlite:///{db}" or not db.exists():
+        return False
+    new_root = PROJECT_ROOT.resolve() / "mlruns"
+    pairs = [(old_root.as_uri(), new_root.as_uri()), (str(old_root), str(new_root))]
+    with contextlib.closing(sqlite3.connect(db, timeout=30)) as con, con:
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        for table in tables:
+            cols = [r[1] for r in con.execute(f'PRAGMA table_info("{table}")') if "CHAR" in r[2] or "TEXT" in r[2]]
+            for col, (old, new) in ((c, pair) for c in cols for pair in pairs):
+                con.execute(
+                    f'UPDATE "{table}" SET "{col}" = ? || substr("{col}", ?) WHERE substr("{col}", 1, ?) = ? '
+                    f'AND (length("{col}") = ? OR substr("{col}", ?, 1) = "/")',
+                    (new, len(old) + 1, len(old), old, len(old), len(old) + 1),
+                )
+    logger.warning("mlflow.db came from %s: its artifact locations now point to %s", old_root.parent, new_root)
+    return True
+
+
 def _experiment_id(client) -> str:
     uri = tracking_uri()
     try:
@@ -158,6 +187,8 @@ def _experiment_id(client) -> str:
             return client.get_experiment_by_name(EXPERIMENT).experiment_id
     where = _local_path(exp.artifact_location)
     if own_store and where is not None and not where.resolve().is_relative_to(PROJECT_ROOT.resolve()):
+        if where.name == "mlruns" and _relocate_store(where):  # the project's own store, moved or copied with it
+            return client.get_experiment_by_name(EXPERIMENT).experiment_id
         raise TrackingError(
             f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
             f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
@@ -437,7 +468,6 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
     example = pd.DataFrame(np.asarray(example_p, float), columns=[f"p{i}" for i in range(np.shape(example_p)[1])])
     mlflow.set_tracking_uri(tracking_uri())
     with mlflow.start_run(run_id=run.run_id):
-        sampler = _sampler_model_class()()
         signature = ModelSignature(  # declared, not inferred: inference warns about the int columns on every call
             inputs=Schema([ColSpec("double", c) for c in example.columns]),
             outputs=Schema([ColSpec("long", "row"), ColSpec("long", "sample_idx"), ColSpec("double", "x0")]),
@@ -447,7 +477,7 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
         )
         info = mlflow.pyfunc.log_model(
             name="pyfunc",
-            python_model=sampler,
+            python_model=str(Path(__file__).with_name("pyfunc_sampler.py")),  # models from code: no pickle
             artifacts={PYFUNC_ARTIFACT: str(model_file)},
             signature=signature,
             input_example=example,
