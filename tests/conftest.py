@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -102,12 +104,26 @@ def project(tmp_path_factory):
     )
     run_cmd(["git", "init", "-q", "-b", "main"], proj, env)
     run_cmd([str(BIN / "dvc"), "init", "-q"], proj, env)
+    estimate = root / "estimate.json"  # what `make run` prints before the pipeline (the calibration is not audited)
+    no_audit = {k: v for k, v in env.items() if k != "TRAJDIFF_AUDIT_DIR"}
+    estimate_log = run_cmd([str(BIN / "python"), "-m", "trajdiff.estimate", "--json", str(estimate)], proj, no_audit)
+    t0 = time.perf_counter()
     log = run_cmd([str(BIN / "dvc"), "repro"], proj, env)
+    repro_s = time.perf_counter() - t0
     run_cmd(["git", "add", "-A"], proj, env)
     run_cmd(["git", "commit", "-qm", "tiny pipeline"], proj, env)
     audited = sorted(audit.glob("*.json"))
     env.pop("TRAJDIFF_AUDIT_DIR")
-    return {"dir": proj, "env": env, "log": log, "uri": uri, "audit": audited}
+    return {
+        "dir": proj,
+        "env": env,
+        "log": log,
+        "uri": uri,
+        "audit": audited,
+        "estimate": json.loads(estimate.read_text()),
+        "estimate_log": estimate_log,
+        "repro_s": repro_s,
+    }
 
 
 def train_params(**over):

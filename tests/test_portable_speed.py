@@ -106,10 +106,24 @@ def test_stage_estimates_by_hand(tmp_path, monkeypatch):
     params = load_params(tmp_path / "params.yaml")
     cal = Calibration(solve_s=0.1, train_step_s={"vanilla": 0.01, "constrained": 0.03})
     monkeypatch.setattr("trajdiff.estimate.cpu_info", lambda: {"cores": 2})
-    est = stage_estimates(params, {"tabletop": cal}, 2.0, ["generate@tabletop", "train@tabletop", "report"])
-    fixed = 2.0 + 1.5  # start-up + DVC_OVERHEAD_S
-    # generate: ((10 + 6) * 3 + 6 * 2) solves * 0.1 s / 2 workers
-    assert est["generate@tabletop"] == pytest.approx(fixed + 60 * 0.1 / 2)
-    # train: 5 epochs * floor(10 * 3 * 0.64 / 4) = 4 batches; (0.01 + 0.03) s per seed pair, 2 seeds, 2 at once, +10 %
-    assert est["train@tabletop"] == pytest.approx(fixed + 1.1 * 5 * 4 * 0.04 * 2 / 2)
-    assert est["report"] == pytest.approx(fixed + 5.0)
+    stages = ["generate@tabletop", "train@tabletop", "report"]
+    est = stage_estimates(params, {"tabletop": cal}, 2.0, stages, dvc_s=3.0)
+    fixed = 3.0 + 1.5 * 2.0  # DVC's per-stage cost + STAGE_START_FACTOR x the start-up
+    # generate: a worker pool's start-up, then ((10 + 6) * 3 + 6 * 2) solves * 0.1 s / 2 workers
+    assert est["generate@tabletop"] == pytest.approx(fixed + 2.0 + 60 * 0.1 / 2)
+    # train: 5 epochs * floor(10 * 3 * 0.64 / 4) = 4 batches; (0.01 + 0.03) s per seed pair, 2 seeds, 2 at once, +10 %;
+    # the two workers' start-up; 2 s of MLflow logging per model (4 models)
+    assert est["train@tabletop"] == pytest.approx(fixed + 1.1 * 5 * 4 * 0.04 * 2 / 2 + 2.0 + 4 * 2.0)
+    assert est["report"] == pytest.approx(fixed + 2 * 2.0)
+
+
+@pytest.mark.slow
+def test_the_printed_estimate_is_within_2x_of_the_real_smoke_run(project):
+    """`python -m trajdiff.estimate` (what `make run` prints first) against the same project's `dvc repro`."""
+    est, real = project["estimate"], project["repro_s"]
+    total = sum(est["stages"].values())
+    assert set(est["stages"]) >= {"generate@tabletop", "train@tabletop", "report"}
+    assert 0.5 <= total / real <= 2.0, f"estimated {total:.0f} s, the run took {real:.0f} s"
+    assert "machine:" in project["estimate_log"] and "precision tabletop" in project["estimate_log"]
+    if not cpu_info()["native_bf16"]:  # the smoke profile never runs emulated bf16
+        assert est["precision"]["tabletop"] == {"train": "fp32", "sample": "fp32"}

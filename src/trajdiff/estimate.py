@@ -30,7 +30,9 @@ from .problems import get_problem
 from .solve import SolverSpec
 from .training import train_workers
 
-DVC_OVERHEAD_S = 1.5  # per stage: DVC's dep hashing, lock writing and the MLflow run's creation
+# A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and opens its first MLflow
+# run (the store's schema check, the experiment and parent look-ups): about half its start-up again.
+STAGE_START_FACTOR = 1.5
 # Kept solutions per start (dedupe and the t_f filter), a prior until generate has run (metrics/generate/*.json).
 KEPT_PER_START = {"tabletop": 0.64, "twocar": 0.93}
 WARM_SOLVE_FRACTION = 0.35  # a solve from a model's or a projected start against one from a uniform guess
@@ -53,7 +55,9 @@ class Calibration:
     solve_s: float
     train_step_s: dict[str, float] = field(default_factory=dict)  # vanilla / constrained, at the train precision
     forward_per_row_s: float = 0.0  # one denoiser pass, per row, at the sampling batch and precision
+    forward_call_s: float = 0.0  # one denoiser pass of one row: the per-step cost a small batch still pays
     v_grad_per_row_s: float = 0.0  # V and its gradient, per row (projection, guidance)
+    v_grad_call_s: float = 0.0  # the same for one row (with the projection's Adam step, per step)
     v_per_row_s: float = 0.0  # V alone, per row (gt_violation)
     precision: dict[str, str] = field(default_factory=dict)
 
@@ -115,6 +119,8 @@ def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
     choice = resolve_precision(params.sampling.precision, "cpu", step=forward, key=f"estimate|sample|{name}|b{rows}")
     net.precision = out.precision["sample"] = choice.precision
     out.forward_per_row_s = _median_time(forward) / rows
+    with torch.no_grad():
+        out.forward_call_s = _median_time(lambda: net(xs[:1], t[:1], ys[:1], drop[:1]))
     vfn = problem.model_violation(norm)
 
     def v_grad():
@@ -122,6 +128,12 @@ def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
         torch.autograd.grad(vfn(z, ys.double()).sum(), z)
 
     out.v_grad_per_row_s = _median_time(v_grad) / rows
+
+    def v_grad_one():
+        z = xs[:1].double().requires_grad_(True)
+        torch.autograd.grad(vfn(z, ys[:1].double()).sum(), z)
+
+    out.v_grad_call_s = 2 * _median_time(v_grad_one)  # x2: the Adam update and the bookkeeping of each step
     with torch.no_grad():
         out.v_per_row_s = _median_time(lambda: vfn(xs.double(), ys.double())) / rows
     return out
@@ -146,22 +158,32 @@ def startup_s() -> float:
     return age + time.perf_counter() - t0
 
 
-def stage_estimates(params: Params, cal: dict[str, Calibration], start_s: float, stages: list[str]) -> dict:
-    """Estimated seconds per stage of `stages` (dvc stage names), from the calibration."""
-    fixed = start_s + DVC_OVERHEAD_S
+def stage_estimates(
+    params: Params, cal: dict[str, Calibration], start_s: float, stages: list[str], *, dvc_s: float = 3.0
+) -> dict:
+    """Estimated seconds per stage of `stages` (dvc stage names), from the calibration.
+
+    Args:
+        start_s: one Python process's start-up with the stages' libraries (startup_s).  dvc_s: DVC's own cost per
+            stage (its start-up and the pipeline's index, as pipeline_stages measures it).
+    Returns:
+        {stage: seconds}: dvc_s + STAGE_START_FACTOR x start_s per stage, plus its work, plus start_s more where
+        the stage starts worker processes (the solver pools of generate and warmstart, parallel training).
+    """
+    fixed = dvc_s + STAGE_START_FACTOR * start_s
     est = {}
     for stage in stages:
         kind, _, rest = stage.partition("@")
         name = rest.split("-")[0]
         c, g = cal.get(name), params.generate.get(name)
         if c is None or g is None:
-            est[stage] = fixed + 5.0  # the report, and stages of problems not calibrated
+            est[stage] = fixed + 2 * start_s  # the report (matplotlib and its figures), stages of other problems
             continue
         n_solves = (g.n_train + g.n_val) * g.starts + g.n_test * g.test_starts
         n_sol = g.n_train * g.starts * KEPT_PER_START.get(name, 0.75)
         workers = params.solver.workers
         if kind == "generate":
-            secs = n_solves * c.solve_s / workers
+            secs = start_s + n_solves * c.solve_s / workers
         elif kind == "gt_violation":
             secs = params.model.diffusion_steps * params.gt_violation.n_points * params.gt_violation.n_draws
             secs *= c.v_per_row_s
@@ -171,16 +193,17 @@ def stage_estimates(params: Params, cal: dict[str, Calibration], start_s: float,
             per_model = [c.train_step_s["constrained" if params.loss_term(v) else "vanilla"] for v in params.variants]
             rt = params.runtime
             at_once = train_workers(rt.train_workers, max(1, rt.threads // rt.train_workers), cpu_info()["cores"])
-            secs = 1.1 * steps * sum(per_model) * len(params.seeds) / at_once
+            secs = 1.1 * steps * sum(per_model) * len(params.seeds) / at_once + (start_s if at_once > 1 else 0.0)
+            secs += len(per_model) * len(params.seeds) * 2.0  # each model's MLflow run, artifacts and plot
         elif kind in ("sample", "sample_uniform"):
             secs = _sample_s(params, name, c, uniform=kind == "sample_uniform", stage=stage)
         elif kind == "warmstart":
             w = params.warmstart[name]
             arms = w.arms or ["constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"]
             per = sum(1.0 if a == "uniform" else WARM_SOLVE_FRACTION for a in arms)
-            secs = w.n_problems * w.n_samples * len(params.seeds) * per * c.solve_s / workers
-        else:  # register, evaluate: a few seconds of MLflow and bootstrap work
-            secs = 5.0 + (params.evaluate.bootstrap * 2e-3 if kind == "evaluate" else 0.0)
+            secs = start_s + w.n_problems * w.n_samples * len(params.seeds) * per * c.solve_s / workers
+        else:  # register, evaluate: MLflow logging and bootstraps
+            secs = 2.0 + (params.evaluate.bootstrap * 2e-3 if kind == "evaluate" else 0.0)
         est[stage] = fixed + secs
     return est
 
@@ -191,21 +214,27 @@ def _sample_s(params: Params, name: str, c: Calibration, *, uniform: bool, stage
     splits = [s for s in ("val", "test") if s in stage.split("-")] or ["val", "test"]
     rows = sum(sp.for_split(s)[0] * sp.for_split(s)[1] for s in splits)
     proj = params.projection.for_problem(name)
+    project = proj.steps * c.v_grad_call_s  # each projection's tail runs all its steps, however few rows remain
     if uniform:
-        return rows * len(params.seeds) * 0.5 * proj.steps * c.v_grad_per_row_s
+        return project + rows * len(params.seeds) * 0.5 * proj.steps * c.v_grad_per_row_s
     steps = cfg.ddim_steps if cfg.sampler == "ddim" else params.model.diffusion_steps
     passes = steps * (2 if cfg.guidance[name] > 0 else 1)
     guided = cfg.violation_guidance[name].last_steps if name in cfg.violation_guidance else 0
+    batches = -(-rows // cfg.batch_size)
     reverse = rows * (passes * c.forward_per_row_s + guided * (c.forward_per_row_s + c.v_grad_per_row_s))
-    return reverse + rows * 2 * 0.15 * proj.steps * c.v_grad_per_row_s  # raw and guided arm, ~15 % active steps
+    reverse += batches * (passes + guided) * c.forward_call_s + guided * c.v_grad_call_s
+    # the raw and the guided arm are projected, ~15 % of their row-steps active
+    return reverse + 2 * project + rows * 2 * 0.15 * proj.steps * c.v_grad_per_row_s
 
 
-def pipeline_stages() -> list[str]:
-    """The names of dvc.yaml's stages (foreach/matrix expanded), in DVC's order."""
+def pipeline_stages() -> tuple[list[str], float]:
+    """The names of dvc.yaml's stages (foreach/matrix expanded), in DVC's order, and the seconds DVC took to import
+    and index the pipeline (what every `dvc repro` stage costs again)."""
+    t0 = time.perf_counter()
     from dvc.repo import Repo
 
     with Repo(".") as repo:
-        return [s.addressing for s in repo.index.stages]
+        return [s.addressing for s in repo.index.stages], time.perf_counter() - t0
 
 
 def main(argv=None) -> None:
@@ -219,7 +248,8 @@ def main(argv=None) -> None:
     info = cpu_info()
     threads = max(1, params.runtime.threads // params.runtime.train_workers)
     cal = {name: calibrate(params, name, threads=threads) for name in params.problems}
-    est = stage_estimates(params, cal, start, pipeline_stages())
+    stages, dvc_s = pipeline_stages()
+    est = stage_estimates(params, cal, start, stages, dvc_s=dvc_s)
     precision = {name: c.precision for name, c in cal.items()}
     print(f"machine: {info['cpu']}, {info['cores']} cores, {isa_level()} (native bf16: {info['native_bf16']})")
     if torch.cuda.is_available():
@@ -236,7 +266,7 @@ def main(argv=None) -> None:
     print(f"  {'total':<16s} {sum(est.values()) / 60:7.1f} min")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"stages": est, "precision": precision}, f, indent=1)
+            json.dump({"stages": est, "precision": precision, "start_s": start, "dvc_s": dvc_s}, f, indent=1)
 
 
 if __name__ == "__main__":
