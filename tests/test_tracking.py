@@ -1,5 +1,6 @@
 """MLflow as a dependency: an unreachable store fails fast, killed stages' runs end FAILED, artifacts stay home."""
 
+import logging
 import shutil
 import subprocess
 import time
@@ -66,10 +67,12 @@ def test_artifacts_of_the_projects_own_store_stay_in_the_project(tmp_path, monke
         pass
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
     assert client.get_run(run.run_id).info.artifact_uri.startswith((project.resolve() / "mlruns").as_uri())
-    shutil.copytree(project, tmp_path / "new")  # a copied project, its store included
+    shutil.copytree(project, tmp_path / "new")  # a copied project, its store included: it points to its own mlruns
     monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path / "new")
-    with pytest.raises(TrackingError, match="outside this project"):
-        tracking._experiment_id(MlflowClient(tracking_uri=tracking.tracking_uri()))
+    client = MlflowClient(tracking_uri=tracking.tracking_uri())
+    tracking._experiment_id(client)
+    new_root = ((tmp_path / "new").resolve() / "mlruns").as_uri()
+    assert client.get_run(run.run_id).info.artifact_uri.startswith(new_root)  # (tests/test_bad_inputs_tracking.py)
 
 
 @pytest.mark.slow
@@ -88,12 +91,20 @@ def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path)
     model_file = project["dir"] / "models/tabletop/constrained-0.pt"
     problem = get_problem("tabletop")
     _, p = problem.sample_instances(2, 1_000_000)
-    with stage_run("register", profile="smoke", params={}) as run, warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        info = register_model(
-            run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p, tags={"seed": 0}
-        )
+    logged = []  # MLflow's own log lines (its loggers do not propagate)
+    handler = logging.Handler()
+    handler.emit = lambda record: logged.append(record.getMessage())
+    logging.getLogger("mlflow").addHandler(handler)
+    try:
+        with stage_run("register", profile="smoke", params={}) as run, warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            info = register_model(
+                run, model_file, name="t-tabletop-constrained", alias="seed-0", example_p=p, tags={"seed": 0}
+            )
+    finally:
+        logging.getLogger("mlflow").removeHandler(handler)
     assert not [w for w in caught if "integer column" in str(w.message)]  # the signature is declared, not inferred
+    assert logged and not [m for m in logged if "CloudPickle" in m]  # models from code: nothing pickled
     assert info["model_uri"] == "models:/t-tabletop-constrained@seed-0" and info["version"] == 1
     loaded = mlflow.pyfunc.load_model(info["model_uri"])
     got = loaded.predict(
