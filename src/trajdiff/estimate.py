@@ -66,21 +66,33 @@ def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
     """Unit costs of problem `name` on this machine (about 2-5 s); the train step on `threads` torch threads (one
     model's), the rest on runtime.threads."""
     problem = get_problem(name, **params.problem[name].model_dump())
-    spec = SolverSpec.for_problem(problem, method=params.solver.method, max_iter=params.generate[name].max_iter)
+    out = Calibration(solve_s=_solve_s(params, problem))
+    model = build_model(problem, params.model)
+    norm = problem.normaliser(problem.tf_filter / 2)
+    torch.set_num_threads(threads)
+    _time_train_steps(params, problem, model, norm, out, threads=threads)
+    torch.set_num_threads(params.runtime.threads)  # the sample stage's threads
+    _time_sampling(params, problem, model.eval(), norm, out)
+    return out
+
+
+def _solve_s(params: Params, problem) -> float:
+    """Median wall seconds of three NLP solves from uniform random starts."""
+    spec = SolverSpec.for_problem(problem, method=params.solver.method, max_iter=params.generate[problem.name].max_iter)
     solver = spec.build()
     inst = split_instances(problem, seed=987_654, n_train=3, n_val=1, n_test=1)
     ids, _, guesses = random_starts(problem, inst.iloc[:3], starts=1, test_starts=1, seed=987_654)
     p_by_id = dict(zip(inst.problem_id, inst.p))
-    solve_s = statistics.median(solver.solve(p_by_id[i], x0).wall_s for i, x0 in zip(ids, guesses))
+    return statistics.median(solver.solve(p_by_id[i], x0).wall_s for i, x0 in zip(ids, guesses))
 
-    torch.set_num_threads(threads)
-    norm = problem.normaliser(problem.tf_filter / 2)
-    model, schedule = build_model(problem, params.model), DDPMSchedule(n_steps=params.model.diffusion_steps)
+
+def _time_train_steps(params: Params, problem, model, norm, out: Calibration, *, threads: int) -> None:
+    """out.train_step_s[vanilla / constrained]: an Adam step at the train batch and (resolved) precision."""
+    name, schedule = problem.name, DDPMSchedule(n_steps=params.model.diffusion_steps)
     tp, bs = params.train.for_problem(name), params.train.batch_size
     gen = torch.Generator().manual_seed(0)
     x = torch.rand(bs, problem.x_dim, generator=gen) * 2 - 1
     y = torch.rand(bs, problem.cond_dim, generator=gen)
-    out = Calibration(solve_s=solve_s)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     for variant in params.variants:
         term = params.loss_term(variant)
@@ -105,38 +117,34 @@ def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
         net.precision = out.precision["train"] = choice.precision
         out.train_step_s[arm] = _median_time(step, repeats=2)
 
-    torch.set_num_threads(params.runtime.threads)  # the sample stage's threads
+
+def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> None:
+    """out's denoiser pass (per row at the sampling batch, and of one row) and V with its gradient (per row, one)."""
     rows = max(1, min(params.sampling.batch_size, 2000))
     xs, ys = torch.rand(rows, problem.x_dim) * 2 - 1, torch.rand(rows, problem.cond_dim)
     t, drop = torch.full((rows,), 10), torch.zeros(rows, dtype=torch.bool)
-    net = AutocastModel(model.eval(), "fp32", "cpu")
+    net = AutocastModel(model, "fp32", "cpu")
 
     @torch.no_grad()
-    def forward(precision=None):
+    def forward(precision=None, n=rows):
         net.precision = precision or net.precision
-        net(xs, t, ys, drop)
+        net(xs[:n], t[:n], ys[:n], drop[:n])
 
-    choice = resolve_precision(params.sampling.precision, "cpu", step=forward, key=f"estimate|sample|{name}|b{rows}")
+    key = f"estimate|sample|{problem.name}|b{rows}"
+    choice = resolve_precision(params.sampling.precision, "cpu", step=forward, key=key)
     net.precision = out.precision["sample"] = choice.precision
     out.forward_per_row_s = _median_time(forward) / rows
-    with torch.no_grad():
-        out.forward_call_s = _median_time(lambda: net(xs[:1], t[:1], ys[:1], drop[:1]))
+    out.forward_call_s = _median_time(lambda: forward(n=1))
     vfn = problem.model_violation(norm)
 
-    def v_grad():
-        z = xs.double().requires_grad_(True)
-        torch.autograd.grad(vfn(z, ys.double()).sum(), z)
+    def v_grad(n=rows):
+        z = xs[:n].double().requires_grad_(True)
+        torch.autograd.grad(vfn(z, ys[:n].double()).sum(), z)
 
     out.v_grad_per_row_s = _median_time(v_grad) / rows
-
-    def v_grad_one():
-        z = xs[:1].double().requires_grad_(True)
-        torch.autograd.grad(vfn(z, ys[:1].double()).sum(), z)
-
-    out.v_grad_call_s = 2 * _median_time(v_grad_one)  # x2: the Adam update and the bookkeeping of each step
+    out.v_grad_call_s = 2 * _median_time(lambda: v_grad(1))  # x2: the Adam update and bookkeeping of each step
     with torch.no_grad():
         out.v_per_row_s = _median_time(lambda: vfn(xs.double(), ys.double())) / rows
-    return out
 
 
 def startup_s() -> float:
