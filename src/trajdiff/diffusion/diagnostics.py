@@ -124,4 +124,4 @@ def draw_diagnostics(fig, rows: list[dict], edges=BUCKET_EDGES, title: str = "")
         ax.set_yscale("log"), ax.set_xlabel("step"), ax.set_title(name, fontsize=9)
     axes[-1].legend(fontsize=7)
     if title:
-        fig.suptitle(title, fontsize=10)
+        fig.suptitle(title, fontsize=10, y=1.03)
