@@ -55,8 +55,12 @@ def test_a_bad_file_gives_one_line_and_loses_nothing(case, base, tmp_path):
     assert bi.judge(case, rc, err, secs, proj) == "CLEAR", err[-2000:]
     lines = [ln for ln in bi.message_lines(err) if not bi.OTHER_WARNING.match(ln) and "py.warnings" not in ln]
     # one line: the file, what is wrong with it, and `dvc repro <stage>` (the train stage logs each model's failure
-    # as it happens, then ends with the same line)
-    assert len(lines) == 1 or (case.cmd[0] == "stages/train.py" and all(lines[-1] in ln for ln in lines)), lines
+    # as it happens, beside its progress bar, then ends with the same line)
+    if case.cmd[0] == "stages/train.py":
+        lines = [ln for ln in lines if "step/s]" not in ln or "ERROR" in ln]
+        assert all(lines[-1] in ln for ln in lines), lines
+    else:
+        assert len(lines) == 1, lines
     if case.rerun:
         assert f"dvc repro {case.rerun}" in lines[-1]
     assert bi.snapshot(proj) == before  # nothing written, nothing lost
