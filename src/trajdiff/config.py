@@ -231,7 +231,7 @@ class SamplingParams(_Strict):
         description="per problem: the guidance of the *_guided arms (sampled in the same pass)",
     )
     rescale: float = Field(ge=0, le=1)
-    sampler: Literal["ddpm", "ddim"]
+    sampler: Literal["ddpm", "ddim", "dpmpp2m"]
     ddim_steps: int = Field(ge=1)
     use_ema: bool
     batch_size: int = Field(ge=1)

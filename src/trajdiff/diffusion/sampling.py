@@ -1,5 +1,6 @@
-"""Classifier-free-guided sampling: K-step ancestral DDPM (the paper) or deterministic DDIM."""
+"""Classifier-free-guided sampling: K-step ancestral DDPM (the paper), deterministic DDIM or DPM-Solver++(2M)."""
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -44,14 +45,18 @@ def _progress(iterable, progress, total):
     return iterable
 
 
+SAMPLERS = ("ddpm", "ddim", "dpmpp2m")
+
+
 @dataclass(frozen=True)
 class SampleOptions:
     """How the reverse process runs: sample()'s keywords that say which chain is drawn (see sample for each).
 
     Attributes:
         prediction: "eps" or "v", what the model outputs.  guidance: the CFG weight w.  rescale: CFG-rescale phi.
-        sampler: "ddpm" or "ddim".  ddim_steps: the DDIM steps.  clip_x0: clip the clean estimate to the box.
-        variance: "beta" or "posterior", sigma_t^2 of a ddpm step.  precision: "fp32", "bf16" or "fp16".
+        sampler: "ddpm", "ddim" or "dpmpp2m".  ddim_steps: the steps of the deterministic samplers (ddim, dpmpp2m).
+        clip_x0: clip the clean estimate to the box.  variance: "beta" or "posterior", sigma_t^2 of a ddpm step.
+        precision: "fp32", "bf16" or "fp16".
     """
 
     prediction: str = "eps"
@@ -88,6 +93,10 @@ def sample(
     posterior mean of the clean estimate clipped to the box (authors' code); without, the paper's formula verbatim.
     ddim: deterministic DDIM (eta = 0) over `ddim_steps` steps of the same K-step schedule; with clip_x0 the noise
     is re-derived from the clipped clean estimate.
+    dpmpp2m: DPM-Solver++(2M) (Lu et al. 2022, arXiv:2211.01095, Alg. 2), the second-order multistep solver of the
+    probability-flow ODE in data prediction, over the same `ddim_steps` times as ddim; the last step is first
+    order (to sigma = 0: x_0 = the clean estimate), as diffusers' DPMSolverMultistepScheduler with
+    final_sigmas_type="zero". With clip_x0 each clean estimate is clipped to the box before it enters the update.
 
     Args:
         model: denoiser, model(x, t, y, drop_cond) -> [B, D]; put in eval mode by the caller.
@@ -121,19 +130,21 @@ def sample(
     x = _randn((y.shape[0], x_dim), generator, y.device)
     if opts.sampler == "ddim":
         return chain.ddim(x, progress)
+    if opts.sampler == "dpmpp2m":
+        return chain.dpmpp2m(x, progress)
     x, x_guided = chain.ddpm(x, generator, progress, branch, timings)
     return (clip_box(x, clip), clip_box(x_guided, clip)) if branch else clip_box(x, clip)
 
 
 def _check_options(opts: SampleOptions, K: int, guide, branch) -> None:
     _check_prediction(opts.prediction)
-    if opts.sampler not in ("ddpm", "ddim"):
-        raise ValueError(f"unknown sampler {opts.sampler!r}; expected 'ddpm' or 'ddim'")
+    if opts.sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {opts.sampler!r}; expected one of {SAMPLERS}")
     if guide is not None and guide.active and opts.sampler != "ddpm":
         raise ValueError(f"violation guidance needs the ddpm sampler, got sampler={opts.sampler!r}")
     if branch and opts.sampler != "ddpm":
         raise ValueError(f"branch needs the ddpm sampler, got sampler={opts.sampler!r}")
-    if opts.sampler == "ddim" and not 1 <= opts.ddim_steps <= K:
+    if opts.sampler != "ddpm" and not 1 <= opts.ddim_steps <= K:
         raise ValueError(f"ddim_steps={opts.ddim_steps} must be between 1 and the model's {K} diffusion steps")
 
 
@@ -210,4 +221,40 @@ class _Chain:
                 x = x0
             else:  # x_{t'} = sqrt(abar_{t'}) x0 + sqrt(1 - abar_{t'}) eps
                 x = schedule.sqrt_alpha_bars[step_next] * x0 + schedule.sqrt_one_minus_alpha_bars[step_next] * eps
+        return clip_box(x, self.clip)
+
+    def _times(self) -> list[int]:
+        """The deterministic samplers' times [K-1, .., -1] (opts.ddim_steps steps; -1: the clean sample)."""
+        return torch.linspace(-1, self.schedule.n_steps - 1, self.opts.ddim_steps + 1).long().tolist()[::-1]
+
+    def _clean(self, x, step):
+        """The clean estimate x0(x_t, t) from the guided output, clipped to the box with clip_x0."""
+        t = self._t(step)
+        x0 = self.schedule.predict_x0(x, t, self._output(x, t), self.opts.prediction)
+        return clip_box(x0, self.clip) if self.opts.clip_x0 else x0
+
+    def dpmpp2m(self, x, progress):
+        """DPM-Solver++(2M) from x_{K-1} = x over opts.ddim_steps steps: x_0 clipped to the box.
+
+        With alpha_t = sqrt(abar_t), sigma_t = sqrt(1 - abar_t), lambda_t = log(alpha_t / sigma_t) and h_i =
+        lambda_{t_i} - lambda_{t_{i-1}} (paper Eq. 9 and Alg. 2):
+            x_{t_i} = (sigma_{t_i} / sigma_{t_{i-1}}) x_{t_{i-1}} - alpha_{t_i} (exp(-h_i) - 1) D_i,
+        D_1 = x0_{t_0} (first order), D_i = (1 + 1 / (2 r_i)) x0_{t_{i-1}} - 1 / (2 r_i) x0_{t_{i-2}} with r_i =
+        h_{i-1} / h_i; the step to t = -1 (sigma = 0) returns the last clean estimate.
+        """
+        sab, s1ab = self.schedule.sqrt_alpha_bars.double(), self.schedule.sqrt_one_minus_alpha_bars.double()
+        lam = lambda t: math.log(sab[t] / s1ab[t])  # noqa: E731 - log-SNR / 2 at one time
+        prev_x0, prev_h = None, None
+        times = self._times()
+        for step, step_next in _progress(list(zip(times[:-1], times[1:])), progress, self.opts.ddim_steps):
+            x0 = self._clean(x, step)
+            if step_next < 0:
+                return clip_box(x0, self.clip)
+            h = lam(step_next) - lam(step)
+            d = x0
+            if prev_x0 is not None:  # second order from the previous clean estimate (Alg. 2, line 6)
+                r = prev_h / h
+                d = (1 + 1 / (2 * r)) * x0 - (1 / (2 * r)) * prev_x0
+            x = float(s1ab[step_next] / s1ab[step]) * x - float(sab[step_next] * math.expm1(-h)) * d
+            prev_x0, prev_h = x0, h
         return clip_box(x, self.clip)
