@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .config import PROJECT_ROOT
 from .digests import input_digest
+from .machine import machine_tags
 from .runinfo import flatten, git_commit, git_dirty, pipeline_id
 
 logger = logging.getLogger(__name__)
@@ -301,10 +302,11 @@ def stage_run(
     """A child run for one stage execution under the pipeline's parent run.
 
     Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
-    pipeline id, host and pid (and the DVC experiment name when DVC sets one). The run ends FAILED if the body
-    raises; earlier runs of the same stage left RUNNING by a killed process are marked FAILED. `inputs` (the
-    stage's data deps, paths relative to the project root) are logged as dataset inputs (StageRun.log_inputs);
-    system metrics (system/...) are sampled while the run is open when psutil is installed.
+    pipeline id, host and pid, the machine (machine.machine_tags) and the DVC experiment name when DVC sets one.
+    The run ends FAILED if the body raises; earlier runs of the same stage left RUNNING by a killed process are
+    marked FAILED. `inputs` (the stage's data deps, paths relative to the project root) are logged as dataset
+    inputs (StageRun.log_inputs); system metrics (system/...) are sampled while the run is open when psutil is
+    installed.
     Raises:
         TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
     """
@@ -331,6 +333,7 @@ def stage_run(
         "host": socket.gethostname(),
         "pid": str(os.getpid()),
         "mlflow.runName": name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != ""),
+        **machine_tags(),  # CPU model, ISA level, torch / MKL / oneDNN versions: timings and low bits depend on them
     }
     if os.environ.get("DVC_EXP_NAME"):
         tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
