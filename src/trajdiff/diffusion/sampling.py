@@ -92,11 +92,7 @@ def sample(
     (variance="beta", the paper) or the posterior variance ("posterior", the authors). With clip_x0 the mean is the
     posterior mean of the clean estimate clipped to the box (authors' code); without, the paper's formula verbatim.
     ddim: deterministic DDIM (eta = 0) over `ddim_steps` steps of the same K-step schedule; with clip_x0 the noise
-    is re-derived from the clipped clean estimate.
-    dpmpp2m: DPM-Solver++(2M) (Lu et al. 2022, arXiv:2211.01095, Alg. 2), the second-order multistep solver of the
-    probability-flow ODE in data prediction, over the same `ddim_steps` times as ddim; the last step is first
-    order (to sigma = 0: x_0 = the clean estimate), as diffusers' DPMSolverMultistepScheduler with
-    final_sigmas_type="zero". With clip_x0 each clean estimate is clipped to the box before it enters the update.
+    is re-derived from the clipped clean estimate. dpmpp2m: DPM-Solver++(2M) at the same times (_Chain.dpmpp2m).
 
     Args:
         model: denoiser, model(x, t, y, drop_cond) -> [B, D]; put in eval mode by the caller.
@@ -235,6 +231,11 @@ class _Chain:
 
     def dpmpp2m(self, x, progress):
         """DPM-Solver++(2M) from x_{K-1} = x over opts.ddim_steps steps: x_0 clipped to the box.
+
+        The second-order multistep solver of the probability-flow ODE in data prediction (Lu et al. 2022,
+        arXiv:2211.01095); the last step is first order (to sigma = 0: x_0 = the clean estimate), as diffusers'
+        DPMSolverMultistepScheduler with final_sigmas_type="zero". With clip_x0 each clean estimate is clipped to
+        the box before it enters the update.
 
         With alpha_t = sqrt(abar_t), sigma_t = sqrt(1 - abar_t), lambda_t = log(alpha_t / sigma_t) and h_i =
         lambda_{t_i} - lambda_{t_{i-1}} (paper Eq. 9 and Alg. 2):
