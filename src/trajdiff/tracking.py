@@ -287,6 +287,38 @@ def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
     return client.create_run(exp_id, tags=tags).info.run_id
 
 
+def _stage_tags(stage: str, *, problem: str, variant: str, seed, profile: str, pipeline: str) -> dict[str, str]:
+    """A stage run's own tags: what ran, from which commit, where (host, pid, the machine), in which pipeline."""
+    commit = git_commit()
+    tags = {
+        "stage": stage,
+        "problem": problem,
+        "variant": variant,
+        "seed": str(seed),
+        "git_commit": commit,
+        "mlflow.source.git.commit": commit,
+        "git_dirty": git_dirty(),
+        "profile": profile,
+        "pipeline_id": pipeline,
+        "kind": "stage",
+        "host": socket.gethostname(),
+        "pid": str(os.getpid()),
+        **machine_tags(),  # CPU model, ISA level, torch / MKL / oneDNN versions: timings and low bits depend on them
+    }
+    if os.environ.get("DVC_EXP_NAME"):
+        tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
+    return tags
+
+
+def _log_params(client, run_id: str, params: dict) -> None:
+    """The stage's params, flattened (a.b.c), in batches of 90 (values cut at MLflow's 6,000 characters)."""
+    from mlflow.entities import Param
+
+    flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]
+    for i in range(0, len(flat), 90):
+        client.log_batch(run_id, params=flat[i : i + 90])
+
+
 @contextlib.contextmanager
 def stage_run(
     stage: str,
@@ -317,33 +349,12 @@ def stage_run(
         raise SystemExit(f"mlflow: {err}") from None
     pid = pipeline_id()
     parent = _parent_run(client, exp_id, pid, profile)
-    commit = git_commit()
-    tags = {
-        "mlflow.parentRunId": parent,
-        "stage": stage,
-        "problem": problem,
-        "variant": variant,
-        "seed": str(seed),
-        "git_commit": commit,
-        "mlflow.source.git.commit": commit,
-        "git_dirty": git_dirty(),
-        "profile": profile,
-        "pipeline_id": pid,
-        "kind": "stage",
-        "host": socket.gethostname(),
-        "pid": str(os.getpid()),
-        "mlflow.runName": name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != ""),
-        **machine_tags(),  # CPU model, ISA level, torch / MKL / oneDNN versions: timings and low bits depend on them
-    }
-    if os.environ.get("DVC_EXP_NAME"):
-        tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
+    run_name = name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")
+    tags = _stage_tags(stage, problem=problem, variant=variant, seed=seed, profile=profile, pipeline=pid)
+    tags.update({"mlflow.parentRunId": parent, "mlflow.runName": run_name})
     run_id = client.create_run(exp_id, tags=tags).info.run_id
     fail_stale_runs(client, exp_id, tags, run_id)
-    from mlflow.entities import Param
-
-    flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]
-    for i in range(0, len(flat), 90):
-        client.log_batch(run_id, params=flat[i : i + 90])
+    _log_params(client, run_id, params)
     run, monitor = StageRun(client, run_id), _start_system_metrics(run_id)
     try:
         try:
@@ -384,69 +395,6 @@ def _download(uri: str, dst: Path) -> Path:
 
 # ---- models in the MLflow Model Registry ------------------------------------------------------
 PYFUNC_ARTIFACT = "weights"  # the train stage's .pt file inside the logged MLflow model
-
-
-def _sampler_model_class():
-    """The pyfunc wrapper, defined on first use so that importing this module does not import mlflow."""
-    import mlflow.pyfunc
-
-    class CandidateSampler(mlflow.pyfunc.PythonModel):
-        """predict(problem parameters) -> candidate solutions, from a train-stage model file.
-
-        Input: a DataFrame with one row per problem instance, columns p0..p{P-1} (physical parameters,
-        the order of data/<problem>/problems.parquet). Params: n_samples (per row), seed, guidance (CFG w).
-        Output: a DataFrame with columns row, sample_idx and x0..x{D-1} (physical units).
-        """
-
-        def load_context(self, context):
-            from .diffusion.checkpoint import load_checkpoint
-            from .models import load_trained
-            from .problems import get_problem
-
-            path = context.artifacts[PYFUNC_ARTIFACT]
-            config = load_checkpoint(path)["config"]
-            self.problem = get_problem(config["problem"], **config["problem_options"])
-            self.model, self.schedule, self.norm, self.config = load_trained(path, self.problem, use_ema=True)
-
-        def predict(self, context, model_input, params=None):
-            import numpy as np
-            import pandas as pd
-            import torch
-
-            from .config import SamplingParams
-            from .sampler import model_samples
-
-            params = {"n_samples": 10, "seed": 0, "guidance": 4.0, **(params or {})}
-            p = np.asarray(model_input[[f"p{i}" for i in range(self.problem.param_dim)]], dtype=float)
-            n = int(params["n_samples"])
-            cfg = SamplingParams(
-                guidance={self.problem.name: float(params["guidance"])},
-                rescale=0.0,
-                sampler="ddpm",
-                ddim_steps=50,
-                use_ema=True,
-                batch_size=max(len(p) * n, 1),
-                seed=int(params["seed"]),
-                precision="fp32",
-            )
-            x, _ = model_samples(
-                self.problem,
-                self.model,
-                self.schedule,
-                self.norm,
-                p,
-                n_samples=n,
-                prediction=self.config["model"]["prediction"],
-                cfg=cfg,
-                generator=torch.Generator().manual_seed(int(params["seed"])),
-                progress=False,
-            )
-            out = pd.DataFrame(x, columns=[f"x{i}" for i in range(x.shape[1])])
-            out.insert(0, "sample_idx", np.tile(np.arange(n), len(p)))
-            out.insert(0, "row", np.repeat(np.arange(len(p)), n))
-            return out
-
-    return CandidateSampler
 
 
 def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, example_p, tags: dict) -> dict:
