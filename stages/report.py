@@ -1,17 +1,14 @@
 """DVC stage `report`: reports/summary.json and reports/report.md (Tables 1-2 beside the paper's, claims, figures)."""
 
-import json
 import logging
 from pathlib import Path
-
-import pandas as pd
 
 from trajdiff.arms import ARMS, PRIMARY, REFINED_PRIMARY, guided, ordered, present, sample_files
 from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
 from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
 from trajdiff.generate import params_from_table
 from trajdiff.headline import with_headline
-from trajdiff.io import write_bytes_atomic, write_json
+from trajdiff.io import read_json, read_parquet, write_bytes_atomic, write_json
 from trajdiff.machine import machine_tags
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
@@ -26,10 +23,12 @@ VERDICT_CODE = {"supported": 1, "inconclusive": 0, "not supported": -1}
 def problem_report(params, name: str, figdir: Path) -> dict:
     """One problem's summary entry, bootstraps, claims, candidates, val numbers and figures (caption -> path)."""
     tables, samples_dir = Path("tables") / "test" / name, Path("samples") / "test" / name
-    t1 = json.loads((tables / "table1.json").read_text())
-    val = json.loads((Path("tables") / "val" / name / "table1.json").read_text())
+    t1 = read_json(tables / "table1.json")  # a missing or damaged input: one line naming it and its stage
+    val = read_json(Path("tables") / "val" / name / "table1.json")
     warm_path = tables / "warmstart.parquet"
-    warm = pd.read_parquet(warm_path).assign(method=lambda d: d.method.astype(str)) if warm_path.exists() else None
+    warm = None
+    if warm_path.exists():
+        warm = read_parquet(warm_path, required=("method",)).assign(method=lambda d: d.method.astype(str))
     if warm is None:
         logger.warning("%s not found, Table 2 left empty", warm_path)
     ev = params.evaluate
@@ -53,7 +52,7 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     problem, variants = problem_from(params, name), ordered(params.variants)
     label = problem.label
     seed = 0 if 0 in params.seeds else params.seeds[0]
-    probs = pd.read_parquet(Path("data") / name / "problems.parquet")
+    probs = read_parquet(Path("data") / name / "problems.parquet")
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     figs = {}
     shown = load_samples(samples_dir, [seed], methods=variants, with_x=True)
@@ -100,7 +99,7 @@ def sampling_summary(params, name: str, t1: dict) -> dict:
     cost = {}
     for arm in [a for a in present(params.variants) if ARMS[a].sampling_time]:
         stems = sample_files([arm], params.seeds)
-        recs = [json.loads((timing / f"{s}.json").read_text()) for s in stems if (timing / f"{s}.json").exists()]
+        recs = [read_json(timing / f"{s}.json") for s in stems if (timing / f"{s}.json").exists()]
         keys = ("extra_time_per_sample_s", "extra_cost_ratio", "tf_rel_change_mean", "control_rms_change")
         cost[arm] = {
             k: (sum(r[k] for r in recs) / len(recs) if recs and all(r.get(k) is not None for r in recs) else None)
@@ -194,7 +193,7 @@ def main() -> None:
                 summary[k][name] = r[k]
             figures.update(r["figures"])
         curves = {
-            n: pd.read_parquet(Path("gt") / n / "curve.parquet")
+            n: read_parquet(Path("gt") / n / "curve.parquet")
             for n in problems
             if (Path("gt") / n / "curve.parquet").exists()
         }

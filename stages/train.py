@@ -2,12 +2,22 @@
 
 import argparse
 import logging
+from pathlib import Path
 
+from trajdiff.models import load_mu_curve
 from trajdiff.runtime import device, load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
-from trajdiff.training import TrainJob, train_models, train_precision, train_workers
+from trajdiff.training import TrainJob, load_training_data, train_models, train_precision, train_workers
 
 logger = logging.getLogger("trajdiff.train")
+
+
+def check_inputs(params, problem: str) -> None:
+    """Read every input the models need once (data/<problem>, and gt/<problem>/curve.parquet where an arm's loss
+    uses the curve): a missing or damaged file stops the stage with one line (io.DataError) before any worker."""
+    load_training_data(params, problem)
+    if any((term := params.loss_term(v)) is not None and term.mu_mode == "curve" for v in params.variants):
+        load_mu_curve(Path("gt") / problem)
 
 
 def main() -> None:
@@ -17,6 +27,7 @@ def main() -> None:
     args = ap.parse_args()
     params = load_params()
     problem_from(params, args.problem), device(params)  # a bad problem or device stops here, before any worker
+    check_inputs(params, args.problem)  # so does a bad data or curve file: before any model is trained or written
     rt = params.runtime
     threads = max(1, rt.threads // rt.train_workers)  # each model's torch threads: they set its numerics
     choice = train_precision(params, args.problem, threads)  # auto: bf16 only where native and measured faster

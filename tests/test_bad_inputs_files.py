@@ -43,13 +43,9 @@ def test_the_cases_cover_every_kind_of_file_and_its_readers():
     assert {"--split", "test"} <= {a for c in CASES if c.rerun == "generate@tabletop" for a in c.cmd}
 
 
-# The train stage trains its models at once: a model that does not read the curve (vanilla) finishes and rewrites
-# metrics/train/<problem>/vanilla-<seed>.json before the constrained one fails on it. The message is clear; the fix
-# (read and check gt/<problem>/curve.parquet once before any model starts) belongs to training.py.
-TRAIN_WRITES_FIRST = pytest.mark.xfail(strict=True, reason="train rewrites the vanilla model's metrics first")
-PARAMS = [
-    pytest.param(c, id=c.label, marks=[TRAIN_WRITES_FIRST] if c.rerun == "gt_violation@tabletop" else []) for c in CASES
-]
+# The train stage reads its data and the curve once before any model starts (stages/train.py check_inputs), so a
+# bad curve stops it before the vanilla model, which does not read the curve, could finish and write its files.
+PARAMS = [pytest.param(c, id=c.label) for c in CASES]
 
 
 @pytest.mark.slow
@@ -63,13 +59,7 @@ def test_a_bad_file_gives_one_line_and_loses_nothing(case, base, tmp_path):
     rc, err, secs = bi.run(case.cmd, proj, bi.child_env(proj, {}), case.timeout)
     assert bi.judge(case, rc, err, secs, proj) == "CLEAR", err[-2000:]
     lines = [ln for ln in bi.message_lines(err) if not bi.OTHER_WARNING.match(ln) and "py.warnings" not in ln]
-    # one line: the file, what is wrong with it, and `dvc repro <stage>` (the train stage logs each model's failure
-    # as it happens, beside its progress bar, then ends with the same line)
-    if case.cmd[0] == "stages/train.py":
-        lines = [ln for ln in lines if "step/s]" not in ln or "ERROR" in ln]
-        assert all(lines[-1] in ln for ln in lines), lines
-    else:
-        assert len(lines) == 1, lines
+    assert len(lines) == 1, lines  # one line: the file, what is wrong with it, and `dvc repro <stage>`
     if case.rerun:
         assert f"dvc repro {case.rerun}" in lines[-1]
     assert bi.snapshot(proj) == before  # nothing written, nothing lost
