@@ -10,7 +10,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .config import PROFILES, PROJECTION_PRECISIONS, ParamsError, write_profile
+from .config import PROFILES, PROJECTION_PRECISIONS, SAMPLERS, ParamsError, write_profile
 
 logger = logging.getLogger(__name__)
 
@@ -180,8 +180,10 @@ def main(argv=None) -> int:
         "--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)"
     )
     s.add_argument("--guidance", type=_weight, default=4.0, help="CFG weight w (>= 0; the paper: 4)")
-    s.add_argument("--sampler", choices=["ddpm", "ddim"], default="ddpm", help="reverse process")
-    s.add_argument("--ddim-steps", type=_positive_int, default=50, help="DDIM steps (>= 1)")
+    s.add_argument(
+        "--sampler", choices=list(SAMPLERS), default="ddpm", help="reverse process (dpmpp2m: DPM-Solver++(2M))"
+    )
+    s.add_argument("--ddim-steps", type=_positive_int, default=50, help="steps of ddim and dpmpp2m (>= 1)")
     s.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
     s.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     s.add_argument(

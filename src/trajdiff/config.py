@@ -222,6 +222,9 @@ class ViolationGuidanceParams(_Strict):
     max_move: float = Field(gt=0, le=2, description="bound on one component's move in one step (normalised units)")
 
 
+SAMPLERS = ("ddpm", "ddim", "dpmpp2m")  # the reverse processes of diffusion.sampling.sample
+
+
 class SamplingParams(_Strict):
     guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(
         min_length=1, description="CFG weight w per problem (paper: 4)"
@@ -231,7 +234,7 @@ class SamplingParams(_Strict):
         description="per problem: the guidance of the *_guided arms (sampled in the same pass)",
     )
     rescale: float = Field(ge=0, le=1)
-    sampler: Literal["ddpm", "ddim", "dpmpp2m"]
+    sampler: Literal[SAMPLERS]
     ddim_steps: int = Field(ge=1)
     use_ema: bool
     batch_size: int = Field(ge=1)

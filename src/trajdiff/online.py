@@ -149,8 +149,8 @@ class OnlineSampling:
     """The model's sampling in solve_online (see SamplingParams); unused for uniform guesses.
 
     Attributes:
-        guidance: the CFG weight w; sampler: "ddpm" or "ddim"; ddim_steps: its steps; use_ema: the EMA weights of
-        a model file; precision: the denoiser's; guide: violation guidance of the last reverse steps,
+        guidance: the CFG weight w; sampler: "ddpm", "ddim" or "dpmpp2m"; ddim_steps: their steps; use_ema: the
+        EMA weights of a model file; precision: the denoiser's; guide: violation guidance of the last reverse steps,
         {"last_steps", "scale", "max_move"} (the ddpm sampler only; diffusion.guidance.ViolationGuidance), or None.
     """
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..config import keyword_group, no_other_keywords
+from ..config import SAMPLERS, keyword_group, no_other_keywords
 from .guidance import ViolationGuidance
 from .losses import _randn, cfg_combine
 from .precision import AutocastModel
@@ -43,9 +43,6 @@ def _progress(iterable, progress, total):
     if callable(progress):
         return ((progress(i, total), item)[1] for i, item in enumerate(iterable))
     return iterable
-
-
-SAMPLERS = ("ddpm", "ddim", "dpmpp2m")
 
 
 @dataclass(frozen=True)
