@@ -17,7 +17,11 @@ class Arm:
             (the samples of arm `base`, moved by a sampling-time method, in the sample stage) or "guided" (the model
             arm `base` sampled with violation guidance of its last reverse steps, in the sample stage's pass).
         violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
-            (loss.ViolationTerm); an arm without it trains with the plain diffusion loss and loss.<name> = {}.
+            (config.ViolationTermParams); an arm without a term trains with the plain diffusion loss and
+            loss.<name> = {}.
+        x0_term: a model arm trained with the x0-estimate term (diffusion.x0_term, issue 26 item 3: V of the model's
+            clean estimate, weighted by w(k)); its options are params loss.<name> (config.X0TermParams). At most one
+            of violation_term and x0_term.
         compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
         base: the arm a "refine" or "guided" arm starts from.
     """
@@ -27,8 +31,15 @@ class Arm:
     color: str
     source: Literal["model", "uniform", "refine", "guided"]
     violation_term: bool = False
+    x0_term: bool = False
     compare_with: tuple[str, ...] = field(default=())
     base: str | None = None
+
+    def __post_init__(self):
+        if self.violation_term and self.x0_term:
+            raise ValueError(f"arm {self.name!r}: violation_term and x0_term exclude each other")
+        if (self.violation_term or self.x0_term) and self.source != "model":
+            raise ValueError(f"arm {self.name!r}: a loss term needs source 'model', got {self.source!r}")
 
     @property
     def trained(self) -> bool:
@@ -127,6 +138,18 @@ register_arm(
 )
 register_arm(Arm("vanilla", "Diffusion", "tab:orange", "model", compare_with=("uniform",)))
 register_arm(Arm("uniform", "Uniform", "tab:gray", "uniform"))
+# Beyond the paper (issue 26 item 3): the constraint term on the model's clean estimate x^0 instead of the one-step
+# reverse sample. Not in the profiles' variants (training budget): variants=[vanilla,constrained,constrained_x0].
+register_arm(
+    Arm(
+        "constrained_x0",
+        "Constr. Diff. (x0 term)",
+        "tab:red",
+        "model",
+        x0_term=True,
+        compare_with=("uniform", "vanilla", "constrained"),
+    )
+)
 # Sampling-time constraint handling (terminal projection, trajdiff.projection) on each of the three: a 2 x 2
 # design (training-time term x sampling-time method) plus the "optimiser alone" baseline uniform_proj.
 register_arm(

@@ -7,7 +7,7 @@ import copy
 import dataclasses
 import difflib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -200,6 +200,8 @@ class RuntimeParams(_Strict):
 class ViolationTermParams(_Strict):
     """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) of an arm with violation_term."""
 
+    kind: ClassVar[str] = "violation"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
+
     lam: float = Field(ge=0)
     mu_mode: Literal["curve", "per_sample"]
     mu_draws: int = Field(ge=1)
@@ -208,6 +210,40 @@ class ViolationTermParams(_Strict):
     guided: bool
     guide_scale: float = Field(ge=0)
     guide_rescale: float = Field(ge=0, le=1)
+
+    @property
+    def uses_curve(self) -> bool:
+        """Whether the loss reads gt/<problem>/curve.parquet."""
+        return self.mu_mode == "curve"
+
+
+class X0TermParams(_Strict):
+    """The x0-estimate term L = L_diff + lam * mean_k(w(k) V(clip(x^0_k)) / s) of an arm with x0_term (issue 26
+    item 3, not the paper's; diffusion.x0_term.X0TermOptions). Every key has a default: loss.<arm>: {} is the term
+    at these values."""
+
+    kind: ClassVar[str] = "x0"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
+
+    lam: float = Field(0.1, ge=0, description="lambda of the term")
+    weight: Literal["alpha_bar", "snr", "none"] = Field(
+        "alpha_bar", description="w(k): abar_k, min(SNR_k, snr_max) / snr_max with SNR = abar / (1 - abar), or 1"
+    )
+    snr_max: float = Field(5.0, gt=0, description="the SNR's cap (weight snr)")
+    k_max: int | None = Field(None, ge=0, description="the term only on rows with 0-based step <= k_max (None: all)")
+    scale: Literal["mu_gt0", "one"] = Field(
+        "mu_gt0", description="s: max(mu_GT(0), mu_floor) of the gt_violation curve, or 1 (raw V)"
+    )
+    mu_floor: float = Field(1e-3, gt=0, description="floor of s")
+
+    @property
+    def uses_curve(self) -> bool:
+        """Whether the loss reads gt/<problem>/curve.parquet (scale mu_gt0)."""
+        return self.scale == "mu_gt0"
+
+    @property
+    def mu_mode(self) -> str:
+        """mu_mode "curve" when the term reads the curve, else "none" (stages/train.py asks the paper term's)."""
+        return "curve" if self.uses_curve else "none"
 
 
 class NoLossOptions(_Strict):
@@ -297,7 +333,9 @@ class Params(_Strict):
     gt_violation: GTParams
     model: ModelParams
     train: TrainParams
-    loss: dict[str, Any] = Field(description="per trained arm: ViolationTermParams, or {} (NoLossOptions)")
+    loss: dict[str, Any] = Field(
+        description="per trained arm: ViolationTermParams, X0TermParams, or {} (NoLossOptions), as its Arm says"
+    )
     sampling: SamplingParams
     projection: ProjectionParams
     sample_sizes: dict[ProblemName, SampleSizeParams]
@@ -307,13 +345,15 @@ class Params(_Strict):
     @field_validator("loss", mode="after")
     @classmethod
     def _typed_loss_options(cls, loss: dict) -> dict:
-        """Each arm's loss options as the class its registration asks for (the violation term's, or none)."""
+        """Each arm's loss options as the class its registration asks for (the violation term's, the x0 term's, or
+        none: Arm.violation_term, Arm.x0_term)."""
         out, problems = {}, []
         for arm, opts in loss.items():
             if arm not in ARMS or not ARMS[arm].trained:
                 problems.append(f"loss.{arm}: not a registered trained arm ({[a for a in ARMS if ARMS[a].trained]})")
                 continue
-            kind = ViolationTermParams if ARMS[arm].violation_term else NoLossOptions
+            term = ARMS[arm].violation_term, ARMS[arm].x0_term
+            kind = ViolationTermParams if term[0] else X0TermParams if term[1] else NoLossOptions
             try:
                 out[arm] = kind.model_validate(opts if opts is not None else {})
             except ValidationError as err:
@@ -326,10 +366,10 @@ class Params(_Strict):
             raise ValueError("; ".join(problems))
         return out
 
-    def loss_term(self, variant: str) -> ViolationTermParams | None:
-        """The violation-term options of a trained arm, None for the plain diffusion loss."""
+    def loss_term(self, variant: str) -> ViolationTermParams | X0TermParams | None:
+        """The constraint-term options of a trained arm (the paper's or the x0 term's), None for the plain loss."""
         opts = self.loss[variant]
-        return opts if isinstance(opts, ViolationTermParams) else None
+        return None if isinstance(opts, NoLossOptions) else opts
 
     @model_validator(mode="after")
     def _every_problem_configured(self):

@@ -176,7 +176,7 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     tp = tp.model_copy(update={"precision": precision})  # the model file records the precision it trained at
     config = job_config(params, job, tp, data)
     curve = Path("gt") / job.problem / "curve.parquet"
-    uses_curve = term is not None and term.mu_mode == "curve"
+    uses_curve = term is not None and term.uses_curve
     trainer = _job_trainer(params, job, (problem, norm, data), tp, config, curve if uses_curve else None)
     on_log = None
     if report is not None:

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from .schedule import _check_prediction, clip_box
+from .x0_term import X0TermOptions, add_x0_term
 
 MU_MODES = ("curve", "per_sample")
 
@@ -58,6 +59,11 @@ class ViolationTermOptions:
         if self.vio_variance not in ("beta", "posterior"):
             raise ValueError(f"unknown vio_variance {self.vio_variance!r}; expected 'beta' or 'posterior'")
 
+    @property
+    def needs_curve(self) -> bool:
+        """Whether the term reads the ground-truth curve mu_GT (mu_mode "curve")."""
+        return self.mu_mode == "curve"
+
     @classmethod
     def of(cls, **options) -> "ViolationTermOptions":
         """From keyword options, naming any unknown one (ValueError)."""
@@ -66,6 +72,11 @@ class ViolationTermOptions:
         if unknown:
             raise ValueError(f"unknown violation-term options {unknown}; allowed: {allowed}")
         return cls(**options)
+
+
+# The options class of each kind of constraint term (config's params classes name theirs in `kind`): the paper's
+# term on x~_{k-1} and the x0-estimate term (x0_term).
+TERM_OPTIONS = {"violation": ViolationTermOptions, "x0": X0TermOptions}
 
 
 def _checked_curve(mu_curve, K, like):
@@ -212,7 +223,7 @@ def _add_violation_term(result: dict, model, schedule, fp: ForwardPass, generato
         result["rows"].update(kept)
 
 
-def _term_options(options, term) -> ViolationTermOptions:
+def _term_options(options, term) -> ViolationTermOptions | X0TermOptions:
     if options is not None and term:
         raise ValueError("give the violation-term options either as options= or as keywords, not both")
     return options if options is not None else ViolationTermOptions.of(**term)
@@ -234,7 +245,8 @@ def hybrid_loss(
     rows: bool = False,
     **term,
 ):
-    """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term.
+    """Diffusion loss with classifier-free condition dropout, plus the constraint-aligned violation term (or, with
+    X0TermOptions, the x0-estimate term of x0_term, which draws nothing after diffusion_pass).
 
     Randomness (in this order: t ~ U{0..K-1} per row, eps, drop mask ~ Bernoulli(p_uncond), z, mu-draws) comes
     only from `generator`, with fixed shapes, so one generator seed gives one loss.
@@ -251,7 +263,8 @@ def hybrid_loss(
         generator: torch.Generator (any device; draws are moved to x0's device).
         violation_fn: (x_norm [n, D], y [n, d_y]) -> V [n], differentiable; None gives the vanilla loss.
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
-        options: ViolationTermOptions built once (HybridLoss does), or
+        options: ViolationTermOptions built once (HybridLoss does), or X0TermOptions for the x0-estimate term
+            (x0_term.add_x0_term: lam * mean(w(k) V(clip(x^0)) / s) instead of the paper's term), or None for **term.
         clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
         rows: also return "rows", the per-row tensors of the diagnostics (t, sq_err, lam, and over the kept rows
             t_kept, v, mu, ratio: violation_rows); the loss and its draws are the same either way.
@@ -262,7 +275,7 @@ def hybrid_loss(
     """
     _check_prediction(prediction)
     opts = _term_options(options, term)
-    if violation_fn is not None and opts.mu_mode == "curve":
+    if violation_fn is not None and opts.needs_curve:
         mu_curve = _checked_curve(mu_curve, schedule.n_steps, x0)
     fp = diffusion_pass(model, schedule, x0, y, generator=generator, prediction=prediction, p_uncond=p_uncond)
     l_diff = F.mse_loss(fp.out, fp.target)
@@ -272,7 +285,8 @@ def hybrid_loss(
         result["rows"] = _loss_rows(fp, opts.lam if violation_fn is not None else 0.0)
     if violation_fn is not None:
         term_fns = dict(violation_fn=violation_fn, mu_curve=mu_curve, opts=opts, prediction=prediction, clip=clip)
-        _add_violation_term(result, model, schedule, fp, generator, rows=rows, **term_fns)
+        add_term = add_x0_term if isinstance(opts, X0TermOptions) else _add_violation_term
+        add_term(result, model, schedule, fp, generator, rows=rows, **term_fns)
     return result
 
 
@@ -286,6 +300,7 @@ class HybridLoss:
         schedule: DDPMSchedule.  prediction: "eps" or "v".  p_uncond: condition-dropout probability.
         violation_fn, mu_curve: as in hybrid_loss (None: the vanilla DDPM loss).
         clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
+        options: the term's options built once (ViolationTermOptions or X0TermOptions), or None: **term.
         **term: ViolationTermOptions of the violation term.
     """
 
@@ -298,14 +313,16 @@ class HybridLoss:
         violation_fn=None,
         mu_curve=None,
         clip=None,
+        options=None,
         **term,
     ):
         _check_prediction(prediction)
-        if term and violation_fn is None:
-            raise ValueError(f"violation-term options {sorted(term)} given without a violation_fn")
-        opts = ViolationTermOptions.of(**term)
-        if violation_fn is not None and opts.mu_mode == "curve" and mu_curve is None:
-            raise ValueError("mu_mode='curve' needs mu_curve, a [K] tensor of ground-truth mean violations")
+        if (term or options is not None) and violation_fn is None:
+            raise ValueError(f"violation-term options {sorted(term) or options} given without a violation_fn")
+        opts = _term_options(options, term)
+        if violation_fn is not None and opts.needs_curve and mu_curve is None:
+            what = "mu_mode='curve'" if isinstance(opts, ViolationTermOptions) else f"scale={opts.scale!r}"
+            raise ValueError(f"{what} needs mu_curve, a [K] tensor of ground-truth mean violations")
         self.schedule, self.violation_fn, self.mu_curve = schedule, violation_fn, mu_curve
         self.prediction, self.p_uncond, self.opts = prediction, p_uncond, opts
         self.clip = None if clip is None else tuple(torch.as_tensor(b, dtype=torch.float32) for b in clip)
@@ -314,7 +331,8 @@ class HybridLoss:
     def from_params(
         cls, schedule, *, prediction: str, p_uncond: float, term=None, violation_fn=None, mu_curve=None, clip=None
     ):
-        """From config params: term = config.ViolationTermParams of the arm, or None for the plain loss.
+        """From config params: term = the arm's config.ViolationTermParams or X0TermParams (its class attribute
+        `kind` picks the options class, TERM_OPTIONS), or None for the plain loss.
 
         clip: (lo, hi) [D] of the normalised box (Normaliser.unit_bounds), None for [-1, 1]; only the violation
         term clips, so the plain loss ignores it.
@@ -328,7 +346,7 @@ class HybridLoss:
             violation_fn=violation_fn,
             mu_curve=mu_curve,
             clip=clip,
-            **term.model_dump(),
+            options=TERM_OPTIONS[getattr(term, "kind", "violation")].of(**term.model_dump()),
         )
 
     @property
