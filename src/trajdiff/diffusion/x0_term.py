@@ -19,15 +19,19 @@ class X0TermOptions:
     forward sample solved for x0, from eps^ or v^), clipped to the box, as physics-informed diffusion models put a
     residual on the mean estimate of x0 (Bastek, Sun & Kochmann, arXiv 2403.14404).
 
-    lam: lambda of the term.  weight: w(k), how much x^0_k is trusted: "alpha_bar" (abar_k), "snr"
-    (min(abar_k / (1 - abar_k), snr_max) / snr_max, in [0, 1]) or "none" (1).  snr_max: the SNR's cap.
+    lam: lambda of the term.  The default 1e-3 matches the paper term's strength in gradient terms, not its lambda:
+        with s = mu_GT(0), V(x^0) / s is ~10^2 on the two-car at most k, and at lam = 1e-3 the term's gradient
+        norm is ~0.2 x L_diff's early in a small two-car run (the paper's term at lam = 0.1: 0.22).
+    weight: w(k), how much x^0_k is trusted: "alpha_bar" (abar_k), "snr" (min(abar_k / (1 - abar_k), snr_max) /
+        snr_max, in [0, 1]) or "none" (1).  snr_max: the SNR's cap.
     k_max: the term only on rows with 0-based step t <= k_max (None: every step), averaged over those rows.
     scale: s, the normaliser: "mu_gt0" = max(mu_GT(0), mu_floor), the ground-truth curve at the first step (the
-    violation the finest noise level already costs: a per-problem unit, so one lam means about the same on both
-    problems; the noise-free data's mean V is ~0 and cannot divide), or "one" (raw V).  mu_floor: floor of s.
+        violation the finest noise level already costs: a per-problem unit, mu_GT(0) and the curve's mean differ by
+        about the same factor on both problems; the noise-free data's mean V is ~0 and cannot divide), or "one"
+        (raw V).  mu_floor: floor of s.
     """
 
-    lam: float = 0.1
+    lam: float = 1e-3
     weight: str = "alpha_bar"
     snr_max: float = 5.0
     k_max: int | None = None
