@@ -19,9 +19,10 @@ class X0TermOptions:
     forward sample solved for x0, from eps^ or v^), clipped to the box, as physics-informed diffusion models put a
     residual on the mean estimate of x0 (Bastek, Sun & Kochmann, arXiv 2403.14404).
 
-    lam: lambda of the term.  The default 1e-3 matches the paper term's strength in gradient terms, not its lambda:
-        with s = mu_GT(0), V(x^0) / s is ~10^2 on the two-car at most k, and at lam = 1e-3 the term's gradient
-        norm is ~0.2 x L_diff's early in a small two-car run (the paper's term at lam = 0.1: 0.22).
+    lam: lambda of the term; its scale is not the paper's lambda: with s = mu_GT(0), w V(x^0) / s is ~10^2 on the
+        two-car, and in a small two-car run (500 steps) the term's gradient norm was 0.8-1.7 x L_diff's at
+        lam = 1e-3 (the paper's term at lam = 0.1: 0.13-0.16; at lam = 0.1 this one's was ~20, and L_diff rose).
+        The default 1e-3 is a starting point for a sweep, not a tuned value.
     weight: w(k), how much x^0_k is trusted: "alpha_bar" (abar_k), "snr" (min(abar_k / (1 - abar_k), snr_max) /
         snr_max, in [0, 1]) or "none" (1).  snr_max: the SNR's cap.
     k_max: the term only on rows with 0-based step t <= k_max (None: every step), averaged over those rows.
