@@ -70,8 +70,9 @@ stages:
         - problem.${item}
       outs:
         - models/${item}            # <variant>-<seed>.pt
-        - plots/train/${item}       # <variant>-<seed>.png: the loss curves
-        - metrics/train/${item}:    # <variant>-<seed>.json (steps, wall time, final losses) and .csv (loss curve)
+        - plots/train/${item}       # <variant>-<seed>.png: the loss curves; _diag.png: the term by step bucket
+        - metrics/train/${item}:    # <variant>-<seed>.json (steps, wall time, final losses), .csv (loss curve),
+                                    # _diag.csv (the constraint term's diagnostics by diffusion-step bucket)
             cache: false
 
   register:                   # the problem's models into the MLflow Model Registry (the .pt files stay the source of truth)
@@ -281,6 +282,50 @@ plots:
         tables/test/tabletop/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
         tables/test/twocar/violation_log10_quantiles.csv: [constrained, vanilla, uniform, constrained_proj, uniform_proj, constrained_guided]
   - reports/figures
+  # the constraint term by diffusion-step bucket (trajdiff.diffusion.diagnostics; metrics/train/P/<arm>-<seed>
+  # _diag.csv of the constrained models): V(x~)/mu_GT, mu_GT, and |grad term| / |grad L_diff| per bucket
+  - train_diag_ratio_tabletop:
+      template: linear
+      x: step
+      y:
+        metrics/train/tabletop/constrained-0_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+        metrics/train/tabletop/constrained-1_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+        metrics/train/tabletop/constrained-2_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+  - train_diag_mu_tabletop:
+      template: linear
+      x: step
+      y:
+        metrics/train/tabletop/constrained-0_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+        metrics/train/tabletop/constrained-1_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+        metrics/train/tabletop/constrained-2_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+  - train_diag_grad_tabletop:
+      template: linear
+      x: step
+      y:
+        metrics/train/tabletop/constrained-0_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
+        metrics/train/tabletop/constrained-1_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
+        metrics/train/tabletop/constrained-2_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
+  - train_diag_ratio_twocar:
+      template: linear
+      x: step
+      y:
+        metrics/train/twocar/constrained-0_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+        metrics/train/twocar/constrained-1_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+        metrics/train/twocar/constrained-2_diag.csv: [ratio_k0_10, ratio_k10_50, ratio_k50_200, ratio_k200_up]
+  - train_diag_mu_twocar:
+      template: linear
+      x: step
+      y:
+        metrics/train/twocar/constrained-0_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+        metrics/train/twocar/constrained-1_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+        metrics/train/twocar/constrained-2_diag.csv: [mu_k0_10, mu_k10_50, mu_k50_200, mu_k200_up]
+  - train_diag_grad_twocar:
+      template: linear
+      x: step
+      y:
+        metrics/train/twocar/constrained-0_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
+        metrics/train/twocar/constrained-1_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
+        metrics/train/twocar/constrained-2_diag.csv: [g_ratio, g_ratio_k0_10, g_ratio_k10_50, g_ratio_k50_200, g_ratio_k200_up]
   # the training curves (plots/train/*.csv of the train stage), one plot per loss column and problem; the
   # violation terms are zero for vanilla models, so only the constrained ones are drawn; `dvc plots diff` overlays
   # experiments

@@ -13,10 +13,10 @@ logger = logging.getLogger("trajdiff.train")
 
 
 def check_inputs(params, problem: str) -> None:
-    """Read every input the models need once (data/<problem>, and gt/<problem>/curve.parquet where an arm's loss
-    uses the curve): a missing or damaged file stops the stage with one line (io.DataError) before any worker."""
+    """Read every input the models need once (data/<problem>, and gt/<problem>/curve.parquet when an arm has a
+    constraint term): a missing or damaged file stops the stage with one line (io.DataError) before any worker."""
     load_training_data(params, problem)
-    if any((term := params.loss_term(v)) is not None and term.mu_mode == "curve" for v in params.variants):
+    if any(params.loss_term(v) is not None for v in params.variants):  # every constraint term's loss reads it
         load_mu_curve(Path("gt") / problem)
 
 

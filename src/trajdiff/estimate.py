@@ -245,6 +245,23 @@ def pipeline_stages() -> tuple[list[str], float]:
         return [s.addressing for s in repo.index.stages], time.perf_counter() - t0
 
 
+def render(profile: str, est: dict[str, float], precision: dict[str, dict], calibration_s: float) -> str:
+    """What `make run` prints first: the machine, the precision per problem, the estimate per stage kind."""
+    info = cpu_info()
+    lines = [f"machine: {info['cpu']}, {info['cores']} cores, {isa_level()} (native bf16: {info['native_bf16']})"]
+    if torch.cuda.is_available():
+        lines.append("  (a CUDA device is present: the estimate below is calibrated on the CPU)")
+    chosen = "; ".join(f"{name}: train {p['train']}, sampling {p['sample']}" for name, p in precision.items())
+    lines.append(f"precision {chosen} (auto: bf16 only where native and measured faster)")
+    kinds: dict[str, float] = {}
+    for stage, secs in est.items():
+        kinds[stage.split("@")[0]] = kinds.get(stage.split("@")[0], 0.0) + secs
+    lines.append(f"estimated wall time, profile {profile} (calibrated in {calibration_s:.0f} s):")
+    lines += [f"  {kind:<16s} {secs / 60:7.1f} min" for kind, secs in kinds.items()]
+    lines.append(f"  {'total':<16s} {sum(est.values()) / 60:7.1f} min")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", default="params.yaml")
@@ -253,25 +270,12 @@ def main(argv=None) -> None:
     start = startup_s()  # first: the process's age is its start-up
     t0 = time.perf_counter()
     params = load_params(args.params)
-    info = cpu_info()
     threads = max(1, params.runtime.threads // params.runtime.train_workers)
     cal = {name: calibrate(params, name, threads=threads) for name in params.problems}
     stages, dvc_s = pipeline_stages()
     est = stage_estimates(params, cal, start, stages, dvc_s=dvc_s)
     precision = {name: c.precision for name, c in cal.items()}
-    print(f"machine: {info['cpu']}, {info['cores']} cores, {isa_level()} (native bf16: {info['native_bf16']})")
-    if torch.cuda.is_available():
-        print("  (a CUDA device is present: the estimate below is calibrated on the CPU)")
-    for name, prec in precision.items():
-        print(f"precision {name}: train {prec['train']}, sampling {prec['sample']}", end="; ")
-    print("(auto: bf16 only where native and measured faster)")
-    kinds: dict[str, float] = {}
-    for stage, secs in est.items():
-        kinds[stage.split("@")[0]] = kinds.get(stage.split("@")[0], 0.0) + secs
-    print(f"estimated wall time, profile {params.profile} (calibrated in {time.perf_counter() - t0:.0f} s):")
-    for kind, secs in kinds.items():
-        print(f"  {kind:<16s} {secs / 60:7.1f} min")
-    print(f"  {'total':<16s} {sum(est.values()) / 60:7.1f} min")
+    print(render(params.profile, est, precision, time.perf_counter() - t0))  # the command's result
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"stages": est, "precision": precision, "start_s": start, "dvc_s": dvc_s}, f, indent=1)
