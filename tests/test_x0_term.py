@@ -248,7 +248,7 @@ def test_the_arm_through_the_registry(registry):
         _params(["vanilla", "constrained_x0"])
     p = _params(["vanilla", "constrained", "constrained_x0"], constrained_x0={"lam": 0.3, "weight": "snr"})
     term = p.loss_term("constrained_x0")
-    assert isinstance(term, X0TermParams) and term.lam == 0.3 and term.uses_curve and term.mu_mode == "curve"
+    assert isinstance(term, X0TermParams) and term.lam == 0.3 and term.uses_curve
     assert "constrained_x0_proj" in arms.present(p.variants) and ("constrained_x0", "vanilla") in arms.comparisons(
         arms.present(p.variants)
     )

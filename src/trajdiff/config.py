@@ -240,11 +240,6 @@ class X0TermParams(_Strict):
         """Whether the loss reads gt/<problem>/curve.parquet (scale mu_gt0)."""
         return self.scale == "mu_gt0"
 
-    @property
-    def mu_mode(self) -> str:
-        """mu_mode "curve" when the term reads the curve, else "none" (stages/train.py asks the paper term's)."""
-        return "curve" if self.uses_curve else "none"
-
 
 class NoLossOptions(_Strict):
     """loss.<arm> of an arm trained with the plain diffusion loss: {}."""
