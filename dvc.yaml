@@ -257,9 +257,11 @@ stages:
       - solver.method
       - projection
       - sampling.violation_guidance
-    outs:
-      - reports/report.md
-      - reports/figures
+    outs:                     # in git, so a reader sees the report on the forge without running anything
+      - reports/report.md:
+          cache: false
+      - reports/figures:
+          cache: false
       - reports/summary.json:
           cache: false
     metrics:                  # Table 2's headline beside Table 1's (metrics/headline/<split>/<problem>.json)

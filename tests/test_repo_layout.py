@@ -16,8 +16,6 @@ CACHED = [
     "tables/test/tabletop/table1.csv",
     "tables/val/twocar/violation_cdf.png",
     "tables/test/twocar/warmstart.parquet",
-    "reports/report.md",
-    "reports/figures/gt_curves.png",
     "checkpoints/tabletop/vanilla-0.pt",
 ]
 GIT_TRACKED = [
@@ -28,6 +26,8 @@ GIT_TRACKED = [
     "metrics/train/twocar/vanilla-1.csv",
     "gt/tabletop/curve.csv",
     "reports/summary.json",
+    "reports/report.md",  # the report in git: a reader sees it on the forge without running anything
+    "reports/figures/gt_curves.png",
     "metrics/generate/twocar_timings.parquet",
     "dvc.lock",
 ]
