@@ -15,7 +15,8 @@ from trajdiff.headline import END, START, render_headline, replace_block, with_h
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = json.loads((ROOT / "reports" / "summary.json").read_text(encoding="utf-8"))
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-# A numbered work period ("session 10", "Sessions 8-10") has no place in the project's files.
+# A numbered work period (the word for a work period followed by its number) has no place in the project's files.
+PERIOD = "session"  # the examples below are assembled, so that this file does not name one itself
 WORK_PERIOD = re.compile(r"\bsessions? \d", re.IGNORECASE)
 SCANNED = ("README.md", "docs", "profiles", "src", "stages", "benchmarks")
 TEXT_SUFFIXES = {".md", ".py", ".yaml", ".yml", ".toml", ".cfg", ".txt"}
@@ -108,7 +109,7 @@ def test_no_project_file_names_a_numbered_work_period():
 
 
 def test_the_work_period_pattern_catches_what_it_should():
-    assert WORK_PERIOD.search("measured in session 10") and WORK_PERIOD.search("Sessions 8-10 saw")
+    assert WORK_PERIOD.search(f"measured in {PERIOD} 10") and WORK_PERIOD.search(f"{PERIOD.title()}s 8-10 saw")
     assert not WORK_PERIOD.search("scope='session'") and not WORK_PERIOD.search("start_new_session=True")
 
 

@@ -27,6 +27,7 @@ from .generate import random_starts, split_instances
 from .machine import cpu_info, isa_level
 from .models import build_model
 from .problems import get_problem
+from .sampler import sampling_precision
 from .solve import SolverSpec
 from .training import train_workers
 
@@ -123,16 +124,14 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
     rows = max(1, min(params.sampling.batch_size, 2000))
     xs, ys = torch.rand(rows, problem.x_dim) * 2 - 1, torch.rand(rows, problem.cond_dim)
     t, drop = torch.full((rows,), 10), torch.zeros(rows, dtype=torch.bool)
-    net = AutocastModel(model, "fp32", "cpu")
+    # the sample stage's own choice (and cache entry) for this model size and batch
+    out.precision["sample"] = sampling_precision(params.sampling, problem, model, rows=rows).precision
+    net = AutocastModel(model, out.precision["sample"], "cpu")
 
     @torch.no_grad()
-    def forward(precision=None, n=rows):
-        net.precision = precision or net.precision
+    def forward(n=rows):
         net(xs[:n], t[:n], ys[:n], drop[:n])
 
-    key = f"estimate|sample|{problem.name}|b{rows}"
-    choice = resolve_precision(params.sampling.precision, "cpu", step=forward, key=key)
-    net.precision = out.precision["sample"] = choice.precision
     out.forward_per_row_s = _median_time(forward) / rows
     out.forward_call_s = _median_time(lambda: forward(n=1))
     vfn = problem.model_violation(norm)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from .schedule import _check_prediction, clip_box
-from .x0_term import X0TermOptions, add_x0_term
+from .x0_term import X0TermOptions, x0_term_rows
 
 MU_MODES = ("curve", "per_sample")
 
@@ -200,24 +200,27 @@ def _term_draws(x0, generator, opts):
     return z, (_randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None)
 
 
-def _add_violation_term(result: dict, model, schedule, fp: ForwardPass, generator, *, rows: bool, **term_fns):
-    """Add lam * mean(V / mu_GT) over the kept rows to hybrid_loss's `result` (in place), drawing z and mu's noise
-    first (as long as a violation term is on, even when every condition is dropped and the term is zero).
+def _violation_term_rows(model, schedule, fp: ForwardPass, generator, **term_fns) -> dict | None:
+    """The paper term's kept rows (violation_rows), drawing z and mu's noise first (as long as a violation term is
+    on, even when every condition is dropped and the term is zero); None when no condition was kept.
 
     term_fns: violation_fn, mu_curve, opts, prediction, clip (violation_rows).
     """
-    opts = term_fns["opts"]
-    z, mu_noise = _term_draws(fp.x0, generator, opts)
+    z, mu_noise = _term_draws(fp.x0, generator, term_fns["opts"])
     keep = ~fp.drop
     if not bool(keep.any()):
-        return
-    kept = violation_rows(model, schedule, fp, keep, z, mu_noise, **term_fns)
+        return None
+    return violation_rows(model, schedule, fp, keep, z, mu_noise, **term_fns)
+
+
+def _record_term(result: dict, kept: dict, opts, *, rows: bool, dtype) -> None:
+    """Add lam * mean(kept ratio) to hybrid_loss's `result` (in place), with its logged means (either term)."""
     ratio_mean = kept["ratio"].mean()
     result.update(
         loss=result["l_diff"] + opts.lam * ratio_mean,
         l_vio=kept["v"].mean(),
         ratio_mean=ratio_mean,
-        floor_frac=(kept["mu"] < opts.mu_floor).to(fp.x0.dtype).mean(),
+        floor_frac=(kept["mu"] < opts.mu_floor).to(dtype).mean(),
     )
     if rows:
         result["rows"].update(kept)
@@ -264,7 +267,7 @@ def hybrid_loss(
         violation_fn: (x_norm [n, D], y [n, d_y]) -> V [n], differentiable; None gives the vanilla loss.
         mu_curve: [K] float tensor, mu[t] = E V(q_sample(x0, t)) (needed for mu_mode="curve").
         options: ViolationTermOptions built once (HybridLoss does), or X0TermOptions for the x0-estimate term
-            (x0_term.add_x0_term: lam * mean(w(k) V(clip(x^0)) / s) instead of the paper's term), or None for **term.
+            (x0_term.x0_term_rows: lam * mean(w(k) V(clip(x^0)) / s) instead of the paper's term), or None for **term.
         clip: (lo, hi) [D] of the normalised box the violation term clips to (Normaliser.unit_bounds), None: [-1, 1].
         rows: also return "rows", the per-row tensors of the diagnostics (t, sq_err, lam, and over the kept rows
             t_kept, v, mu, ratio: violation_rows); the loss and its draws are the same either way.
@@ -285,8 +288,10 @@ def hybrid_loss(
         result["rows"] = _loss_rows(fp, opts.lam if violation_fn is not None else 0.0)
     if violation_fn is not None:
         term_fns = dict(violation_fn=violation_fn, mu_curve=mu_curve, opts=opts, prediction=prediction, clip=clip)
-        add_term = add_x0_term if isinstance(opts, X0TermOptions) else _add_violation_term
-        add_term(result, model, schedule, fp, generator, rows=rows, **term_fns)
+        term_rows = x0_term_rows if isinstance(opts, X0TermOptions) else _violation_term_rows
+        kept = term_rows(model, schedule, fp, generator, **term_fns)
+        if kept is not None:  # no kept (selected) row: the term is zero, result unchanged
+            _record_term(result, kept, opts, rows=rows, dtype=fp.x0.dtype)
     return result
 
 

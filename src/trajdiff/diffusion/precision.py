@@ -11,6 +11,8 @@ from pathlib import Path
 
 import torch
 
+from ..machine import cpu_info, isa_level, machine_key
+
 PRECISIONS = ("fp32", "bf16", "fp16")
 REQUESTABLE = ("auto", *PRECISIONS)  # what params may say: auto is resolved by resolve_precision
 _DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
@@ -121,8 +123,6 @@ def resolve_precision(
     if requested != "auto":
         check_precision(requested, device)
         return PrecisionChoice(requested, "set in params")
-    from ..machine import cpu_info, isa_level, machine_key
-
     if torch.device(device).type == "cuda":
         if torch.cuda.is_bf16_supported():
             return PrecisionChoice("bf16", "auto: CUDA with native bf16")

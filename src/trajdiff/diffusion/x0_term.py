@@ -113,25 +113,15 @@ def x0_rows(schedule, fp, keep, *, violation_fn, mu_curve, opts: X0TermOptions, 
     return dict(t_kept=t, v=v, mu=s.expand_as(v), ratio=w * v / s.clamp_min(opts.mu_floor))
 
 
-def add_x0_term(result: dict, model, schedule, fp, generator, *, rows: bool, **term_fns):
-    """Add lam * mean_selected(w V(clip(x^0)) / s) to hybrid_loss's `result` (in place); no draws, no model pass.
+def x0_term_rows(model, schedule, fp, generator, **term_fns) -> dict | None:
+    """The selected rows of lam * mean_selected(w V(clip(x^0)) / s) (x0_rows), or None when no row is selected;
+    no draws, no model pass (losses.hybrid_loss adds the term).
 
     The mean is over the selected rows (x0_selection: condition kept, t <= k_max), so the term's total weight is
-    lam whatever k_max is (fewer rows: a noisier term, not a weaker one); no selected row: the term is zero (result
-    unchanged). term_fns: violation_fn, mu_curve, opts, prediction, clip (x0_rows).  model, generator: unused (the
-    signature of losses._add_violation_term).
+    lam whatever k_max is (fewer rows: a noisier term, not a weaker one). term_fns: violation_fn, mu_curve, opts,
+    prediction, clip (x0_rows).  model, generator: unused (the signature of the paper term's rows).
     """
-    opts = term_fns["opts"]
-    keep = x0_selection(fp, opts)
+    keep = x0_selection(fp, term_fns["opts"])
     if not bool(keep.any()):
-        return
-    kept = x0_rows(schedule, fp, keep, **term_fns)
-    ratio_mean = kept["ratio"].mean()
-    result.update(
-        loss=result["l_diff"] + opts.lam * ratio_mean,
-        l_vio=kept["v"].mean(),
-        ratio_mean=ratio_mean,
-        floor_frac=(kept["mu"] < opts.mu_floor).to(fp.x0.dtype).mean(),
-    )
-    if rows:
-        result["rows"].update(kept)
+        return None
+    return x0_rows(schedule, fp, keep, **term_fns)
