@@ -35,13 +35,14 @@ def producer(path: str | Path) -> str | None:
     """The DVC stage that writes a project path (e.g. data/tabletop/problems.parquet -> generate@tabletop), or None.
 
     Sample files name their own stage: samples/<split>/<problem>/<variant>[_guided][_proj]-<seed>.parquet ->
-    sample@<problem>-<variant>-<seed>-<split>, and uniform[_proj].parquet -> sample_uniform@<problem>-<split>.
+    sample@<problem>-<variant>-<seed>-<split>, and a baseline's <arm>[_proj].parquet -> sample_<arm>@<problem>-<split>
+    (uniform, nearest).
     """
     p = Path(path).as_posix()
     if m := _SAMPLE.search(p):
         split, problem, arm, seed = m.groups()
         base = arm.removesuffix("_proj").removesuffix("_guided")
-        return f"sample@{problem}-{base}-{seed}-{split}" if seed else f"sample_uniform@{problem}-{split}"
+        return f"sample@{problem}-{base}-{seed}-{split}" if seed else f"sample_{base}@{problem}-{split}"
     for pattern, stage in (
         (r"(?:^|/)data/(\w+)(?:/|$)", "generate@{}"),
         (r"(?:^|/)gt/(\w+)(?:/|$)", "gt_violation@{}"),
