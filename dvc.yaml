@@ -178,6 +178,38 @@ stages:
       - metrics/sample/${item.split}/${item.problem}/uniform_proj.json:
           cache: false
 
+  sample_nearest:             # the retrieval baseline (the train split's solutions) and its projection (nearest_proj)
+    matrix:
+      problem: ${problems}
+      split: [val, test]
+    cmd: python stages/sample.py --problem ${item.problem} --method nearest --split ${item.split}
+    deps:
+      - stages/sample.py
+      - src/trajdiff/sampler.py
+      - src/trajdiff/projection.py
+      - src/trajdiff/splits.py
+      - src/trajdiff/arms.py
+      - src/trajdiff/models.py            # load_normaliser
+      - src/trajdiff/generate.py          # load_split: the train split's solutions
+      - src/trajdiff/problems
+      - data/${item.problem}/problems.parquet
+      - data/${item.problem}/solutions.parquet
+      - data/${item.problem}/normalisation.json
+    params:
+      - seeds
+      - projection
+      - sample_sizes.${item.problem}
+      - generate.${item.problem}.seed
+      - problem.${item.problem}
+      - runtime
+    outs:
+      - samples/${item.split}/${item.problem}/nearest.parquet
+      - metrics/sample/${item.split}/${item.problem}/nearest.json:
+          cache: false
+      - samples/${item.split}/${item.problem}/nearest_proj.parquet
+      - metrics/sample/${item.split}/${item.problem}/nearest_proj.json:
+          cache: false
+
   warmstart:                  # Table 2: test problems, all methods' solves interleaved
     foreach: ${problems}
     do:

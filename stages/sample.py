@@ -1,8 +1,8 @@
-"""DVC stage `sample`: candidate solutions for the unseen val or test problems, from a model or uniform.
+"""DVC stage `sample`: candidate solutions for the unseen val or test problems, from a model or a baseline.
 
-One process per model (or for uniform) and split (sample@<problem>-<variant>-<seed>-<split>,
-sample_uniform@<problem>-<split>): the raw arm, its guided arm (a model's, from the same pass) and the projection
-of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
+One process per model (or per baseline arm: uniform guesses, nearest-neighbour retrieval) and split
+(sample@<problem>-<variant>-<seed>-<split>, sample_<baseline>@<problem>-<split>): the raw arm, its guided arm (a
+model's, from the same pass) and the projection of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
 """
 
 import argparse
@@ -13,12 +13,22 @@ import numpy as np
 import pyarrow as pa
 
 from trajdiff.arms import ARMS, guided, refined
+from trajdiff.generate import load_split
 from trajdiff.io import DataError, check_archive, read_parquet, write_json, write_parquet
 from trajdiff.models import load_normaliser, load_trained
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project_table
 from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
-from trajdiff.sampler import model_sample_pair, noise_stream, samples_table, sampling_precision, uniform_samples
+from trajdiff.sampler import (
+    check_retrieval,
+    model_sample_pair,
+    nearest_samples,
+    noise_stream,
+    retrieval_index,
+    samples_table,
+    sampling_precision,
+    uniform_samples,
+)
 from trajdiff.splits import EVAL_SPLITS, evaluation_problems
 from trajdiff.tracking import stage_run
 
@@ -29,9 +39,7 @@ def main() -> None:
     setup_logging()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--problem", required=True)
-    ap.add_argument(
-        "--method", required=True, choices=[a for a, arm in ARMS.items() if arm.source in ("model", "uniform")]
-    )
+    ap.add_argument("--method", required=True, choices=[a for a, arm in ARMS.items() if arm.raw])
     ap.add_argument("--seed", type=int, default=0, help="model seed (ignored for an arm without a model)")
     ap.add_argument("--split", required=True, choices=EVAL_SPLITS, help="the split to sample (one stage each)")
     args = ap.parse_args()
@@ -50,6 +58,12 @@ def main() -> None:
         check_archive(path)
         model = load_trained(path, problem, use_ema=params.sampling.use_ema, device=dev)
     norm = load_normaliser(data, problem)
+    if ARMS[args.method].reads_training_data:  # the train split's solutions only, as the train stage reads them
+        model = retrieval_index(problem, norm, *load_split(problem, data, "train"))
+        try:
+            check_retrieval(problem, model, params.sample_sizes[problem.name].for_split(args.split)[1])
+        except ValueError as err:
+            raise SystemExit(f"{data / 'solutions.parquet'}: {err}") from None
     sample_split(params, problem, args.method, seed, name, args.split, dev, model, (ids, p), norm)
 
 
@@ -77,6 +91,7 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
     Each split draws from its own noise stream (sampler.noise_stream(sampling.seed, seed, split)), so its samples
     do not depend on whether the other split was sampled, before or at all.
     Args:
+        model: a model arm's load_trained(...), a retrieval arm's sampler.RetrievalIndex, or None (uniform).
         instances: (ids, p) of the split's problems (split_problems); norm: the data's normaliser (a model arm
             uses the one saved in its model file).
     """
@@ -98,6 +113,9 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
         "split": split,
     }
     raw_tables = {}  # arm -> (samples table, its metrics): the bases of the projected arms
+    inputs = [data / "problems.parquet"]
+    inputs += [Path("models") / problem.name / f"{name}.pt"] if trained else [data / "normalisation.json"]
+    inputs += [data / "solutions.parquet"] if ARMS[method].reads_training_data else []
     with stage_run(
         "sample",
         profile=params.profile,
@@ -105,24 +123,12 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
         problem=problem.name,
         variant=method,
         seed=seed if trained else "",
-        inputs=[data / "problems.parquet"]
-        + ([Path("models") / problem.name / f"{name}.pt"] if trained else [data / "normalisation.json"]),
+        inputs=inputs,
     ) as run:
         run.set_tags({"split": split, **precision})
-        if not trained:  # uniform: one block of guesses per model seed, so every arm has as many rows
-            tables = [
-                samples_table(
-                    problem,
-                    uniform_samples(problem, norm, n_problems, n_samples, stream(s)),
-                    p,
-                    ids,
-                    n_samples=n_samples,
-                    method=method,
-                    model_seed=s,
-                )
-                for s in params.seeds
-            ]
-            table, per_sample = pa.concat_tables(tables), 0.0
+        own = {}  # the arm's own metrics
+        if not trained:
+            table, per_sample, own = baseline_table(params, problem, method, norm, model, instances, n_samples, stream)
         else:
             net, schedule, norm, config = model  # the model's own normaliser
             x, x_guided, per_sample, extra = model_sample_pair(  # the raw and the guided arm from one pass
@@ -157,6 +163,7 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
             "weights": "ema" if cfg.use_ema else "raw",
             "device": str(dev),
             "split": split,
+            **own,
         }
         write_json(metrics, timing_dir / f"{name}.json")
         run.log_metrics(metrics)
@@ -165,6 +172,35 @@ def sample_split(params, problem, method, seed, name, split, dev, model, instanc
     p_by_id = dict(zip(ids, p))
     for base, (base_table, base_metrics) in raw_tables.items():
         project_split(params, problem, norm, base, seed, split, base_table, base_metrics, p_by_id)
+
+
+def baseline_table(params, problem, method, norm, index, instances, n_samples, stream):
+    """A baseline arm's samples: one block per model seed (so every arm has as many rows), uniform guesses from
+    each seed's noise stream or, for a retrieval arm, its candidates (the same in every block: it draws nothing).
+
+    Args:
+        index: the retrieval arm's sampler.RetrievalIndex (None for uniform); instances: (ids, p) of the split;
+        stream: model seed -> its noise generator.
+    Returns:
+        the samples table, the wall time per candidate (the retrieval's search; 0 for uniform guesses) and the
+        arm's own metrics (the retrieval's training instances and neighbour distances).
+    """
+    ids, p = instances
+    if ARMS[method].reads_training_data:
+        x, _, dist, per_sample = nearest_samples(problem, norm, index, p, n_samples)
+        blocks = {s: x for s in params.seeds}
+        own = {
+            "n_train_instances": int(len(index.ids)),
+            "neighbour_distance_mean": float(dist.mean()) if len(dist) else None,
+            "neighbour_distance_max": float(dist.max()) if len(dist) else None,
+        }
+    else:
+        blocks = {s: uniform_samples(problem, norm, len(ids), n_samples, stream(s)) for s in params.seeds}
+        per_sample, own = 0.0, {}
+    tables = [
+        samples_table(problem, x, p, ids, n_samples=n_samples, method=method, model_seed=s) for s, x in blocks.items()
+    ]
+    return pa.concat_tables(tables), per_sample, own
 
 
 def guided_arm(problem, norm, x, x_guided, p, ids, n_samples, method, seed, per_sample, extra, split):

@@ -11,9 +11,11 @@ def test_present_arms_in_registry_order_with_their_refine_arms():
         "constrained",
         "vanilla",
         "uniform",
+        "nearest",
         "constrained_proj",
         "vanilla_proj",
         "uniform_proj",
+        "nearest_proj",
         "constrained_guided",
         "vanilla_guided",
         "constrained_guided_proj",
@@ -41,6 +43,14 @@ def test_comparisons_follow_compare_with_among_present_arms_only():
         ("constrained", "vanilla"),
         ("vanilla", "uniform"),
     ]
+    assert arms.comparisons(["constrained", "vanilla", "nearest", "uniform"]) == [
+        ("constrained", "uniform"),
+        ("constrained", "vanilla"),
+        ("constrained", "nearest"),
+        ("vanilla", "uniform"),
+        ("vanilla", "nearest"),
+        ("nearest", "uniform"),
+    ]
     assert ("constrained_proj", "uniform_proj") in arms.comparisons(arms.present(["vanilla", "constrained"]))
     assert arms.comparisons(["constrained"]) == []
 
@@ -54,7 +64,13 @@ def test_registration_rules(monkeypatch):
     with pytest.raises(ValueError, match="unknown arm 'nope'"):
         arms.get_arm("nope")
     register_arm(Arm("ablation", "Ablation", "red", "model", violation_term=True))
+    with pytest.raises(ValueError, match="needs source 'model'"):
+        Arm("retrieved_term", "x", "red", "retrieval", violation_term=True)
     derived = arms.refined("ablation")
     assert derived.name == "ablation_proj" and derived.seeded and derived.label == "Ablation + proj."
     g = arms.guided("ablation")
     assert g.name == "ablation_guided" and g.seeded and g.sampling_time and g.compare_with == ("ablation",)
+    # a new retrieval arm is a baseline every run has, with its projected arm
+    register_arm(Arm("knn_tf", "k-NN by t_f", "red", "retrieval"))
+    assert arms.baselines() == ["uniform", "nearest", "knn_tf"]
+    assert {"knn_tf", "knn_tf_proj"} <= set(arms.present(["vanilla"])) and not arms.get_arm("knn_tf_proj").seeded

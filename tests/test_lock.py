@@ -1,9 +1,16 @@
-"""dvc.lock describes the pipeline of dvc.yaml: an entry per live stage and no other, each with its command and outs."""
+"""dvc.lock describes the pipeline of dvc.yaml: an entry per live stage and no other, each with its command and outs.
+
+A stage added after the committed default run has a placeholder entry until `make run` writes its real one: its
+command and out paths, no hashes, no deps or params (DVC reads it as a stage that has not run). Only the stages of
+NOT_YET_RUN may have one.
+"""
 
 from __future__ import annotations
 
 import yaml
 from conftest import ROOT
+
+NOT_YET_RUN = ("sample_nearest@",)  # the retrieval baseline's stages: added after the committed default run
 
 
 def _pipeline() -> dict[str, tuple[str, list[str]]]:
@@ -12,6 +19,11 @@ def _pipeline() -> dict[str, tuple[str, list[str]]]:
 
     with Repo(str(ROOT)) as repo:
         return {s.addressing: (s.cmd, sorted(str(o.def_path) for o in s.outs)) for s in repo.index.stages}
+
+
+def _placeholder(entry: dict) -> bool:
+    """A lock entry of a stage that has not run: no hash of any out, no deps, no params."""
+    return not entry.get("deps") and not entry.get("params") and not any("md5" in o for o in entry.get("outs", []))
 
 
 def test_lock_holds_exactly_the_live_stages():
@@ -24,10 +36,20 @@ def test_lock_holds_exactly_the_live_stages():
         assert sorted(o["path"] for o in lock[name].get("outs", [])) == outs, name
 
 
+def test_only_the_stages_added_since_the_run_have_placeholders():
+    lock = yaml.safe_load((ROOT / "dvc.lock").read_text())["stages"]
+    placeholders = [n for n, e in lock.items() if _placeholder(e)]
+    assert [n for n in placeholders if not n.startswith(NOT_YET_RUN)] == []
+    for name, entry in lock.items():
+        if name not in placeholders:  # a stage that ran: every out hashed, its deps recorded
+            assert entry.get("deps") and all("md5" in o for o in entry.get("outs", [])), name
+
+
 def test_every_split_sample_entry_names_only_its_own_split():
     lock = yaml.safe_load((ROOT / "dvc.lock").read_text())["stages"]
     samples = [n for n in lock if n.startswith("sample")]
     assert samples and all(n.endswith(("-val", "-test")) for n in samples)
     for name in samples:
         split = name.rsplit("-", 1)[1]
-        assert all(f"/{split}/" in o["path"] and "md5" in o for o in lock[name]["outs"]), name
+        ran = not _placeholder(lock[name])
+        assert all(f"/{split}/" in o["path"] and ("md5" in o or not ran) for o in lock[name]["outs"]), name

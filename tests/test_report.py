@@ -161,9 +161,11 @@ ALL_ARMS = (
     "constrained",
     "vanilla",
     "uniform",
+    "nearest",
     "constrained_proj",
     "vanilla_proj",
     "uniform_proj",
+    "nearest_proj",
     "constrained_guided",
     "vanilla_guided",
     "constrained_guided_proj",
@@ -186,16 +188,18 @@ def _fake_project(root: Path, params: dict) -> None:
             ("constrained", 0.05, 0.4),
             ("vanilla", 1.0, 0.05),
             ("uniform", 30.0, 0.0),
+            ("nearest", 0.5, 0.2),
             ("constrained_proj", 1e-4, 0.9),
             ("vanilla_proj", 1e-3, 0.8),
             ("uniform_proj", 1e-2, 0.5),
+            ("nearest_proj", 1e-3, 0.7),
             ("constrained_guided", 1e-3, 0.7),
             ("vanilla_guided", 1e-2, 0.6),
             ("constrained_guided_proj", 1e-5, 0.95),
             ("vanilla_guided_proj", 1e-4, 0.85),
         )
         for (method, scale, p0), split in itertools.product(arms_v, ("val", "test")):
-            seeded = method not in ("uniform", "uniform_proj")
+            seeded = method not in ("uniform", "uniform_proj", "nearest", "nearest_proj")
             for seed in params["seeds"] if seeded else [0]:
                 x = problem.random_guesses(rng, len(ids) * n)
                 table = samples_table(problem, x, p, ids, n_samples=n, method=method, model_seed=seed)
@@ -219,7 +223,7 @@ def _fake_project(root: Path, params: dict) -> None:
         attempts = pd.DataFrame({"problem_id": every, "success": True, "violation": 0.0, "objective": 3.0})
         write_parquet(pa.Table.from_pandas(attempts, preserve_index=False), root / "data" / name / "attempts.parquet")
         rows = []
-        for method, t0 in (("constrained", 1.0), ("vanilla", 1.05), ("uniform", 20.0)):
+        for method, t0 in (("constrained", 1.0), ("vanilla", 1.05), ("uniform", 20.0), ("nearest", 2.0)):
             m = len(params["seeds"]) * wp["n_problems"] * wp["n_samples"]
             conv = np.arange(m) > 0  # one failed run per method
             solve = t0 * rng.uniform(0.8, 1.2, m)
@@ -301,6 +305,10 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "vanilla_proj_vs_uniform_proj",
             "vanilla_proj_vs_vanilla",
             "uniform_proj_vs_uniform",
+            "constrained_proj_vs_nearest_proj",
+            "vanilla_proj_vs_nearest_proj",
+            "nearest_proj_vs_uniform_proj",
+            "nearest_proj_vs_nearest",
             "constrained_guided_vs_uniform_proj",
             "constrained_guided_vs_vanilla_guided",
             "constrained_guided_vs_constrained",
@@ -327,7 +335,13 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert set(head["delta"]) == {"q25", "feasible_permille"}
         assert set(head["delta"]["q25"]) == {"lo", "hi"}  # the estimate is the arms' difference beside it
         assert head["constrained"]["q25"] == t1["table1"]["constrained"]["pooled"]["q25"]
-        refined_head = {"constrained_proj", "uniform_proj", "constrained_guided", "constrained_guided_proj"}
+        refined_head = {
+            "constrained_proj",
+            "uniform_proj",
+            "nearest_proj",
+            "constrained_guided",
+            "constrained_guided_proj",
+        }
         assert set(head["refined_feasible_permille"]) == refined_head  # not those built on vanilla
         q = pd.read_csv(out / "violation_log10_quantiles.csv")
         assert list(q.columns) == ["level", *ALL_ARMS] and q.level.iloc[-1] == 1.0
@@ -359,7 +373,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
     }
     for name in problems:
         assert set(summary[name]) == set(ALL_ARMS)
-        for d in [summary[name][m] for m in ("constrained", "vanilla", "uniform")]:  # the arms with warm starts
+        for d in [summary[name][m] for m in ("constrained", "vanilla", "uniform", "nearest")]:  # with warm starts
             assert (
                 set(d) == {"table1", "table2", "per_seed", "terms"}
                 and set(d["table1"]) == T1_KEYS
@@ -373,7 +387,15 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert summary["val"][name]["split"] == "val"
         b = summary["bootstrap"][name]
         assert set(b) == set(summary["bootstrap_given_models"][name]) == {"q25", "feasible_permille", "time_median"}
-        assert set(b["time_median"]) == {"constrained_vs_uniform", "vanilla_vs_uniform", "constrained_vs_vanilla"}
+        assert set(b["time_median"]) == {
+            "constrained_vs_uniform",
+            "constrained_vs_vanilla",
+            "constrained_vs_nearest",
+            "vanilla_vs_uniform",
+            "vanilla_vs_nearest",
+            "nearest_vs_uniform",
+        }
+        assert b["time_median"]["constrained_vs_nearest"]["hi"] < 0  # nearest is 2x slower here
         assert set(summary["claims"][name]) == set("abcd")
         assert set(summary["sampling"][name]["claims"]) == set("efg")
         assert summary["sampling"][name]["claims"]["e"]["verdict"] in ("supported", "not supported")
@@ -381,7 +403,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         assert summary["sampling"][name]["cost"]["constrained_guided"]["extra_cost_ratio"] == pytest.approx(0.2)
         assert summary["claims"][name]["c"]["verdict"] == "supported"  # uniform is 20x slower
         assert summary[name]["constrained"]["table1"]["q25"] < summary[name]["vanilla"]["table1"]["q25"]
-        warmed = {m: summary[name][m] for m in ("constrained", "vanilla", "uniform")}
+        warmed = {m: summary[name][m] for m in ("constrained", "vanilla", "uniform", "nearest")}
         for key, v in _finite_leaves({"t": warmed, "b": b}):
             if not isinstance(v, str):
                 assert isinstance(v, (int, float)) and math.isfinite(v), key
@@ -406,6 +428,14 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
         "| Tabletop | Constr. Diff. + guid. |",
         "The arms *+ guid.* instead move the mean",
         "(f) *constrained_proj beats uniform_proj",
+        "| Tabletop | Nearest neighbour | ours |",
+        "| Tabletop | Nearest neighbour + proj. |",
+        "### Each arm against the arms it is compared with",
+        "| Tabletop | Constr. Diff. + proj. − Nearest neighbour + proj. |",
+        "| Tabletop | Constr. Diff. − Nearest neighbour | — | — |",
+        "| tabletop | nearest |",
+        "| tabletop | Δ constrained − nearest, 95 % CI |",
+        "| tabletop | Δ constrained_proj − nearest_proj, 95 % CI |",
     ):
         assert text in md
     kinds = ("samples", "projected_samples", "guided_samples", "violation_cdf", "solve_time_cdf")

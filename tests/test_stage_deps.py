@@ -66,6 +66,7 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         "register",
         "sample",
         "sample_uniform",
+        "sample_nearest",
         "evaluate",
         "warmstart",
         "report",

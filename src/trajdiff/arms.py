@@ -1,4 +1,4 @@
-"""The arms of Tables 1 and 2: what produces an arm's candidates (a trained model or uniform draws), in one registry."""
+"""The arms of Tables 1 and 2: what produces an arm's candidates (a model, uniform draws, retrieval), one registry."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ class Arm:
     Attributes:
         name: the arm's key in params, file names (samples/<split>/<problem>/<name>-<seed>.parquet) and tables.
         label: its name in the report and figures.  color: its matplotlib colour.
-        source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses), "refine"
+        source: "model" (a denoiser trained per seed by the train stage), "uniform" (random guesses), "retrieval"
+            (the best training solutions of the nearest training instances, sampler.nearest_samples), "refine"
             (the samples of arm `base`, moved by a sampling-time method, in the sample stage) or "guided" (the model
             arm `base` sampled with violation guidance of its last reverse steps, in the sample stage's pass).
         violation_term: a model arm trained with the constraint-aligned term; its options are params loss.<name>
@@ -29,7 +30,7 @@ class Arm:
     name: str
     label: str
     color: str
-    source: Literal["model", "uniform", "refine", "guided"]
+    source: Literal["model", "uniform", "retrieval", "refine", "guided"]
     violation_term: bool = False
     x0_term: bool = False
     compare_with: tuple[str, ...] = field(default=())
@@ -46,6 +47,21 @@ class Arm:
         return self.source == "model"
 
     @property
+    def raw(self) -> bool:
+        """Its candidates are drawn by a sample stage of its own (sample.py --method), not moved from another arm's."""
+        return self.source in RAW_SOURCES
+
+    @property
+    def baseline(self) -> bool:
+        """A raw arm without a model: every run has it (present()), in a sample_<name> stage of its own."""
+        return self.source in ("uniform", "retrieval")
+
+    @property
+    def reads_training_data(self) -> bool:
+        """Its candidates are the train split's solutions (data/<problem>/solutions.parquet), not drawn."""
+        return self.source == "retrieval"
+
+    @property
     def seeded(self) -> bool:
         """One sample file per model seed (<name>-<seed>.parquet), else one file (<name>.parquet)."""
         return self.trained or (self.source in ("refine", "guided") and self.base in ARMS and ARMS[self.base].seeded)
@@ -56,6 +72,7 @@ class Arm:
         return self.source in ("refine", "guided")
 
 
+RAW_SOURCES = ("model", "uniform", "retrieval")
 ARMS: dict[str, Arm] = {}
 
 
@@ -103,16 +120,21 @@ def guided(base: str) -> Arm:
     return ARMS[name]
 
 
+def baselines() -> list[str]:
+    """The registered baseline arms (uniform guesses, retrieval), in registry order."""
+    return [a for a, arm in ARMS.items() if arm.baseline]
+
+
 def present(variants) -> list[str]:
-    """The arms a run has: its trained variants, the baseline, the refine arm of each, the guided arm of each
+    """The arms a run has: its trained variants, the baselines, the refine arm of each, the guided arm of each
     trained one and the refine arm of each guided one, in registry order."""
-    raw = [*variants, BASELINE]
+    raw = [*variants, *baselines()]
     guided_arms = [guided(a).name for a in variants]
     return ordered(raw + [refined(a).name for a in raw] + guided_arms + [refined(a).name for a in guided_arms])
 
 
 def root(name: str) -> str:
-    """The arm whose candidates this one starts from, following `base` to a model or uniform arm."""
+    """The arm whose candidates this one starts from, following `base` to a raw arm (model, uniform, retrieval)."""
     arm = get_arm(name)
     return root(arm.base) if arm.base else arm.name
 
@@ -134,10 +156,20 @@ def color(name: str) -> str | None:
 
 # ---- the registered arms (the paper's three) -------------------------------------------------------
 register_arm(
-    Arm("constrained", "Constr. Diff.", "tab:blue", "model", violation_term=True, compare_with=("uniform", "vanilla"))
+    Arm(
+        "constrained",
+        "Constr. Diff.",
+        "tab:blue",
+        "model",
+        violation_term=True,
+        compare_with=("uniform", "vanilla", "nearest"),
+    )
 )
-register_arm(Arm("vanilla", "Diffusion", "tab:orange", "model", compare_with=("uniform",)))
+register_arm(Arm("vanilla", "Diffusion", "tab:orange", "model", compare_with=("uniform", "nearest")))
 register_arm(Arm("uniform", "Uniform", "tab:gray", "uniform"))
+# Beyond the paper: the baseline a user tries first (spec 6b), the best training solution of each of the k nearest
+# training instances in the normalised condition space (sampler.nearest_samples). Not seeded: no model.
+register_arm(Arm("nearest", "Nearest neighbour", "black", "retrieval", compare_with=("uniform",)))
 # Beyond the paper (issue 26 item 3): the constraint term on the model's clean estimate x^0 instead of the one-step
 # reverse sample. Not in the profiles' variants (training budget): variants=[vanilla,constrained,constrained_x0].
 register_arm(
@@ -159,7 +191,7 @@ register_arm(
         "tab:cyan",
         "refine",
         base="constrained",
-        compare_with=("uniform_proj", "vanilla_proj", "constrained"),
+        compare_with=("uniform_proj", "vanilla_proj", "constrained", "nearest_proj"),
     )
 )
 register_arm(
@@ -169,10 +201,20 @@ register_arm(
         "tab:brown",
         "refine",
         base="vanilla",
-        compare_with=("uniform_proj", "vanilla"),
+        compare_with=("uniform_proj", "vanilla", "nearest_proj"),
     )
 )
 register_arm(Arm("uniform_proj", "Uniform + proj.", "0.35", "refine", base="uniform", compare_with=("uniform",)))
+register_arm(
+    Arm(
+        "nearest_proj",
+        "Nearest neighbour + proj.",
+        "0.6",
+        "refine",
+        base="nearest",
+        compare_with=("uniform_proj", "nearest"),
+    )
+)
 # Violation guidance inside the reverse process (trajdiff.diffusion.guidance), the other sampling-time method: the
 # same 2 x 2 design; it needs a model, so the "optimiser alone" baseline stays uniform_proj.
 register_arm(

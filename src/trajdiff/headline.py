@@ -8,14 +8,18 @@ import logging
 import sys
 from pathlib import Path
 
+from . import arms
+from .arms import BASELINE, PRIMARY, REFINED_BASELINE, REFINED_PRIMARY
 from .logs import setup_logging
 from .report import paper_table
 
 logger = logging.getLogger(__name__)
 
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
-PAPER_ARMS = ("constrained", "vanilla", "uniform")
-PROJ_ARMS = ("constrained_proj", "vanilla_proj", "uniform_proj")
+# The rows: the paper's two models and every baseline (uniform guesses, retrieval), then the projection of each;
+# a row is printed when the summary has the arm.
+PAPER_ARMS = (*PRIMARY, *arms.baselines())
+PROJ_ARMS = tuple(arms.refined(a).name for a in PAPER_ARMS)
 
 
 def _f(x, digits: int = 2, sign: bool = False, scale: float = 1.0) -> str:
@@ -64,15 +68,18 @@ def _table2(summary: dict, problems: list[str]) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for p in problems:
+        boot = summary["bootstrap"][p]["time_median"]
         for a in [a for a in PAPER_ARMS if a in summary[p]]:
             t = summary[p][a]["table2"] or {}
-            ci = "" if a == "uniform" else _ci(summary["bootstrap"][p]["time_median"].get(f"{a}_vs_uniform"), 4)
+            ci = "" if a == BASELINE else _ci(boot.get(f"{a}_vs_{BASELINE}"), 4)
             rows.append(
                 f"| {p} | {a} | {_f(t.get('time_median'), 4)}{_paper(p, 2, a, ('time_median',), 2)} | "
                 f"{_f(t.get('time_mean'), 4)} ± {_f(t.get('time_std'), 4)}"
                 f"{_paper(p, 2, a, ('time_mean', 'time_std'), 2)} | {_f(t.get('converged_rate'), 1, scale=100)} % "
                 f"| {ci} |"
             )
+        for b in [b for b in arms.baselines() if b != BASELINE and f"{PRIMARY[0]}_vs_{b}" in boot]:
+            rows.append(f"| {p} | Δ {PRIMARY[0]} − {b}, 95 % CI | {_ci(boot[f'{PRIMARY[0]}_vs_{b}'], 4)} | | | |")
     return rows
 
 
@@ -93,11 +100,14 @@ def _projection(summary: dict, problems: list[str]) -> list[str]:
                 f"{_f(cost.get('extra_time_per_sample_s'), 2, scale=1e3)}{'' if ratio is None else f' ({ratio:.3f})'} "
                 f"| {_f(t2.get('time_median'), 4)} | {_f(t2.get('best_known_rate'), 1, scale=100)} % |"
             )
-        ref = s["refined"].get("constrained_proj_vs_uniform_proj", {})
-        rows.append(
-            f"| {p} | Δ constrained_proj − uniform_proj, 95 % CI | {_ci(ref.get('feasible_permille'), 1)} | "
-            f"{_ci(ref.get('rel_objective_median'), 2, 100)} % | | | |"
-        )
+        a = REFINED_PRIMARY[0]
+        others = [b for b in PROJ_ARMS if b != REFINED_BASELINE and b not in REFINED_PRIMARY]
+        for b in [REFINED_BASELINE] + [b for b in others if f"{a}_vs_{b}" in s["refined"]]:
+            ref = s["refined"].get(f"{a}_vs_{b}", {})
+            rows.append(
+                f"| {p} | Δ {a} − {b}, 95 % CI | {_ci(ref.get('feasible_permille'), 1)} | "
+                f"{_ci(ref.get('rel_objective_median'), 2, 100)} % | | | |"
+            )
     return rows
 
 

@@ -1,4 +1,5 @@
-"""The report's section beyond the paper: the sampling-time arms (projection, guidance) and claims (e)-(g)."""
+"""The report's section beyond the paper: the sampling-time arms (projection, guidance), claims (e)-(g), and every
+arm against the arms it is compared with (the baselines: uniform guesses, nearest-neighbour retrieval)."""
 
 from __future__ import annotations
 
@@ -96,4 +97,44 @@ def markdown_sampling(summary: dict, problems) -> str:
         if s.get("claims"):
             lines += ["", f"**{problem_label(p)}**", ""]
             lines += [f"- ({k}) *{c['claim']}* — **{c['verdict']}**. {c['text']}." for k, c in s["claims"].items()]
-    return "\n".join(rows + lines)
+    return "\n".join(rows + lines + ["", markdown_comparisons(summary, problems)])
+
+
+def _delta(b: dict | None, digits: int, scale: float = 1.0) -> str:
+    """'Δ [lo, hi]' of a bootstrap, each times scale ('—' when it has no estimate)."""
+    if not b or b.get("estimate") is None:
+        return "—"
+    est, lo, hi = (None if b.get(k) is None else scale * b[k] for k in ("estimate", "lo", "hi"))
+    return f"{num(est, digits)} [{num(lo, digits)}, {num(hi, digits)}]"
+
+
+def markdown_comparisons(summary: dict, problems) -> str:
+    """Each arm against the arms it is compared with (Arm.compare_with): the two-level paired intervals of the
+    sampling-time arms' samples (evaluate.refined_comparisons) and of the warm-start median time (Table 2).
+
+    Args:
+        summary: the report's summary ("sampling": {problem: {"refined"}}, "bootstrap": {problem: {"time_median"}}).
+    Returns:
+        a markdown heading and table, one row per problem and compared pair.
+    """
+    rows = [
+        "### Each arm against the arms it is compared with",
+        "",
+        "Two-level paired bootstrap, 95 % CI; feasible ratio and t_f gap of the samples before any solve "
+        "(sampling-time arms), median warm-start time of converged solves (arms in Table 2).",
+        "",
+        "| Problem | a − b | Δ feasible ‰ | Δ median t_f gap of feasible samples | Δ median warm-start time [s] |",
+        "|---|---|---|---|---|",
+    ]
+    for p in problems:
+        refined = (summary.get("sampling", {}).get(p) or {}).get("refined") or {}
+        times = (summary.get("bootstrap", {}).get(p) or {}).get("time_median") or {}
+        for key in list(refined) + [k for k in times if k not in refined]:
+            a, _, b = key.partition("_vs_")
+            r = refined.get(key, {})
+            rows.append(
+                f"| {problem_label(p)} | {arms.label(a)} − {arms.label(b)} | "
+                f"{_delta(r.get('feasible_permille'), 1)} | {_delta(r.get('rel_objective_median'), 4)} | "
+                f"{_delta(times.get(key), 4)} |"
+            )
+    return "\n".join(rows)

@@ -1,8 +1,9 @@
-"""Drawing candidate solutions for unseen problems: the trained CFG DDPM and the uniform baseline."""
+"""Drawing candidate solutions for unseen problems: the trained CFG DDPM, the uniform and the retrieval baselines."""
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -149,6 +150,90 @@ def uniform_samples(
     u = torch.rand(n_problems * n_samples, problem.x_dim, generator=generator, dtype=torch.float64)
     z_lo, z_hi = norm.unit_bounds(u)
     return norm.x_from_unit(z_lo + u * (z_hi - z_lo)).numpy()
+
+
+@dataclass(frozen=True)
+class RetrievalIndex:
+    """The training instances the retrieval arm searches: one row per train instance with a solution.
+
+    Attributes:
+        ids: their problem_ids, ascending [N] (the order that breaks distance ties).
+        y: their condition features in the models' normalised space (Normaliser.y_to_unit) [N, d_y], float64.
+        x: each one's best-objective training solution (lowest t_f = x[0]), physical [N, D].
+    """
+
+    ids: np.ndarray
+    y: np.ndarray
+    x: np.ndarray
+
+
+def retrieval_index(
+    problem: Problem, norm: Normaliser, x: np.ndarray, p: np.ndarray, ids: np.ndarray
+) -> RetrievalIndex:
+    """The retrieval arm's index of the train split's solutions (generate.load_split(..., "train")).
+
+    The solutions file holds only converged, feasible solves, so each instance's best is its lowest objective t_f
+    (x[:, 0]); equal objectives keep the first solution in the file's order.
+
+    Args:
+        x: train solutions, physical [M, D]; p: their instances' physical parameters [M, P]; ids: their problem_id
+            [M] (several rows per instance: its kept random starts).
+    Returns:
+        the index, instances by ascending problem_id.
+    """
+    ids = np.asarray(ids)
+    order = np.lexsort((np.arange(len(ids)), x[:, 0], ids))  # by id, then objective, then file order
+    first = order[np.r_[True, ids[order][1:] != ids[order][:-1]]] if len(order) else order
+    y = np.asarray(norm.y_to_unit(problem.condition_features(p[first])), dtype=np.float64)
+    return RetrievalIndex(ids=ids[first], y=y, x=np.asarray(x[first], dtype=np.float64))
+
+
+def check_retrieval(problem: Problem, index: RetrievalIndex, n_samples: int) -> None:
+    """Raise ValueError when n_samples candidates per problem need more distinct training instances than the index
+    has (each candidate comes from another neighbour)."""
+    if n_samples > len(index.ids):
+        raise ValueError(
+            f"nearest-neighbour retrieval: {n_samples} candidates per problem need {n_samples} distinct training "
+            f"instances with a solution, the train split has {len(index.ids)} (lower sample_sizes.{problem.name} "
+            "or generate more training instances)"
+        )
+
+
+def nearest_samples(
+    problem: Problem, norm: Normaliser, index: RetrievalIndex, p: np.ndarray, n_samples: int, *, chunk: int = 1024
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The retrieval baseline: candidate j of a problem is the best training solution of its j-th nearest training
+    instance (Euclidean distance of the normalised condition features; ties by problem_id), so the n_samples
+    candidates of a problem come from n_samples distinct training instances.
+
+    The queries are searched in chunks of `chunk` problems (torch.cdist without the matrix-product shortcut, so
+    equal distances stay equal and the problem_id tie-break holds).
+
+    Args:
+        index: retrieval_index of the train split; p: [n_problems, P] physical parameters of the unseen problems.
+    Returns:
+        x [n_problems * n_samples, D] physical (problem-major, sample_idx j = j-th nearest), the neighbours'
+        problem_ids and distances (each [n_problems * n_samples]), and the wall time per candidate of the
+        search (normalising the queries, the distances, the sort and the gather; the index is built beforehand,
+        as a model is loaded beforehand).
+    Raises:
+        ValueError: n_samples above the number of training instances with a solution.
+    """
+    check_retrieval(problem, index, n_samples)
+    t0 = time.perf_counter()
+    y_train = torch.as_tensor(index.y)
+    q = torch.as_tensor(np.asarray(norm.y_to_unit(problem.condition_features(p)), dtype=np.float64))
+    nn, dist = [], []
+    for i in range(0, len(q), chunk):
+        d = torch.cdist(q[i : i + chunk], y_train, compute_mode="donot_use_mm_for_euclid_dist")
+        d_sorted, j = torch.sort(d, dim=1, stable=True)  # ids ascend along the index: ties keep the lower id
+        nn.append(j[:, :n_samples])
+        dist.append(d_sorted[:, :n_samples])
+    rows = torch.cat(nn).reshape(-1).numpy() if nn else np.zeros(0, np.int64)
+    x = index.x[rows]
+    wall = time.perf_counter() - t0
+    d = torch.cat(dist).reshape(-1).numpy() if dist else np.zeros(0)
+    return x, index.ids[rows], d, wall / max(len(x), 1)
 
 
 def samples_table(
