@@ -97,11 +97,12 @@ def test_plugin_problem_runs_through_the_pipeline(tmp_path):
         assert f"Running stage '{stage}'" in log
     assert "-test'" not in log  # the val evaluation runs no test stage
     t1 = json.loads((proj / "tables/val/dint/table1.json").read_text())["table1"]
-    raw_arms = {"constrained", "vanilla", "uniform"}
+    raw_arms = {"constrained", "vanilla", "uniform", "nearest"}
     assert set(t1) == raw_arms | {
         "constrained_proj",
         "vanilla_proj",
         "uniform_proj",
+        "nearest_proj",
         "constrained_guided",
         "vanilla_guided",
         "constrained_guided_proj",
