@@ -16,7 +16,29 @@ generate:
     max_iter: 500}
   twocar: {n_train: 700, n_val: 50, n_test: 200, starts: 5, test_starts: 4, seed: 0, dedupe_tol: 0.001,
     max_iter: 500}
-solver: {method: ipopt, workers: 2}
+solver:
+  method: ipopt
+  workers: 2
+  settings:
+    ipopt: {method: ipopt, fallback: false}
+    ipopt_warm:
+      method: ipopt
+      options:
+        ipopt: {mu_init: 0.0001, warm_start_init_point: 'yes', warm_start_bound_push: 1.0e-06, warm_start_mult_bound_push: 1.0e-06,
+          bound_push: 1.0e-06, bound_frac: 1.0e-06}
+    ipopt_mu3:
+      method: ipopt
+      options:
+        ipopt: {mu_init: 0.001, bound_push: 0.0001, bound_frac: 0.0001}
+    sqp_osqp:
+      method: sqpmethod
+      options:
+        qpsol: osqp
+        convexify_strategy: regularize
+        max_iter: 50
+        qpsol_options:
+          error_on_fail: false
+          osqp: {verbose: false, eps_abs: 1.0e-08, eps_rel: 1.0e-08}
 gt_violation: {n_points: 128, n_draws: 20, seed: 0}
 model:
   denoiser: mlp

@@ -16,7 +16,22 @@ generate:                     # instances per split and random starts per instan
   tabletop: {n_train: 1000, n_val: 60, n_test: 200, starts: 6, test_starts: 4, seed: 0, dedupe_tol: 1.0e-3, max_iter: 500}
   twocar: {n_train: 700, n_val: 50, n_test: 200, starts: 5, test_starts: 4, seed: 0, dedupe_tol: 1.0e-3, max_iter: 500}
 
-solver: {method: ipopt, workers: 2}
+solver:
+  method: ipopt               # the data generator's solver
+  workers: 2
+  settings:                   # the warm-start menu; warmstart.<problem>.solvers picks per arm (docs/decisions.md#solver-menu)
+    ipopt: {method: ipopt, fallback: false}          # IPOPT defaults: mu_init 0.1, bound_push 0.01
+    ipopt_warm:                                      # a start near an optimum: small barrier, barely pushed inside
+      method: ipopt
+      options: {ipopt: {mu_init: 1.0e-4, warm_start_init_point: "yes", warm_start_bound_push: 1.0e-6,
+                        warm_start_mult_bound_push: 1.0e-6, bound_push: 1.0e-6, bound_frac: 1.0e-6}}
+    ipopt_mu3:                                       # between the two
+      method: ipopt
+      options: {ipopt: {mu_init: 1.0e-3, bound_push: 1.0e-4, bound_frac: 1.0e-4}}
+    sqp_osqp:                                        # SQP, exact Hessian (regularised), sparse QPs by OSQP
+      method: sqpmethod
+      options: {qpsol: osqp, convexify_strategy: regularize, max_iter: 50,
+                qpsol_options: {error_on_fail: false, osqp: {verbose: false, eps_abs: 1.0e-8, eps_rel: 1.0e-8}}}
 
 gt_violation: {n_points: 128, n_draws: 20, seed: 0}
 

@@ -7,9 +7,9 @@ import pandas as pd
 
 from trajdiff.arms import present, sample_files
 from trajdiff.io import problem_columns, read_json, read_parquet, write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging, solver_spec
+from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
-from trajdiff.warmstart import best_known, pick_starts, warm_start
+from trajdiff.warmstart import arm_solvers, best_known, pick_starts, warm_start
 
 SPLIT = "test"  # Table 2 is a reported result: test problems only
 
@@ -40,6 +40,8 @@ def main() -> None:
         per_sample = read_json(timing_dir / f"{f}.json")["sample_time_per_sample_s"]
         for s in [int(seed)] if seed else params.seeds:
             sample_time[(arm, s)] = per_sample
+    max_iter = params.generate[args.problem].max_iter
+    solvers = arm_solvers(problem, params.solver, wp.solvers, arms, max_iter=max_iter)
     stage_params = {"warmstart": wp.model_dump(), "solver": params.solver.model_dump()}
     inputs = [data / "problems.parquet", data / "attempts.parquet", samples_dir, timing_dir]
     with stage_run(
@@ -47,7 +49,7 @@ def main() -> None:
     ) as run:
         table = warm_start(
             problem,
-            solver_spec(params, args.problem),
+            solvers,
             starts,
             problems,
             sample_time,

@@ -115,12 +115,44 @@ class WarmstartParams(_Strict):
         default=None,
         description="the arms whose candidates are solved (Table 2), those of them the run has; None: every arm",
     )
+    solvers: dict[str, str] = Field(
+        default_factory=dict,
+        description="arm -> its solver.settings entry, chosen on val; an arm not named uses 'ipopt'",
+    )
 
 
 # ---- shared sections ----------------------------------------------------------------------
-class SolverParams(_Strict):
+class SolverSetting(_Strict):
+    """One entry of the warm-start solver menu: a CasADi nlpsol plugin, its options, and the safety net."""
+
     method: Literal["ipopt", "sqpmethod"]
+    options: dict[str, Any] = Field(
+        default_factory=dict, description="CasADi nlpsol options over the method's defaults (e.g. ipopt.mu_init)"
+    )
+    fallback: bool = Field(default=True, description="a failed solve is redone by IPOPT defaults from the same guess")
+
+
+DEFAULT_SOLVER = "ipopt"  # the setting of an arm that warmstart.<problem>.solvers does not name
+
+
+class SolverParams(_Strict):
+    method: Literal["ipopt", "sqpmethod"] = Field(description="the data generator's solver (generate stage)")
     workers: int = Field(ge=1, le=256)
+    settings: dict[str, SolverSetting] = Field(
+        default_factory=lambda: {DEFAULT_SOLVER: SolverSetting(method="ipopt", fallback=False)},
+        description="the warm-start solver menu by name; warmstart.<problem>.solvers picks one per arm",
+    )
+
+    @model_validator(mode="after")
+    def _has_the_default(self):
+        if DEFAULT_SOLVER not in self.settings:
+            raise ValueError(f"solver.settings needs an entry {DEFAULT_SOLVER!r} (the arms not named in solvers)")
+        return self
+
+    def setting_of(self, arm: str, chosen: dict[str, str]) -> tuple[str, SolverSetting]:
+        """The (name, setting) that warmstart's `chosen` (arm -> name) gives an arm."""
+        name = chosen.get(arm, DEFAULT_SOLVER)
+        return name, self.settings[name]
 
 
 class GTParams(_Strict):
@@ -440,6 +472,12 @@ class Params(_Strict):
             unknown = [a for a in self.warmstart[p].arms or [] if a not in ARMS]
             if unknown:
                 raise ValueError(f"warmstart.{p}.arms: {unknown} are not registered arms ({list(ARMS)})")
+            for arm, name in self.warmstart[p].solvers.items():
+                if arm not in ARMS:
+                    raise ValueError(f"warmstart.{p}.solvers: {arm!r} is not a registered arm ({list(ARMS)})")
+                if name not in self.solver.settings:
+                    menu = list(self.solver.settings)
+                    raise ValueError(f"warmstart.{p}.solvers.{arm}: {name!r} is not in solver.settings ({menu})")
         for p in self.problems:
             if self.sample_sizes[p].n_test_problems > self.generate[p].n_test:
                 raise ValueError(

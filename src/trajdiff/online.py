@@ -318,9 +318,9 @@ def _solves(problem: Problem, p, x0, workers: int, t0: float) -> list[tuple[floa
         return found
     spec = SolverSpec.for_problem(problem)
     with ProcessPoolExecutor(
-        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(spec,)
+        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=((spec,),)
     ) as pool:
-        futures = {pool.submit(_solve_chunk, [(p, x)]) for x in x0}
+        futures = {pool.submit(_solve_chunk, [(spec, p, x)]) for x in x0}
         while futures:
             done, futures = wait(futures, return_when=FIRST_COMPLETED)
             found += [(time.perf_counter() - t0, f.result()[0]) for f in done]

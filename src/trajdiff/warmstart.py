@@ -7,9 +7,10 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
+from .config import DEFAULT_SOLVER, SolverParams
 from .generate import params_from_table
 from .problems import FEASIBLE_TOL, Problem
-from .solve import SolverSpec, solve_many
+from .solve import SolverSpec, check_spec, solve_many
 
 
 def pick_starts(samples: pd.DataFrame, *, n_problems: int, n_samples: int, order_seed: int) -> pd.DataFrame:
@@ -33,9 +34,31 @@ def best_known(attempts: pd.DataFrame) -> pd.Series:
     return ok.groupby("problem_id").objective.min()
 
 
+def arm_solvers(problem: Problem, solver: SolverParams, chosen: dict[str, str], arms, *, max_iter: int):
+    """Each arm's (setting name, SolverSpec) from the solver menu, every distinct one built once here first.
+
+    Args:
+        solver: params solver (its settings menu); chosen: warmstart.<problem>.solvers (arm -> setting name);
+        arms: the arms of the table; max_iter: the solver's iteration limit (the data generator's).
+    Raises:
+        ValueError: a setting CasADi cannot build, naming solver.settings.<name> (before any solve).
+    """
+    out, checked = {}, set()
+    for arm in arms:
+        name, setting = solver.setting_of(arm, chosen)
+        spec = SolverSpec.for_problem(
+            problem, method=setting.method, max_iter=max_iter, options=setting.options, fallback=setting.fallback
+        )
+        if spec not in checked:
+            check_spec(spec, f"solver.settings.{name}")
+            checked.add(spec)
+        out[arm] = (name, spec)
+    return out
+
+
 def warm_start(
     problem: Problem,
-    spec: SolverSpec,
+    solvers: SolverSpec | dict[str, tuple[str, SolverSpec]],
     starts: pd.DataFrame,
     problems: pd.DataFrame,
     sample_time: dict[tuple[str, int], float],
@@ -48,6 +71,7 @@ def warm_start(
     """Solve every start; time = sampling time per sample + solver wall time (measured in the worker).
 
     Args:
+        solvers: arm -> (setting name, spec) from arm_solvers; or one spec for every arm (setting name 'ipopt').
         starts: rows of samples.parquet (problem_id, method, model_seed, sample_idx, x, solve_order), solved in
             the order given (pick_starts: the interleaved solve order).
         problems: problems.parquet rows; sample_time: (method, seed) -> seconds per sample.
@@ -58,7 +82,12 @@ def warm_start(
     p_by_id = dict(zip(problems.problem_id, params_from_table(problem, problems)))
     P = np.stack([p_by_id[i] for i in starts.problem_id])
     X0 = np.stack(starts.x.to_numpy())
-    res = solve_many(spec, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress, cluster=cluster)
+    if isinstance(solvers, SolverSpec):
+        solvers = {m: (DEFAULT_SOLVER, solvers) for m in starts.method.unique()}
+    specs = [solvers[m][1] for m in starts.method]
+    res = solve_many(
+        specs, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress, cluster=cluster
+    )
     x = np.stack([r.x for r in res])
     with torch.no_grad():
         V = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(P)).numpy()
@@ -79,6 +108,8 @@ def warm_start(
             "solve_order": starts.solve_order.to_numpy(np.int64),
             "converged": converged,
             "status": [r.status for r in res],
+            "solver": [solvers[m][0] for m in starts.method],
+            "fallback": np.array([r.fallback for r in res]),
             "iterations": np.array([r.iterations for r in res], np.int64),
             "solve_cpu_s": np.array([r.cpu_s for r in res]),
             "solve_wall_s": wall,

@@ -121,6 +121,7 @@ class SolveResult:
     cpu_s: float
     wall_s: float
     tie_break: str = ""  # the data-only second phase's IPOPT status, "failed: <status>" if it kept phase 1; "" if none
+    fallback: bool = False  # the menu's solver failed and IPOPT defaults solved from the same guess (FallbackSolver)
 
 
 class Problem(abc.ABC):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -150,6 +150,31 @@ class ParametricSolver:
             cpu_s=cpu,
             wall_s=wall,
             tie_break=tie_break,
+        )
+
+
+class FallbackSolver:
+    """A solver of the warm-start menu with a safety net: a solve that fails is redone from the same guess by the
+    fallback solver (IPOPT defaults). The result's times and iterations are the sum of both solves, its status
+    says what happened ("<first status> -> fallback: <second status>") and `fallback` is True.
+    """
+
+    def __init__(self, primary, fallback):
+        self.primary, self.fallback = primary, fallback
+        self.nlp = primary.nlp
+
+    def solve(self, p: np.ndarray, x0: np.ndarray) -> SolveResult:
+        first = self.primary.solve(p, x0)
+        if first.success:
+            return first
+        second = self.fallback.solve(p, x0)
+        return replace(
+            second,
+            status=f"{first.status} -> fallback: {second.status}",
+            iterations=max(first.iterations, 0) + second.iterations,
+            cpu_s=first.cpu_s + second.cpu_s,
+            wall_s=first.wall_s + second.wall_s,
+            fallback=True,
         )
 
 
