@@ -12,7 +12,8 @@ stages:
       params:
         - problem.${item}
         - generate.${item}
-        - solver
+        - solver.method         # the warm-start menu (solver.settings) is the warmstart stage's
+        - solver.workers
       outs:
         - data/${item}
         - metrics/generate/${item}_timings.parquet:

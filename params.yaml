@@ -103,7 +103,8 @@ warmstart:
     n_problems: 100
     n_samples: 10
     order_seed: 0
-    arms: &id001 [constrained, vanilla, uniform, constrained_proj, vanilla_proj, uniform_proj]
+    arms: &id001 [constrained, vanilla, uniform, nearest, constrained_proj, vanilla_proj, uniform_proj,
+      nearest_proj]
   twocar:
     n_problems: 100
     n_samples: 10

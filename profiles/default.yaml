@@ -2,7 +2,7 @@
 # docs/decisions.md
 profile: default
 problems: [tabletop, twocar]
-variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); uniform is always sampled
+variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); baselines uniform, nearest always run
 seeds: [0, 1, 2]
 runtime: {threads: 2, device: auto, train_workers: 2}   # torch threads of every stage; device auto = CUDA when
                               # present; train_workers: models the train stage trains at once, 1 thread each
@@ -19,7 +19,7 @@ generate:                     # instances per split and random starts per instan
 solver:
   method: ipopt               # the data generator's solver
   workers: 2
-  settings:                   # the warm-start menu; warmstart.<problem>.solvers picks per arm (docs/decisions.md#solver-menu)
+  settings:                   # warm-start menu; warmstart.<problem>.solvers picks per arm (decisions.md#solver-menu)
     ipopt: {method: ipopt, fallback: false}          # IPOPT defaults: mu_init 0.1, bound_push 0.01
     ipopt_warm:                                      # a start near an optimum: small barrier, barely pushed inside
       method: ipopt
@@ -113,6 +113,6 @@ evaluate: {bootstrap: 2000, seed: 0, candidates_k: [1, 5, 10]}
 
 warmstart:                    # Table 2: test problems x samples per seed, all methods' solves interleaved
   # arms: the paper's three and the projection's 2 x 2 design (docs/decisions.md#table-2-arms)
-  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform,
-      constrained_proj, vanilla_proj, uniform_proj]}
+  tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform, nearest,
+      constrained_proj, vanilla_proj, uniform_proj, nearest_proj]}
   twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}

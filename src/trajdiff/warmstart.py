@@ -92,32 +92,34 @@ def warm_start(
     with torch.no_grad():
         V = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(P)).numpy()
     V[~np.isfinite(x).all(1)] = np.nan
-    success = np.array([r.success for r in res])
-    converged = success & (V < FEASIBLE_TOL)
+    converged = np.array([r.success for r in res]) & (V < FEASIBLE_TOL)
     obj = np.where(converged, x[:, 0], np.nan)
     ref = starts.problem_id.map(reference).to_numpy(float)
     best = np.fmin(ref, pd.Series(obj).groupby(starts.problem_id.to_numpy()).transform("min").to_numpy())
     t_sample = np.array([sample_time.get((m, int(s)), 0.0) for m, s in zip(starts.method, starts.model_seed)])
-    wall = np.array([r.wall_s for r in res])
     return pa.table(
         {
-            "problem_id": starts.problem_id.to_numpy(np.int64),
+            **{k: starts[k].to_numpy(np.int64) for k in ("problem_id", "model_seed", "sample_idx", "solve_order")},
             "method": starts.method.tolist(),
-            "model_seed": starts.model_seed.to_numpy(np.int64),
-            "sample_idx": starts.sample_idx.to_numpy(np.int64),
-            "solve_order": starts.solve_order.to_numpy(np.int64),
             "converged": converged,
-            "status": [r.status for r in res],
-            "solver": [solvers[m][0] for m in starts.method],
-            "fallback": np.array([r.fallback for r in res]),
-            "iterations": np.array([r.iterations for r in res], np.int64),
-            "solve_cpu_s": np.array([r.cpu_s for r in res]),
-            "solve_wall_s": wall,
+            **_solve_columns(res, [solvers[m][0] for m in starts.method]),
             "sample_time_s": t_sample,
-            "total_time_s": t_sample + wall,
+            "total_time_s": t_sample + np.array([r.wall_s for r in res]),
             "objective": obj,
             "violation": V,
             "best_known": best,
             "rel_objective": obj / best - 1.0,
         }
     )
+
+
+def _solve_columns(res, settings: list[str]) -> dict:
+    """warmstart.parquet's columns of how each solve went."""
+    return {
+        "status": [r.status for r in res],
+        "solver": settings,
+        "fallback": np.array([r.fallback for r in res]),
+        "iterations": np.array([r.iterations for r in res], np.int64),
+        "solve_cpu_s": np.array([r.cpu_s for r in res]),
+        "solve_wall_s": np.array([r.wall_s for r in res]),
+    }
