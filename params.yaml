@@ -110,3 +110,14 @@ warmstart:
     n_samples: 10
     order_seed: 0
     arms: *id001
+time_to_solution:
+  tabletop:
+    n_problems: 100
+    k: 4
+    order_seed: 0
+    arms: &id002 [constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]
+  twocar:
+    n_problems: 100
+    k: 4
+    order_seed: 0
+    arms: *id002

@@ -116,3 +116,9 @@ warmstart:                    # Table 2: test problems x samples per seed, all m
   tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform, nearest,
       constrained_proj, vanilla_proj, uniform_proj, nearest_proj]}
   twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}
+
+time_to_solution:             # Table 3 (spec 6b): one test instance at a time, k candidates drawn for it alone, solved
+  # on solver.workers processes built once; each arm's solver is warmstart.<problem>.solvers'
+  tabletop: {n_problems: 100, k: 4, order_seed: 0, arms: &table3_arms [constrained, constrained_proj, uniform,
+      uniform_proj, nearest, nearest_proj]}
+  twocar: {n_problems: 100, k: 4, order_seed: 0, arms: *table3_arms}

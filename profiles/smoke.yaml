@@ -12,3 +12,6 @@ evaluate: {bootstrap: 200}
 warmstart:
   tabletop: {n_problems: 3, n_samples: 2}
   twocar: {n_problems: 3, n_samples: 2}
+time_to_solution:
+  tabletop: {n_problems: 2, k: 2}
+  twocar: {n_problems: 2, k: 2}

@@ -121,6 +121,15 @@ class WarmstartParams(_Strict):
     )
 
 
+class TimeToSolutionParams(_Strict):
+    """Table 3 (time to solution, spec 6b): test instances one at a time, each arm's k candidates solved at once."""
+
+    n_problems: int = Field(ge=1, description="test problems solved one at a time (the first of the data's test split)")
+    k: int = Field(ge=1, description="candidates per instance, drawn for that instance alone (batch = k)")
+    order_seed: int = Field(ge=0, description="seed of the per-instance order of the arms' runs")
+    arms: list[str] | None = Field(default=None, description="the arms of Table 3 (those the run has); None: every arm")
+
+
 # ---- shared sections ----------------------------------------------------------------------
 class SolverSetting(_Strict):
     """One entry of the warm-start solver menu: a CasADi nlpsol plugin, its options, and the safety net."""
@@ -368,6 +377,7 @@ class Params(_Strict):
     sample_sizes: dict[ProblemName, SampleSizeParams]
     evaluate: EvaluateParams
     warmstart: dict[ProblemName, WarmstartParams]
+    time_to_solution: dict[ProblemName, TimeToSolutionParams] = Field(default_factory=dict)
 
     @field_validator("loss", mode="after")
     @classmethod
@@ -408,6 +418,10 @@ class Params(_Strict):
         self._guidance_fits_the_sampler()
         present(self.variants)  # registers the derived arms of this run's variants
         self._warmstart_fits_the_sizes()
+        for p, tts in self.time_to_solution.items():
+            unknown = [a for a in tts.arms or [] if a not in ARMS]
+            if unknown:
+                raise ValueError(f"time_to_solution.{p}.arms: {unknown} are not registered arms ({list(ARMS)})")
         return self
 
     def _unique_lists(self) -> None:
