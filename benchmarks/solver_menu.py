@@ -5,8 +5,9 @@ solves in one seeded random order (so drift in the machine's load is shared), an
 (arm, setting): converged rate, median solve wall time and IPOPT iterations, the rate of solves within 1 % of the
 best objective this probe found for the problem, and `s_per_near_best`: total solve seconds divided by the solves
 within 1 % (the expected solve time per near-best solution when candidates are solved one after another). The
-setting with the lowest s_per_near_best is the arm's choice (line "choice"), to be written to params
-`warmstart.<problem>.solvers`. A probe decides, so it reads val only (spec §6); the CPU is named in every line.
+setting with the lowest s_per_near_best is the arm's choice (line "choice") when it is at least MARGIN (10 %)
+below IPOPT defaults' (`ipopt`), else `ipopt` stays; the choice goes to params `warmstart.<problem>.solvers`.
+A probe decides, so it reads val only (spec §6); the CPU is named in every line.
 
 The uniform and uniform_proj arms are drawn here (the sample stage's val stream of model seed 0, the profile's
 projection); other arms are read from the workspace's val samples, samples/val/<problem>/<file>.parquet.
@@ -33,6 +34,7 @@ from trajdiff.solve import SolverSpec, check_spec, solve_many
 from trajdiff.splits import evaluation_problems
 
 NEAR = 0.01  # relative gap of a near-best solve
+MARGIN = 0.10  # a setting replaces IPOPT defaults only when its s_per_near_best is this much lower (timing noise)
 
 
 def candidates(params, problem, norm, arm: str, p: np.ndarray, k: int) -> np.ndarray:
@@ -142,6 +144,9 @@ def main() -> None:
     for arm in args.arms:
         mine = [r for r in summary if r["arm"] == arm]
         pick = min(mine, key=lambda r: r["s_per_near_best"])
+        default = next((r for r in mine if r["setting"] == "ipopt"), None)
+        if default is not None and pick["s_per_near_best"] > (1 - MARGIN) * default["s_per_near_best"]:
+            pick = default
         emit(
             {
                 "choice": arm,
