@@ -236,6 +236,56 @@ stages:
         - metrics/warmstart/${item}.json:    # per method: convergence and median total time (MLflow has it too)
             cache: false
 
+  time_to_solution:           # Table 3: test instances one at a time, each arm's k candidates solved in a pool
+    foreach: ${problems}
+    do:
+      cmd: python stages/time_to_solution.py --problem ${item}
+      deps:
+        - stages/time_to_solution.py
+        - src/trajdiff/time_to_solution.py
+        - src/trajdiff/online.py
+        - src/trajdiff/solver_pool.py
+        - src/trajdiff/solve.py
+        - src/trajdiff/warmstart.py            # arm_solvers, best_known
+        - src/trajdiff/sampler.py
+        - src/trajdiff/projection.py
+        - src/trajdiff/arms.py
+        - src/trajdiff/splits.py
+        - src/trajdiff/diffusion
+        - src/trajdiff/models.py
+        - src/trajdiff/problems
+        - data/${item}/problems.parquet
+        - data/${item}/attempts.parquet       # the data generator's best known objective of each instance
+        - data/${item}/solutions.parquet      # the retrieval arms' index (the train split)
+        - data/${item}/normalisation.json
+        - models/${item}
+      params:
+        - time_to_solution.${item}
+        - warmstart.${item}.solvers
+        - solver
+        - sampling.guidance.${item}
+        - sampling.violation_guidance.${item}
+        - sampling.sampler
+        - sampling.ddim_steps
+        - sampling.use_ema
+        - sampling.seed
+        - sampling.precision
+        - projection
+        - evaluate.bootstrap
+        - evaluate.seed
+        - seeds
+        - variants
+        - generate.${item}.seed
+        - generate.${item}.max_iter
+        - problem.${item}
+        - runtime
+      outs:
+        - tables/test/${item}/time_to_solution.parquet   # one row per solve: its end time from the instance's arrival
+        - plots/time_to_solution/${item}.png             # the anytime curves
+      metrics:
+        - metrics/headline/time_to_solution_${item}.json:
+            cache: false
+
   evaluate:                   # Table 1 of one split, two-level paired bootstraps
     matrix:
       problem: ${problems}

@@ -10,7 +10,7 @@ from __future__ import annotations
 import yaml
 from conftest import ROOT
 
-NOT_YET_RUN = ("sample_nearest@",)  # the retrieval baseline's stages: added after the committed default run
+NOT_YET_RUN = ("sample_nearest@", "time_to_solution@")  # added after the committed default run
 
 
 def _pipeline() -> dict[str, tuple[str, list[str]]]:

@@ -17,6 +17,8 @@ CACHED = [
     "tables/test/tabletop/table1.csv",
     "tables/val/twocar/violation_cdf.png",
     "tables/test/twocar/warmstart.parquet",
+    "tables/test/twocar/time_to_solution.parquet",
+    "plots/time_to_solution/tabletop.png",
     "checkpoints/tabletop/vanilla-0.pt",
 ]
 GIT_TRACKED = [
@@ -31,6 +33,7 @@ GIT_TRACKED = [
     "reports/report.md",  # the report in git: a reader sees it on the forge without running anything
     "reports/figures/gt_curves.png",
     "metrics/generate/twocar_timings.parquet",
+    "metrics/headline/time_to_solution_tabletop.json",
     "dvc.lock",
 ]
 

@@ -69,6 +69,7 @@ def test_every_file_a_stage_reads_is_a_declared_dep(project):
         "sample_nearest",
         "evaluate",
         "warmstart",
+        "time_to_solution",
         "report",
     }
     for r in stage_records:

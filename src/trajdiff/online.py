@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,8 +14,9 @@ from .diffusion.schedule import DDPMSchedule
 from .models import load_trained
 from .problems import FEASIBLE_TOL, Normaliser, Problem, get_problem
 from .projection import PRECISIONS, project
-from .sampler import model_samples, uniform_samples
-from .solve import SolverSpec, _init_worker, _solve_chunk
+from .sampler import RetrievalIndex, model_samples, nearest_samples, uniform_samples
+from .solve import SolverSpec
+from .solver_pool import SolverPool
 
 
 @dataclass
@@ -174,6 +173,23 @@ class OnlineProjection:
     steps: int = 0
     lr: float = 0.03
     precision: str = "fp32"
+    stall_window: int = 0  # projection.project's stall stop (0: off)
+    stall_ratio: float = 0.5
+
+
+@dataclass(frozen=True)
+class UniformGuesses:
+    """The uniform arm's candidates: guesses uniform in the physical box of `norm` (e.g. the data's normaliser)."""
+
+    norm: Normaliser
+
+
+@dataclass(frozen=True)
+class Retrieval:
+    """The retrieval arm's candidates: sampler.retrieval_index of the train split (built beforehand), its norm."""
+
+    index: RetrievalIndex
+    norm: Normaliser
 
 
 PROJECTION_KEYWORDS = {"project_steps": "steps", "project_lr": "lr", "project_precision": "precision"}
@@ -191,21 +207,23 @@ def solve_online(
     threads: int = 1,
     sampling: OnlineSampling | None = None,
     projection: OnlineProjection | None = None,
+    pool: SolverPool | None = None,
     **keywords,
 ) -> OnlineResult:
     """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
 
-    The steps: instance -> _candidates -> _refine (the projection) -> _solves -> _distinct_optima (and
+    The steps: instance -> draw_candidates -> refine (the projection) -> solve_candidates -> distinct_optima (and
     _before_solve: the candidates' feasibility). With project_steps > 0 the candidates first take the terminal
     projection (`trajdiff.projection.project`: Adam on V in the model's normalised box, or the problem's default
     box for uniform guesses), and the solves start from the projected candidates; project_steps == 0 is the plain
     call, bit for bit. With workers == 1 the solves run in this process, in order (no start-up cost); with more,
-    in a process pool and the first feasible solution is taken as soon as any solve finishes.
+    in a process pool and the first feasible solution is taken as soon as any solve finishes; with a `pool` (a
+    SolverPool built beforehand) there, with its first spec (workers unused).
 
     Args:
         problem: the problem; p: the instance's parameters [P] (see make_params).
         model_path: a train-stage model file, a LoadedModel (no loading in the call: load_s == 0; its weights are
-            the ones it was loaded with, whatever use_ema says), or None for uniform guesses.
+            the ones it was loaded with, whatever use_ema says), None (uniform guesses), UniformGuesses or Retrieval.
         n_samples: candidates; workers: solver processes; seed: the sampling's; threads: torch intra-op threads.
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
         sampling: OnlineSampling, or its fields as keywords (guidance, sampler, ddim_steps, use_ema, precision, guide).
@@ -222,23 +240,26 @@ def solve_online(
     _check_projection(projection)
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    x0, norm, load_s = _candidates(problem, p, model_path, n_samples, seed, sampling)
+    x0, norm, load_s = draw_candidates(problem, p, model_path, n_samples, seed, sampling)
     sample_s = time.perf_counter() - t0
-    proj = _refine(problem, norm, p, x0, projection)
+    proj = refine(problem, norm, p, x0, projection)
     x0, project_s = (x0, 0.0) if proj is None else (proj.x, time.perf_counter() - t0 - sample_s)
-    found = _solves(problem, p, x0, workers, t0)
-    optima, first = _distinct_optima(problem, p, found, dedupe_tol)
+    found = _solves(problem, p, x0, workers, t0, pool)
+    optima, first = distinct_optima(problem, p, found, dedupe_tol)
     n_conv = sum(1 for _, r in found if r.success)
     result = OnlineResult(
         optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0, load_s=load_s
     )
     if proj is not None:
         result.project_steps, result.project_lr, result.project_s = projection.steps, projection.lr, project_s
-    guide = sampling.guide
-    guided = model_path is not None and bool(guide) and guide.get("last_steps", 0) > 0
-    if proj is not None or guided:
-        _before_solve(result, problem, p, proj, guide if guided else None)
+    _before_solve(result, problem, p, proj, _model_guide(model_path, sampling.guide))
     return result
+
+
+def _model_guide(model_path, guide: dict | None) -> dict | None:
+    """The violation guidance the candidates were drawn with: a model's with last_steps > 0, else None."""
+    model = model_path is not None and not isinstance(model_path, (UniformGuesses, Retrieval))
+    return guide if model and bool(guide) and guide.get("last_steps", 0) > 0 else None
 
 
 def _check_projection(projection: OnlineProjection) -> None:
@@ -250,16 +271,21 @@ def _check_projection(projection: OnlineProjection) -> None:
         raise ValueError(f"project_precision must be one of {list(PRECISIONS)}, got {projection.precision!r}")
 
 
-def _candidates(problem: Problem, p, model_path, n_samples: int, seed: int, sampling: OnlineSampling):
-    """The instance's candidates, physical [n_samples, D]: uniform guesses, or the model's samples.
+def draw_candidates(problem: Problem, p, model_path, n_samples: int, seed: int, sampling: OnlineSampling):
+    """The instance's candidates, physical [n_samples, D]: uniform guesses, retrieved solutions or model samples.
 
+    Args:
+        p: the instance [P]; model_path: see solve_online; seed: the draw's (torch.Generator seed).
     Returns:
         (candidates, the normaliser of the box they live in, the wall seconds of loading the model file).
     """
     t0, gen = time.perf_counter(), torch.Generator().manual_seed(seed)
-    if model_path is None:
-        norm = problem.normaliser()
+    if model_path is None or isinstance(model_path, UniformGuesses):
+        norm = problem.normaliser() if model_path is None else model_path.norm
         return uniform_samples(problem, norm, 1, n_samples, gen), norm, 0.0
+    if isinstance(model_path, Retrieval):
+        x0 = nearest_samples(problem, model_path.norm, model_path.index, p[None], n_samples)[0]
+        return x0, model_path.norm, 0.0
     loaded = (
         model_path
         if isinstance(model_path, LoadedModel)
@@ -292,8 +318,8 @@ def _candidates(problem: Problem, p, model_path, n_samples: int, seed: int, samp
     return x0, loaded.norm, load_s
 
 
-def _refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjection):
-    """The candidates' terminal projection (a ProjectionResult), or None without one (steps == 0)."""
+def refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjection):
+    """The candidates' terminal projection (a ProjectionResult; x0 physical [k, D], p [P]), or None (steps == 0)."""
     if projection.steps == 0:
         return None
     return project(
@@ -304,30 +330,35 @@ def _refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProject
         steps=projection.steps,
         lr=projection.lr,
         precision=projection.precision,
+        stall_window=projection.stall_window,
+        stall_ratio=projection.stall_ratio,
     )
 
 
-def _solves(problem: Problem, p, x0, workers: int, t0: float) -> list[tuple[float, object]]:
-    """A solve from each candidate: [(wall seconds since t0 when it finished, its result)], in finishing order."""
-    found: list[tuple[float, object]] = []
+def solve_candidates(pool: SolverPool, spec: SolverSpec, p, x0, t0: float) -> list[tuple[float, int, object]]:
+    """A solve from each candidate (x0 physical [k, D], p [P]) in a pool built beforehand, with solver `spec`.
+
+    Returns:
+        [(wall seconds since t0 when it finished, the candidate's index, its SolveResult)], in finishing order.
+    """
+    return pool.solve([(spec, p, x) for x in x0], t0)
+
+
+def _solves(problem: Problem, p, x0, workers: int, t0: float, pool=None) -> list[tuple[float, object]]:
+    """solve_online's solves: [(wall seconds since t0 when a solve finished, its result)], in finishing order."""
+    if pool is not None:
+        return [(when, r) for when, _, r in solve_candidates(pool, pool.specs[0], p, x0, t0)]
     if workers == 1:
-        solver = problem.build_solver()
+        solver, found = problem.build_solver(), []
         for x in x0:
             r = solver.solve(p, x)
             found.append((time.perf_counter() - t0, r))
         return found
-    spec = SolverSpec.for_problem(problem)
-    with ProcessPoolExecutor(
-        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=((spec,),)
-    ) as pool:
-        futures = {pool.submit(_solve_chunk, [(spec, p, x)]) for x in x0}
-        while futures:
-            done, futures = wait(futures, return_when=FIRST_COMPLETED)
-            found += [(time.perf_counter() - t0, f.result()[0]) for f in done]
-    return found
+    with SolverPool([SolverSpec.for_problem(problem)], workers=workers, warm_up=False) as pool:
+        return [(when, r) for when, _, r in solve_candidates(pool, pool.specs[0], p, x0, t0)]
 
 
-def _distinct_optima(problem: Problem, p, found, dedupe_tol: float) -> tuple[list[Optimum], float | None]:
+def distinct_optima(problem: Problem, p, found, dedupe_tol: float) -> tuple[list[Optimum], float | None]:
     """The distinct feasible optima of the solves (best objective first), and when the first feasible one came."""
     optima, first = [], None
     with torch.no_grad():
@@ -348,6 +379,8 @@ def _distinct_optima(problem: Problem, p, found, dedupe_tol: float) -> tuple[lis
 
 def _before_solve(result: OnlineResult, problem: Problem, p, proj, guide: dict | None) -> None:
     """The candidates' V and feasibility before any solve, into result (with a projection or a guidance)."""
+    if proj is None and not guide:
+        return
     x0 = result.candidates
     if proj is not None:
         v = proj.violation
@@ -390,8 +423,11 @@ __all__ = [
     "OnlineResult",
     "OnlineSampling",
     "Optimum",
+    "Retrieval",
+    "UniformGuesses",
     "get_problem",
     "make_params",
     "plot_result",
+    "solve_candidates",
     "solve_online",
 ]

@@ -13,7 +13,7 @@ ROLES = {
     "val": "decides: every probe, sweep and recipe choice",
     "test": "confirms: read only by the reporting stages",
 }
-REPORTING_STAGES = ("sample", "project", "evaluate", "warmstart", "report")
+REPORTING_STAGES = ("sample", "project", "evaluate", "warmstart", "time_to_solution", "report")
 EVAL_SPLITS = ("val", "test")
 
 

@@ -1,0 +1,163 @@
+"""Table 3, time to solution: the timing and gap bookkeeping, the persistent solver pool, one tiny real run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from trajdiff.online import OnlineProjection, OnlineSampling, UniformGuesses, make_params, solve_online
+from trajdiff.problems import get_problem
+from trajdiff.solve import SolverSpec, solve_many
+from trajdiff.solver_pool import SolverPool
+from trajdiff.time_to_solution import (
+    ArmRun,
+    boot_medians,
+    per_run,
+    plot_curves,
+    run_metrics,
+    run_table,
+    summarise,
+    with_gaps,
+)
+
+INF = np.inf
+OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
+
+
+def test_run_metrics_by_hand():
+    # solves in submission order; by end time: 10 ms infeasible, 30 ms gap 5 %, 40 ms gap 0.8 %, 60 ms gap 0
+    t = np.array([0.030, 0.010, 0.060, 0.040])
+    gap = np.array([0.05, INF, 0.0, 0.008])
+    m = run_metrics(t, gap)
+    assert m == {"t_first_feasible_s": 0.030, "t_within_1pct_s": 0.040, "gap_at_20ms": INF, "gap_at_50ms": 0.008}
+    # a solve ending exactly at the budget counts; NaN gaps are infeasible too
+    m = run_metrics(np.array([0.02, 0.05]), np.array([0.2, np.nan]))
+    assert m == {"t_first_feasible_s": 0.02, "t_within_1pct_s": INF, "gap_at_20ms": 0.2, "gap_at_50ms": 0.2}
+    none = run_metrics(np.array([0.001, 0.002]), np.array([INF, INF]))
+    assert all(v == INF for v in none.values())
+
+
+def _events(rows) -> pd.DataFrame:
+    cols = ["problem_id", "arm", "model_seed", "t_end_s", "feasible", "objective"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def test_gaps_take_the_best_of_the_data_and_of_every_arm():
+    ev = _events(
+        [
+            (1, "uniform", 0, 0.01, True, 10.5),
+            (1, "constrained", 0, 0.02, True, 9.9),  # beats the data generator's 10.0
+            (1, "constrained", 0, 0.03, False, np.nan),
+            (2, "uniform", 0, 0.01, True, 4.0),  # the data's 3.0 stays the best
+        ]
+    )
+    out = with_gaps(ev, pd.Series({1: 10.0, 2: 3.0}))
+    np.testing.assert_allclose(out.best_known, [9.9, 9.9, 9.9, 3.0])
+    np.testing.assert_allclose(out.gap, [0.6 / 9.9, 0.0, INF, 1.0 / 3.0])
+
+
+def test_summary_medians_best_arms_and_ratio_by_hand():
+    rows = []
+    # constrained (2 seeds): within 1 % at 10 ms on every instance; uniform (1 seed): at 20, 40, 60 ms
+    for pid in (1, 2, 3):
+        for seed in (0, 1):
+            rows.append((pid, "constrained", seed, 0.010, True, 1.0))
+        rows.append((pid, "uniform", 0, 0.020 * (2 * pid - 1), True, 1.0))
+        rows.append((pid, "uniform", 0, 0.005, True, 1.5))  # feasible first, 50 % gap
+    ev = with_gaps(_events(rows), pd.Series({1: 1.0, 2: 1.0, 3: 1.0}))
+    runs = per_run(ev)
+    assert len(runs) == 9
+    head, curves = summarise(ev, n_boot=200, n_grid=8)
+    assert head["constrained"] == {
+        "t_first_feasible_s": 0.010,
+        "t_within_1pct_s": 0.010,
+        "gap_at_20ms": 0.0,
+        "gap_at_50ms": 0.0,
+    }
+    u = head["uniform"]
+    assert u["t_first_feasible_s"] == 0.005 and u["t_within_1pct_s"] == pytest.approx(0.060)  # median of 20, 60, 100
+    assert u["gap_at_20ms"] == u["gap_at_50ms"] == 0.5  # the optimum by then on instance 1 only: (0, 0.5, 0.5)
+    assert (head["best_learned"], head["best_baseline"]) == ("constrained", "uniform")
+    ratio = head["ratio_within_1pct"]
+    assert ratio["estimate"] == pytest.approx(0.010 / 0.060)
+    assert ratio["lo"] <= ratio["estimate"] <= ratio["hi"] and ratio["hi"] <= 0.5
+    assert curves["t_s"].shape == (8,) and curves["constrained"]["median"][0] == INF  # nothing ended by 1 ms
+    assert curves["constrained"]["median"][-1] == 0.0
+
+
+def test_gap_at_a_budget_is_the_median_over_instances():
+    rows = []
+    for pid, t_best in ((1, 0.010), (2, 0.030), (3, 0.060)):  # the optimum found by 20 ms on one instance only
+        rows += [(pid, "uniform", 0, 0.005, True, 1.5), (pid, "uniform", 0, t_best, True, 1.0)]
+    head, _ = summarise(with_gaps(_events(rows), pd.Series(dtype=float)), n_boot=50, n_grid=4)
+    assert head["uniform"]["gap_at_20ms"] == pytest.approx(0.5)  # gaps (0, 0.5, 0.5)
+    assert head["uniform"]["gap_at_50ms"] == 0.0  # gaps (0, 0, 0.5)
+    assert head["best_learned"] is None and head["ratio_within_1pct"] == {"estimate": None, "lo": None, "hi": None}
+
+
+def test_boot_medians_pool_the_drawn_seeds_at_the_drawn_instances():
+    m = np.arange(6, dtype=float).reshape(2, 3, 1)  # seeds x instances
+    idx_s = np.array([[0, 0], [1, 1], [0, 1]])
+    idx_p = np.array([[0, 1, 2], [2, 2, 2], [0, 0, 1]])
+    np.testing.assert_allclose(boot_medians(m, idx_s, idx_p)[:, 0], [1.0, 5.0, 2.0])
+
+
+@pytest.fixture(scope="module")
+def tabletop20():
+    problem = get_problem("tabletop", n_steps=20)
+    ids, p = problem.sample_instances(2, 4_321)
+    return problem, ids, p
+
+
+def test_the_pool_solves_as_in_this_process(tabletop20):
+    problem, _, p = tabletop20
+    spec = SolverSpec.for_problem(problem)
+    x0 = problem.normaliser().x_from_unit(np.random.default_rng(0).uniform(-1, 1, (3, problem.x_dim)))
+    tasks = [(spec, p[i % 2], x) for i, x in enumerate(x0)]
+    ref = solve_many(spec, np.stack([t[1] for t in tasks]), x0, workers=1, progress=False)
+    with SolverPool([spec], workers=1) as here, SolverPool([spec], workers=2) as pool:
+        for got in (here.solve(tasks, 0.0), pool.solve(tasks, 0.0), pool.solve(tasks, 0.0)):  # the pool is reused
+            assert sorted(i for _, i, _ in got) == [0, 1, 2]
+            assert [w for w, _, _ in got] == sorted(w for w, _, _ in got)  # finishing order
+            for _, i, r in got:
+                assert r.success == ref[i].success and r.iterations == ref[i].iterations
+                np.testing.assert_allclose(r.x, ref[i].x, rtol=1e-9, atol=1e-12)
+
+
+def test_solve_online_with_a_pool_finds_what_it_finds_without():
+    problem = get_problem("tabletop")
+    p = make_params(problem, goal=[9, 9], obstacles=OBSTACLES)
+    plain = solve_online(problem, p, model_path=None, n_samples=3, seed=1)
+    with SolverPool([SolverSpec.for_problem(problem)]) as pool:
+        pooled = solve_online(problem, p, model_path=None, n_samples=3, seed=1, pool=pool)
+    np.testing.assert_array_equal(plain.candidates, pooled.candidates)
+    assert pooled.n_converged == plain.n_converged
+    np.testing.assert_allclose([o.objective for o in pooled.optima], [o.objective for o in plain.optima], rtol=1e-8)
+
+
+def test_a_tiny_real_table(tabletop20, tmp_path):
+    problem, ids, p = tabletop20
+    spec, uniform = SolverSpec.for_problem(problem), UniformGuesses(problem.normaliser())
+    arms = {
+        "uniform": ArmRun("uniform", {0: uniform}, OnlineSampling(), OnlineProjection(), spec),
+        "uniform_proj": ArmRun("uniform_proj", {0: uniform}, OnlineSampling(), OnlineProjection(steps=50), spec),
+    }
+    with SolverPool([spec]) as pool:
+        ev = run_table(problem, pool, arms, ids, p, k=2, order_seed=3)
+    assert len(ev) == 2 * 2 * 2 and set(ev.arm) == set(arms)
+    assert sorted(ev.run_order.unique()) == [0, 1, 2, 3]
+    assert (ev.groupby("run_order").problem_id.nunique() == 1).all()  # one instance at a time
+    assert list(ev.drop_duplicates("run_order").problem_id) == [ids[0], ids[0], ids[1], ids[1]]
+    assert (ev.sample_s <= ev.ready_s).all() and (ev.ready_s < ev.t_end_s).all()
+    raw = ev[ev.arm == "uniform"]
+    assert (raw.ready_s - raw.sample_s < 0.01).all()  # no projection in the raw arm
+    assert ev.feasible.any() and (ev.objective.notna() == ev.feasible).all()
+    ev = with_gaps(ev, pd.Series(dtype=float))
+    assert (ev.gap[ev.feasible] >= 0).all() and ev.gap[ev.feasible].min() == 0.0
+    head, curves = summarise(ev, n_boot=100)
+    for arm in arms:
+        h = head[arm]
+        assert h["t_first_feasible_s"] is None or h["t_first_feasible_s"] <= (h["t_within_1pct_s"] or np.inf)
+    assert head["best_baseline"] in arms and head["best_learned"] is None
+    assert plot_curves(curves, tmp_path / "t3.png").stat().st_size > 0
