@@ -281,7 +281,10 @@ stages:
         - runtime
       outs:
         - tables/test/${item}/time_to_solution.parquet   # one row per solve: its end time from the instance's arrival
-        - plots/time_to_solution/${item}.png             # the anytime curves
+        - tables/test/${item}/time_to_solution.json:     # Table 3 of this problem (the report's input)
+            cache: false
+        - plots/time_to_solution/${item}.png:            # the anytime curves, in git (the report links them)
+            cache: false
       metrics:
         - metrics/headline/time_to_solution_${item}.json:
             cache: false
@@ -322,6 +325,8 @@ stages:
       - stages/report.py
       - src/trajdiff/arms.py
       - src/trajdiff/report.py
+      - src/trajdiff/report_table3.py   # Table 3, from tables/test/<problem>/time_to_solution.json
+      - src/trajdiff/time_to_solution.py
       - src/trajdiff/headline.py    # the headline block of reports/report.md
       - src/trajdiff/report_sampling.py
       - src/trajdiff/figures.py

@@ -4,13 +4,14 @@ import argparse
 from pathlib import Path
 
 import pyarrow as pa
+import torch
 
 from trajdiff.arms import get_arm, present, root
 from trajdiff.generate import load_split
 from trajdiff.io import problem_columns, read_parquet, write_json, write_parquet
 from trajdiff.machine import machine_tags
 from trajdiff.models import load_normaliser
-from trajdiff.runtime import load_params, problem_from, run_stage, set_threads, setup_logging
+from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.sampler import retrieval_index
 from trajdiff.solver_pool import SolverPool
 from trajdiff.splits import evaluation_problems
@@ -28,7 +29,7 @@ def main() -> None:
     args = ap.parse_args()
     params = load_params()
     problem, tp = problem_from(params, args.problem), params.time_to_solution[args.problem]
-    set_threads(params.runtime.threads)
+    torch.set_num_threads(params.runtime.threads)  # the sampling's; the solver processes keep one OpenMP thread
     data = Path("data") / args.problem
     arms = [a for a in present(params.variants) if tp.arms is None or a in tp.arms]
     # every input read and checked before the solver processes start and before any output
@@ -64,13 +65,15 @@ def main() -> None:
                 problem, pool, ready, ids, p, k=tp.k, order_seed=tp.order_seed, sampling_seed=params.sampling.seed
             )
         events = with_gaps(events, reference)
-        write_parquet(
-            pa.Table.from_pandas(events, preserve_index=False),
-            Path("tables") / SPLIT / args.problem / "time_to_solution.parquet",
-        )
+        tables = Path("tables") / SPLIT / args.problem
+        write_parquet(pa.Table.from_pandas(events, preserve_index=False), tables / "time_to_solution.parquet")
         head, curves = summarise(events, n_boot=params.evaluate.bootstrap, seed=params.evaluate.seed)
         head.update(k=tp.k, n_problems=int(len(ids)), workers=params.solver.workers, machine=machine_tags())
-        write_json({args.problem: head}, Path("metrics/headline") / f"time_to_solution_{args.problem}.json")
+        for path in (
+            Path("metrics/headline") / f"time_to_solution_{args.problem}.json",
+            tables / "time_to_solution.json",
+        ):
+            write_json({args.problem: head}, path)
         plot_curves(curves, Path("plots/time_to_solution") / f"{args.problem}.png", title=f"{args.problem}: k = {tp.k}")
         run.log_metrics(
             {

@@ -18,7 +18,6 @@ CACHED = [
     "tables/val/twocar/violation_cdf.png",
     "tables/test/twocar/warmstart.parquet",
     "tables/test/twocar/time_to_solution.parquet",
-    "plots/time_to_solution/tabletop.png",
     "checkpoints/tabletop/vanilla-0.pt",
 ]
 GIT_TRACKED = [
@@ -34,6 +33,8 @@ GIT_TRACKED = [
     "reports/figures/gt_curves.png",
     "metrics/generate/twocar_timings.parquet",
     "metrics/headline/time_to_solution_tabletop.json",
+    "tables/test/twocar/time_to_solution.json",
+    "plots/time_to_solution/tabletop.png",
     "dvc.lock",
 ]
 

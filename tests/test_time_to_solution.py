@@ -161,3 +161,29 @@ def test_a_tiny_real_table(tabletop20, tmp_path):
         assert h["t_first_feasible_s"] is None or h["t_first_feasible_s"] <= (h["t_within_1pct_s"] or np.inf)
     assert head["best_baseline"] in arms and head["best_learned"] is None
     assert plot_curves(curves, tmp_path / "t3.png").stat().st_size > 0
+
+
+def test_the_report_shows_table3_only_where_the_stage_ran(tmp_path):
+    from trajdiff.io import write_json
+    from trajdiff.report_table3 import table3_section
+
+    assert table3_section(["tabletop"], root=tmp_path) == []
+    arm = {"t_first_feasible_s": 0.012, "t_within_1pct_s": 0.0305, "gap_at_20ms": None, "gap_at_50ms": 0.004}
+    head = {
+        "constrained": arm,
+        "uniform": {**arm, "t_within_1pct_s": None},
+        "best_learned": "constrained",
+        "best_baseline": "uniform",
+        "ratio_within_1pct": {"estimate": 0.5, "lo": 0.25, "hi": 0.75},
+        "k": 4,
+        "n_problems": 100,
+        "workers": 2,
+        "machine": {"machine.cpu": "X", "machine.isa": "AMX", "machine.cores": "2"},
+    }
+    write_json({"twocar": head}, tmp_path / "tables/test/twocar/time_to_solution.json")
+    text = "\n".join(table3_section(["tabletop", "twocar"], root=tmp_path))
+    assert "| twocar | constrained | 12.0 | 30.5 | ∞ | 0.40 % |" in text
+    assert "| twocar | uniform | 12.0 | never | ∞ | 0.40 % |" in text
+    assert "| twocar | constrained / uniform, within 1 % ms, 95 % CI | | 0.50× [0.25, 0.75] | | |" in text
+    assert "tabletop |" not in text and "k = 4" in text and "X (AMX, 2 cores)" in text
+    assert "anytime curves" not in text  # no figure file yet

@@ -9,6 +9,7 @@ from .arms import BASELINE, PRIMARY
 from .evaluate import ci_excludes_zero
 from .figures import problem_label
 from .problems import PROBLEMS
+from .report_table3 import table3_section
 
 
 def paper_table(problem: str, which: int) -> dict:
@@ -370,6 +371,7 @@ def render_markdown(
         "",
         *_table1_section(summary, problems),
         *_table2_section(summary, problems, solver),
+        *table3_section(problems),
         *_claims_section(all_claims, extra),
         *_val_section(summary, problems),
         "## Figures",

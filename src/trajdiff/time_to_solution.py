@@ -321,4 +321,13 @@ def plot_curves(curves: dict, path: Path, *, title: str = "", cap: float = 1.0) 
     return save_figure(fig, path)
 
 
-__all__ = ["ArmRun", "prepare_arms", "run_table", "with_gaps", "run_metrics", "per_run", "summarise", "plot_curves"]
+__all__ = [
+    "ArmRun",
+    "per_run",
+    "plot_curves",
+    "prepare_arms",
+    "run_metrics",
+    "run_table",
+    "summarise",
+    "with_gaps",
+]
