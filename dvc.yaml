@@ -285,9 +285,8 @@ stages:
             cache: false
         - plots/time_to_solution/${item}.png:            # the anytime curves, in git (the report links them)
             cache: false
-      metrics:
-        - metrics/headline/time_to_solution_${item}.json:
-            cache: false
+        - metrics/headline/time_to_solution_${item}.json:  # the issue's headline keys; an out, not a DVC metric:
+            cache: false                                    # its 30-odd numbers would crowd `dvc exp show`
 
   evaluate:                   # Table 1 of one split, two-level paired bootstraps
     matrix:

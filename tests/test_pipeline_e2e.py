@@ -25,6 +25,7 @@ STAGES = (
     "evaluate@tabletop-val",
     "evaluate@tabletop-test",
     "warmstart@tabletop",
+    "time_to_solution@tabletop",
     "report",
 )
 
@@ -83,6 +84,7 @@ def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
         "project",
         "evaluate",
         "warmstart",
+        "time_to_solution",
         "report",
     }
     assert all(r.info.status == "FINISHED" for r in stages)

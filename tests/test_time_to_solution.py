@@ -187,3 +187,30 @@ def test_the_report_shows_table3_only_where_the_stage_ran(tmp_path):
     assert "| twocar | constrained / uniform, within 1 % ms, 95 % CI | | 0.50× [0.25, 0.75] | | |" in text
     assert "tabletop |" not in text and "k = 4" in text and "X (AMX, 2 cores)" in text
     assert "anytime curves" not in text  # no figure file yet
+
+
+@pytest.mark.slow
+def test_the_stage_writes_table3_and_the_report_shows_it(project):
+    import json
+
+    proj = project["dir"]
+    tp = yaml_params(proj)["time_to_solution"]["tabletop"]
+    ev = pd.read_parquet(proj / "tables/test/tabletop/time_to_solution.parquet")
+    seeded = {"constrained", "constrained_proj"}
+    runs = ev.drop_duplicates(["problem_id", "arm", "model_seed"])
+    assert len(ev) == len(runs) * tp["k"] and ev.problem_id.nunique() == tp["n_problems"]
+    assert set(ev.arm) == set(tp["arms"]) and set(ev[ev.arm.isin(seeded)].model_seed) == {0}
+    assert (ev.t_end_s > ev.ready_s).all() and (ev.gap[ev.feasible] >= 0).all()
+    head = json.loads((proj / "metrics/headline/time_to_solution_tabletop.json").read_text())["tabletop"]
+    assert set(tp["arms"]) <= set(head) and {"best_learned", "best_baseline", "ratio_within_1pct"} <= set(head)
+    assert set(head["constrained"]) == {"t_first_feasible_s", "t_within_1pct_s", "gap_at_20ms", "gap_at_50ms"}
+    assert head["best_learned"] in seeded and head["best_baseline"] in set(tp["arms"]) - seeded
+    md = (proj / "reports/report.md").read_text()
+    assert "## Table 3: time to solution" in md and "(../plots/time_to_solution/tabletop.png)" in md
+    assert (proj / "plots/time_to_solution/tabletop.png").stat().st_size > 0
+
+
+def yaml_params(proj) -> dict:
+    import yaml
+
+    return yaml.safe_load((proj / "params.yaml").read_text())
