@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import atexit
-import gc
 import os
 
 import torch
@@ -24,26 +22,12 @@ def load_params(path: str = "params.yaml") -> Params:
         raise SystemExit(f"{path}: {err}") from None
 
 
-def _freeze_at_exit() -> None:
-    """At interpreter exit, move every object out of the cyclic collector's reach (gc.freeze), once per process.
-
-    A stage process holds some million long-lived objects (torch, pandas, MLflow's ORM); the full collection of
-    interpreter shutdown walks them all, 2-3 s per stage on a 2-CPU machine, only to free memory the exit frees
-    anyway. atexit handlers (MLflow's, logging's, weakref finalizers) still run, before it and after it.
-    """
-    if not getattr(_freeze_at_exit, "registered", False):
-        atexit.register(gc.freeze)
-        _freeze_at_exit.registered = True
-
-
 def run_stage(main) -> None:
     """Run a stage script's main(): a bad input file stops it with the message only (exit code 1), no traceback.
 
-    The process's exit skips the final full garbage collection (_freeze_at_exit).
     Args:
         main: the stage's main function; it raises io.InputError (e.g. DataError) or ParamsError naming the file.
     """
-    _freeze_at_exit()
     try:
         main()
     except (InputError, ParamsError) as err:
