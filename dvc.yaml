@@ -261,7 +261,7 @@ stages:
         - models/${item}
       params:
         - time_to_solution.${item}
-        - warmstart.${item}.solvers
+        - warmstart.${item}            # its solvers (arm -> solver.settings entry); not always written out
         - solver
         - sampling.guidance.${item}
         - sampling.violation_guidance.${item}

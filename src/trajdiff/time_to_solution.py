@@ -59,18 +59,17 @@ def prepare_arms(
             normaliser; index: sampler.retrieval_index of the train split (None without a retrieval arm);
             model_dir: models/<problem> (<arm>-<seed>.pt); k: candidates per instance (the sampling batch).
     """
-    from .sampler import sampling_precision
+    from .sampler import check_retrieval, sampling_precision
 
     s, name = params.sampling, problem.name
     proj = params.projection.for_problem(name)
     out, loaded = {}, {}  # loaded: model file -> (LoadedModel, its resolved precision), one load per file
     for arm in ordered(names):
-        raw, guide = root(arm), None
-        chain = [arm]
+        raw, chain = root(arm), [arm]
         while get_arm(chain[-1]).base:
             chain.append(get_arm(chain[-1]).base)
-        if any(get_arm(a).source == "guided" for a in chain):
-            guide = params.sampling.violation_guidance[name].model_dump()
+        guided = any(get_arm(a).source == "guided" for a in chain)
+        guide = params.sampling.violation_guidance[name].model_dump() if guided else None
         projection = OnlineProjection(
             steps=proj.steps if get_arm(arm).source == "refine" else 0,
             lr=proj.lr,
@@ -91,6 +90,7 @@ def prepare_arms(
             precision = loaded[model_dir / f"{raw}-{params.seeds[0]}.pt"][1]
             sampling = OnlineSampling(s.guidance[name], s.sampler, s.ddim_steps, s.use_ema, precision, guide)
         elif source == "retrieval":
+            check_retrieval(problem, index, k)  # k neighbours exist: refused here, not inside an instance's clock
             sources = {0: Retrieval(index, norm)}
         else:
             sources = {0: UniformGuesses(norm)}
