@@ -37,8 +37,8 @@ NEAR = 0.01  # relative gap of a near-best solve
 MARGIN = 0.10  # a setting replaces IPOPT defaults only when its s_per_near_best is this much lower (timing noise)
 
 
-def candidates(params, problem, norm, arm: str, p: np.ndarray, k: int) -> np.ndarray:
-    """k candidates per val problem, [n * k, D] physical, problem-major."""
+def candidates(params, problem, norm, arm: str, ids: np.ndarray, p: np.ndarray, k: int) -> np.ndarray:
+    """k candidates per val problem (ids [n], p [n, P]), [n * k, D] physical, problem-major."""
     n = len(p)
     if arm in ("uniform", "uniform_proj"):
         x = uniform_samples(problem, norm, n, k, noise_stream(params.sampling.seed, 0, "val"))
@@ -48,10 +48,23 @@ def candidates(params, problem, norm, arm: str, p: np.ndarray, k: int) -> np.nda
         res = project(problem, norm, x, np.repeat(p, k, 0), steps=proj.steps, lr=proj.lr, precision=proj.precision)
         return res.x
     df = pd.read_parquet(Path("samples/val") / problem.name / f"{arm}.parquet")
-    df = df[(df.problem_id < n) & (df.sample_idx < k)].sort_values(["problem_id", "sample_idx"])
+    if "model_seed" in df and df.model_seed.nunique() > 1:  # a baseline's file: one identical block per seed
+        df = df[df.model_seed == df.model_seed.min()]
+    df = df[df.problem_id.isin(ids) & (df.sample_idx < k)].sort_values(["problem_id", "sample_idx"])
     if len(df) != n * k:
         raise SystemExit(f"{arm}: samples/val/{problem.name}/{arm}.parquet has {len(df)} of {n * k} candidates")
     return np.stack(df.x.to_numpy())
+
+
+def generator_best(problem, ids: np.ndarray) -> dict[int, float]:
+    """The data generator's best feasible objective of those val problems it solved (data/<problem>), else {}."""
+    path = Path("data") / problem.name / "attempts.parquet"
+    if not path.exists():
+        return {}
+    from trajdiff.warmstart import best_known
+
+    best = best_known(pd.read_parquet(path))
+    return {int(i): float(best[i]) for i in ids if i in best.index}
 
 
 def normaliser_of(problem):
@@ -88,11 +101,11 @@ def main() -> None:
             problem, method=s.method, max_iter=max_iter, options=s.options, fallback=s.fallback
         )
         check_spec(specs[name], f"solver.settings.{name}")
-    _, p = evaluation_problems(
+    ids, p = evaluation_problems(
         problem, None, "val", args.n_problems, data_seed=params.generate[args.problem].seed, user="solver_menu"
     )
     norm = normaliser_of(problem)
-    cand = {arm: candidates(params, problem, norm, arm, p, args.k) for arm in args.arms}
+    cand = {arm: candidates(params, problem, norm, arm, ids, p, args.k) for arm in args.arms}
     rows = [(a, s, i) for a in args.arms for s in settings for i in range(len(p) * args.k)]
     order = np.random.default_rng(args.seed).permutation(len(rows))
     tasks = [rows[j] for j in order]
@@ -121,6 +134,9 @@ def main() -> None:
         }
     )
     best = df[df.converged].groupby("problem").objective.min()
+    for i, ref in generator_best(problem, ids).items():  # the generator's random starts count as found too
+        j = int(np.flatnonzero(ids == i)[0])
+        best[j] = min(best.get(j, np.inf), ref)
     df["near"] = df.converged & (df.objective <= df.problem.map(best) * (1 + NEAR))
     machine = {"cpu": cpu_info()["cpu"], "isa": isa_level(), "workers": args.workers}
     summary = []

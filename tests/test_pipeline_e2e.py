@@ -36,7 +36,8 @@ def test_dvc_repro_runs_every_stage(project):
         assert f"Running stage '{stage}'" in project["log"]
     proj = project["dir"]
     summary = json.loads((proj / "reports/summary.json").read_text())
-    every_arm = ("constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj")
+    every_arm = ("constrained", "vanilla", "uniform", "nearest")
+    every_arm += tuple(f"{a}_proj" for a in every_arm)
     guided_arms = ("constrained_guided", "vanilla_guided", "constrained_guided_proj", "vanilla_guided_proj")
     for method in every_arm + guided_arms:
         t1 = summary["tabletop"][method]["table1"]
