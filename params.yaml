@@ -105,6 +105,7 @@ warmstart:
     order_seed: 0
     arms: &id001 [constrained, vanilla, uniform, nearest, constrained_proj, vanilla_proj, uniform_proj,
       nearest_proj]
+    solvers: {constrained_proj: ipopt_mu3, uniform_proj: ipopt_mu3, nearest_proj: ipopt_mu3}
   twocar:
     n_problems: 100
     n_samples: 10

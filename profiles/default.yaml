@@ -114,8 +114,9 @@ evaluate: {bootstrap: 2000, seed: 0, candidates_k: [1, 5, 10]}
 warmstart:                    # Table 2: test problems x samples per seed, all methods' solves interleaved
   # arms: the paper's three and the projection's 2 x 2 design (docs/decisions.md#table-2-arms)
   tabletop: {n_problems: 100, n_samples: 10, order_seed: 0, arms: &table2_arms [constrained, vanilla, uniform, nearest,
-      constrained_proj, vanilla_proj, uniform_proj, nearest_proj]}
-  twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}
+      constrained_proj, vanilla_proj, uniform_proj, nearest_proj],
+    solvers: {constrained_proj: ipopt_mu3, uniform_proj: ipopt_mu3, nearest_proj: ipopt_mu3}}  # decisions.md#solver-menu
+  twocar: {n_problems: 100, n_samples: 10, order_seed: 0, arms: *table2_arms}   # solvers: all IPOPT defaults
 
 time_to_solution:             # Table 3 (spec 6b): one test instance at a time, k candidates drawn for it alone, solved
   # on solver.workers processes built once; each arm's solver is warmstart.<problem>.solvers'
