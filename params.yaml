@@ -116,9 +116,13 @@ time_to_solution:
     n_problems: 100
     k: 4
     order_seed: 0
+    sampler: ddim
+    steps: 5
     arms: &id002 [constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]
   twocar:
     n_problems: 100
     k: 4
     order_seed: 0
+    sampler: ddim
+    steps: 5
     arms: *id002

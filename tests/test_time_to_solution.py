@@ -214,3 +214,30 @@ def yaml_params(proj) -> dict:
     import yaml
 
     return yaml.safe_load((proj / "params.yaml").read_text())
+
+
+def test_table3_samples_with_its_own_sampler_and_refuses_guided_arms_without_ddpm(tabletop20):
+    from trajdiff.config import ParamsError, render_profile, validate
+    from trajdiff.time_to_solution import prepare_arms
+
+    raw = render_profile("default")
+    raw["time_to_solution"]["tabletop"].update(sampler="dpmpp2m", steps=7, arms=["uniform", "uniform_proj"])
+    params = validate(raw)
+    problem = tabletop20[0]
+    spec = SolverSpec.for_problem(problem)
+    ready = prepare_arms(
+        problem,
+        params,
+        ["uniform"],
+        {"uniform": ("ipopt", spec)},
+        norm=problem.normaliser(),
+        index=None,
+        model_dir=None,  # no model arm: nothing is loaded
+        k=2,
+    )
+    assert (ready["uniform"].sampling.sampler, ready["uniform"].sampling.ddim_steps) == ("dpmpp2m", 7)
+    raw["time_to_solution"]["tabletop"].update(arms=["constrained_guided"])
+    with pytest.raises(ParamsError, match=r"time_to_solution.tabletop: the guided arms \['constrained_guided'\]"):
+        validate(raw)
+    raw["time_to_solution"]["tabletop"].update(sampler="ddpm")
+    validate(raw)  # the guided arms sample with DDPM

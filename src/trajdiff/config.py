@@ -128,6 +128,10 @@ class TimeToSolutionParams(_Strict):
     k: int = Field(ge=1, description="candidates per instance, drawn for that instance alone (batch = k)")
     order_seed: int = Field(ge=0, description="seed of the per-instance order of the arms' runs")
     arms: list[str] | None = Field(default=None, description="the arms of Table 3 (those the run has); None: every arm")
+    sampler: Literal["ddpm", "ddim", "dpmpp2m"] | None = Field(
+        default=None, description="the learned arms' sampler in Table 3; None: sampling.sampler"
+    )
+    steps: int | None = Field(default=None, ge=1, description="its steps (ddim, dpmpp2m); None: sampling.ddim_steps")
 
 
 # ---- shared sections ----------------------------------------------------------------------
@@ -422,6 +426,10 @@ class Params(_Strict):
             unknown = [a for a in tts.arms or [] if a not in ARMS]
             if unknown:
                 raise ValueError(f"time_to_solution.{p}.arms: {unknown} are not registered arms ({list(ARMS)})")
+            if (tts.sampler or self.sampling.sampler) != "ddpm":
+                guided = [a for a in tts.arms or present(self.variants) if _guided(a)]
+                if guided:
+                    raise ValueError(f"time_to_solution.{p}: the guided arms {guided} need the ddpm sampler")
         return self
 
     def _unique_lists(self) -> None:
@@ -502,6 +510,15 @@ class Params(_Strict):
                 raise ValueError(f"warmstart.{p}.n_problems exceeds sample_sizes.{p}.n_test_problems")
             if self.warmstart[p].n_samples > self.sample_sizes[p].n_samples:
                 raise ValueError(f"warmstart.{p}.n_samples exceeds sample_sizes.{p}.n_samples")
+
+
+def _guided(name: str) -> bool:
+    """The arm, or an arm it starts from, samples with violation guidance (the ddpm sampler only)."""
+    while name:
+        if ARMS[name].source == "guided":
+            return True
+        name = ARMS[name].base
+    return False
 
 
 def _format_error(err: ValidationError, model: type[BaseModel]) -> str:

@@ -61,7 +61,12 @@ def prepare_arms(
     """
     from .sampler import check_retrieval, sampling_precision
 
-    s, name = params.sampling, problem.name
+    name = problem.name
+    tp = params.time_to_solution.get(name)  # its sampler and steps override the sampling section's
+    sampler, steps = (tp.sampler, tp.steps) if tp else (None, None)
+    s = params.sampling.model_copy(
+        update={"sampler": sampler or params.sampling.sampler, "ddim_steps": steps or params.sampling.ddim_steps}
+    )
     proj = params.projection.for_problem(name)
     out, loaded = {}, {}  # loaded: model file -> (LoadedModel, its resolved precision), one load per file
     for arm in ordered(names):
