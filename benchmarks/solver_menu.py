@@ -30,8 +30,9 @@ from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.projection import project
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import noise_stream, uniform_samples
-from trajdiff.solve import SolverSpec, check_spec, solve_many
+from trajdiff.solve import solve_many
 from trajdiff.splits import evaluation_problems
+from trajdiff.warmstart import menu_specs
 
 NEAR = 0.01  # relative gap of a near-best solve
 MARGIN = 0.10  # a setting replaces IPOPT defaults only when its s_per_near_best is this much lower (timing noise)
@@ -94,13 +95,7 @@ def main() -> None:
     problem = problem_from(params, args.problem)
     settings = args.settings or list(params.solver.settings)
     max_iter = params.generate[args.problem].max_iter
-    specs = {}
-    for name in settings:
-        s = params.solver.settings[name]
-        specs[name] = SolverSpec.for_problem(
-            problem, method=s.method, max_iter=max_iter, options=s.options, fallback=s.fallback
-        )
-        check_spec(specs[name], f"solver.settings.{name}")
+    specs = menu_specs(problem, params.solver, settings, max_iter=max_iter)
     ids, p = evaluation_problems(
         problem, None, "val", args.n_problems, data_seed=params.generate[args.problem].seed, user="solver_menu"
     )

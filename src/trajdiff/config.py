@@ -162,11 +162,6 @@ class SolverParams(_Strict):
             raise ValueError(f"solver.settings needs an entry {DEFAULT_SOLVER!r} (the arms not named in solvers)")
         return self
 
-    def setting_of(self, arm: str, chosen: dict[str, str]) -> tuple[str, SolverSetting]:
-        """The (name, setting) that warmstart's `chosen` (arm -> name) gives an arm."""
-        name = chosen.get(arm, DEFAULT_SOLVER)
-        return name, self.settings[name]
-
 
 class GTParams(_Strict):
     n_points: int = Field(ge=1)

@@ -34,26 +34,32 @@ def best_known(attempts: pd.DataFrame) -> pd.Series:
     return ok.groupby("problem_id").objective.min()
 
 
+def menu_specs(problem: Problem, solver: SolverParams, names, *, max_iter: int) -> dict[str, SolverSpec]:
+    """The SolverSpec of each named solver.settings entry, each built once here first.
+
+    Raises:
+        ValueError: a setting CasADi cannot build, naming solver.settings.<name> (before any solve).
+    """
+    specs = {}
+    for name in dict.fromkeys(names):
+        setting = solver.settings[name]
+        specs[name] = SolverSpec.for_problem(
+            problem, method=setting.method, max_iter=max_iter, options=setting.options, fallback=setting.fallback
+        )
+        check_spec(specs[name], f"solver.settings.{name}")
+    return specs
+
+
 def arm_solvers(problem: Problem, solver: SolverParams, chosen: dict[str, str], arms, *, max_iter: int):
-    """Each arm's (setting name, SolverSpec) from the solver menu, every distinct one built once here first.
+    """Each arm's (setting name, SolverSpec) from the solver menu (menu_specs).
 
     Args:
         solver: params solver (its settings menu); chosen: warmstart.<problem>.solvers (arm -> setting name);
         arms: the arms of the table; max_iter: the solver's iteration limit (the data generator's).
-    Raises:
-        ValueError: a setting CasADi cannot build, naming solver.settings.<name> (before any solve).
     """
-    out, checked = {}, set()
-    for arm in arms:
-        name, setting = solver.setting_of(arm, chosen)
-        spec = SolverSpec.for_problem(
-            problem, method=setting.method, max_iter=max_iter, options=setting.options, fallback=setting.fallback
-        )
-        if spec not in checked:
-            check_spec(spec, f"solver.settings.{name}")
-            checked.add(spec)
-        out[arm] = (name, spec)
-    return out
+    names = {arm: chosen.get(arm, DEFAULT_SOLVER) for arm in arms}
+    specs = menu_specs(problem, solver, names.values(), max_iter=max_iter)
+    return {arm: (name, specs[name]) for arm, name in names.items()}
 
 
 def warm_start(
