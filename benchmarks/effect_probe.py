@@ -5,8 +5,14 @@ samples the first n *val* problems with the params' sampler, and prints Table 1 
 It is for choosing a recipe before a full `dvc exp run`; its numbers are not the pipeline's results.
 A probe decides, so it never reads the test problems (spec §6): `--split test` is refused.
 
+A variant with a constraint term (the paper's, or constrained_x0's x0-estimate term, whose options default to
+X0TermParams' when params have no loss.constrained_x0) takes the overrides of its kind (--lam / --mu-mode, --x0-lam
+/ --x0-weight; --k-max for both) and reports its term's diagnostics per diffusion-step bucket (diffusion.diagnostics,
+means over the last quarter of training): V/mu_GT, mu_GT and the term's gradient norm over L_diff's.
+
     .venv/bin/python benchmarks/effect_probe.py --problem tabletop --epochs 220 --lr-schedule cosine \
         --variants vanilla constrained --seeds 0 --n-problems 100 --threads 1
+    .venv/bin/python benchmarks/effect_probe.py --problem twocar --variants constrained_x0 --x0-lam 3e-3 --k-max 50
 """
 
 import argparse
@@ -18,6 +24,9 @@ import pandas as pd
 import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
+from trajdiff.arms import get_arm
+from trajdiff.config import X0TermParams
+from trajdiff.diffusion.diagnostics import bucket_labels
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.train import TrainData
 from trajdiff.evaluate import violation_stats
@@ -40,6 +49,9 @@ def main() -> None:
     ap.add_argument("--warmup-steps", type=int)
     ap.add_argument("--lam", type=float)
     ap.add_argument("--mu-mode", choices=["curve", "per_sample"])
+    ap.add_argument("--k-max", type=int, help="the constraint term only on 0-based steps t <= K (either term)")
+    ap.add_argument("--x0-lam", type=float, help="lambda of constrained_x0's x0-estimate term")
+    ap.add_argument("--x0-weight", choices=["alpha_bar", "snr", "none"], help="w(k) of the x0-estimate term")
     ap.add_argument("--width", type=int, help="ResMLP width")
     ap.add_argument("--denoiser", choices=["mlp", "unet"])
     ap.add_argument("--base-width", type=int, help="U-Net base width")
@@ -63,7 +75,7 @@ def main() -> None:
         raise SystemExit(f"effect_probe: {err}") from None
     params = load_params()
     set_threads(args.threads)
-    tp, mp, lp = params.train.for_problem(args.problem), params.model, params.loss_term("constrained")
+    tp, mp = params.train.for_problem(args.problem), params.model
     tp = tp.model_copy(
         update={
             k: v
@@ -85,7 +97,6 @@ def main() -> None:
             if v is not None
         }
     )
-    lp = lp.model_copy(update={k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode).items() if v is not None})
     problem = problem_from(params, args.problem)
     data = Path("data") / args.problem
     norm = load_normaliser(data)
@@ -105,7 +116,7 @@ def main() -> None:
     schedule = DDPMSchedule(n_steps=mp.diffusion_steps)
     for seed in args.seeds:
         for variant in args.variants:
-            term = lp if params.loss_term(variant) is not None else None  # the arm's term, with the overrides
+            term = variant_term(params, variant, args)  # the arm's term, with the overrides
             constrained = term is not None
             t0 = time.perf_counter()
             trainer = build_trainer(  # the train stage's model, loss and Trainer, with this probe's overrides
@@ -117,6 +128,7 @@ def main() -> None:
                 term=term,
                 seed=seed,
                 gt_dir=Path("gt") / args.problem,
+                diag_every=100,
             )
             res = trainer.fit(progress=False)
             train_s = time.perf_counter() - t0
@@ -155,11 +167,36 @@ def main() -> None:
                     ),
                     "denoiser": mp.denoiser,
                     "width": mp.mlp_width if mp.denoiser == "mlp" else mp.base_width,
-                    "loss": lp.model_dump(include={"lam", "mu_mode"}) if constrained else {},
+                    "loss": term.model_dump() if constrained else {},
+                    "diag": diag_summary(res["diag_history"]),
                     **violation_stats(t.violation.to_numpy()),
                     "terms_mean": {c: float(t[c].mean()) for c in t.columns if c.startswith("v_")},
                 }
                 emit(row, args.out)
+
+
+def variant_term(params, variant: str, args):
+    """The variant's constraint-term params with this probe's overrides, or None (the plain loss)."""
+    arm = get_arm(variant)
+    if arm.x0_term:
+        term = params.loss[variant] if variant in params.loss else X0TermParams()
+        update = dict(lam=args.x0_lam, weight=args.x0_weight, k_max=args.k_max)
+    elif arm.violation_term:
+        term = params.loss_term(variant) if variant in params.loss else params.loss_term("constrained")
+        update = dict(lam=args.lam, mu_mode=args.mu_mode, k_max=args.k_max)
+    else:
+        return None
+    return term.model_copy(update={k: v for k, v in update.items() if v is not None})
+
+
+def diag_summary(rows: list[dict]) -> dict:
+    """Per bucket, the means over the last quarter of the diagnostic rows: V/mu_GT, mu_GT, g_vio / g_diff."""
+    tail = rows[-max(len(rows) // 4, 1) :] if rows else []
+    mean = lambda key: round(sum(r[key] for r in tail) / len(tail), 4) if tail else None  # noqa: E731
+    out = {"g_ratio": mean("g_ratio")}
+    for b in bucket_labels():
+        out[b] = {s: mean(f"{s}_{b}") for s in ("ratio", "mu", "g_ratio")}
+    return out
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from trajdiff.diffusion.denoiser import ResMLP
-from trajdiff.diffusion.losses import cfg_combine, hybrid_loss
+from trajdiff.diffusion.losses import ViolationTermOptions, cfg_combine, hybrid_loss
 from trajdiff.diffusion.schedule import DDPMSchedule
 
 K, B, D, DY = 10, 8, 3, 2
@@ -60,8 +60,8 @@ def test_draws_have_kept_and_dropped_rows():
     assert 0 < drop.sum() < B
 
 
-def hand(prediction, mu_of_row, w=0.5, lam=0.1, floor=1e-3, variance="beta"):
-    """Loss by scalar arithmetic, row by row."""
+def hand(prediction, mu_of_row, w=0.5, lam=0.1, floor=1e-3, variance="beta", k_max=None):
+    """Loss by scalar arithmetic, row by row (k_max: the term only on rows with t <= k_max)."""
     x0, y = data()
     t, eps, drop, z, _ = draws(SEED, P)
     l_diff, ratios, vs, floored = 0.0, [], [], []
@@ -74,7 +74,7 @@ def hand(prediction, mu_of_row, w=0.5, lam=0.1, floor=1e-3, variance="beta"):
             out = w * xt
             tgt = eps[b, d].item() if prediction == "eps" else a * eps[b, d].item() - s * x0[b, d].item()
             l_diff += (out - tgt) ** 2 / (B * D)
-        if drop[b]:
+        if drop[b] or (k_max is not None and tb > k_max):
             continue
         v = 0.0
         for d in range(D):
@@ -122,6 +122,25 @@ def test_hybrid_loss_curve_by_hand(prediction, mu_lag):
     for k, v in want.items():
         assert got[k].item() == pytest.approx(v, rel=1e-5, abs=1e-6), k
     assert got["loss"].item() == pytest.approx(got["l_diff"].item() + 0.1 * got["ratio_mean"].item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("k_max", [2, 6])
+def test_k_max_restricts_the_term_to_small_steps_by_hand(k_max):
+    """k_max: V / mu_GT averaged over the kept rows with t <= k_max only; the draws are those of the paper's term."""
+    x0, y = data()
+    t, _, drop, _, _ = draws(SEED, P)
+    assert 0 < int(((t <= k_max) & ~drop).sum()) < int((~drop).sum())  # the mask removes some kept rows, not all
+    kw = dict(prediction="v", p_uncond=P, violation_fn=quad, lam=0.1, mu_curve=CURVE, rows=True)
+    g, g_paper = torch.Generator().manual_seed(SEED), torch.Generator().manual_seed(SEED)
+    got = hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=g, k_max=k_max, **kw)
+    hybrid_loss(Linear(), DDPMSchedule(n_steps=K), x0, y, generator=g_paper, **kw)
+    want = hand("v", lambda b, tb: CURVE[max(tb - 1, 0)].item(), k_max=k_max)
+    for key, v in want.items():
+        assert got[key].item() == pytest.approx(v, rel=1e-5, abs=1e-6), key
+    assert torch.equal(got["rows"]["t_kept"], t[~drop & (t <= k_max)])
+    assert torch.equal(g.get_state(), g_paper.get_state())
+    with pytest.raises(ValueError, match="k_max must be >= 0"):
+        ViolationTermOptions(k_max=-1)
 
 
 @pytest.mark.parametrize("mu_mode", ["curve", "per_sample"])

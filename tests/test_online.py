@@ -311,3 +311,36 @@ def test_option_groups_are_the_old_keywords():
     assert (old.project_steps, old.project_lr) == (new.project_steps, new.project_lr) == (5, 0.05)
     with pytest.raises(TypeError, match="unexpected keyword argument 'steps'"):  # only the old project_* names
         solve_online(problem, p, model_path=None, n_samples=1, steps=5)
+
+
+def test_the_cli_defaults_are_table3s_recipe():
+    """recipe_for: Table 3's arm for the request, from the default profile (values of profiles/default.yaml)."""
+    from trajdiff.cli import recipe_for
+    from trajdiff.config import render_profile, validate
+
+    params = validate(render_profile("default"))
+    tabletop, twocar = get_problem("tabletop"), get_problem("twocar")
+    r = recipe_for(params, tabletop, "constrained", project=True)
+    assert (r.arm, r.samples, r.workers, r.sampler, r.ddim_steps) == ("constrained_proj", 4, 2, "ddim", 5)
+    assert (r.guidance, r.project_steps, r.project_lr, r.solver, r.max_iter) == (4.0, 300, 0.03, "ipopt_mu3", 500)
+    raw = recipe_for(params, tabletop, "constrained", project=False)
+    assert (raw.arm, raw.project_steps, raw.solver) == ("constrained", 0, "ipopt")
+    u = recipe_for(params, twocar, "uniform", project=True)
+    assert (u.arm, u.project_steps, u.solver, u.guidance) == ("uniform_proj", 200, "ipopt", 0.0)
+    only_tabletop = params.model_copy(update={"problems": ("tabletop",)})  # twocar not configured: plain defaults
+    plain = recipe_for(only_tabletop, twocar, "uniform", project=True)
+    assert (plain.arm, plain.samples, plain.workers, plain.sampler, plain.project_steps) == ("", 16, 1, "ddpm", 0)
+
+
+def test_the_cli_runs_the_recipe_and_prints_the_first_and_the_best(capsys, caplog):
+    from trajdiff.cli import main
+
+    obstacle_args = sum((["--obstacle", *map(str, o)] for o in OBSTACLES), [])
+    argv = ["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--png", "", "--workers", "1"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "the recipe of uniform_proj (params): 4 candidates" in caplog.text and "solver ipopt_mu3" in caplog.text
+    assert re.search(r"before any solve: [0-4]/4 candidates feasible .* \(300 Adam steps at most", out)
+    assert re.search(r"first feasible after [0-9.]+ s, the best \(t_f [0-9.]+\) after [0-9.]+ s", out)
+    assert main([*argv, "--solver", "snopt"]) == 2 and "--solver snopt: not in solver.settings" in caplog.text
+    assert main([*argv, "--params", "nope.yaml"]) == 2 and "params file not found: nope.yaml" in caplog.text

@@ -216,6 +216,26 @@ def yaml_params(proj) -> dict:
     return yaml.safe_load((proj / "params.yaml").read_text())
 
 
+def test_trajdiff_solve_and_table3_run_one_path(tabletop20):
+    """solve_online (trajdiff solve) and run_table (Table 3) on the same instance, draw and solver: the same solves."""
+    from trajdiff.time_to_solution import draw_seed
+
+    problem, ids, p = tabletop20
+    spec, uniform, proj = (
+        SolverSpec.for_problem(problem),
+        UniformGuesses(problem.normaliser()),
+        OnlineProjection(steps=50),
+    )
+    arms = {"uniform_proj": ArmRun("uniform_proj", {0: uniform}, OnlineSampling(), proj, spec)}
+    with SolverPool([spec]) as pool:
+        ev = run_table(problem, pool, arms, ids[:1], p[:1], k=3, order_seed=0)
+        online = solve_online(problem, p[0], model_path=uniform, n_samples=3, seed=draw_seed(0, 0, ids[0]),
+                              projection=proj, pool=pool)  # fmt: skip
+    assert online.n_converged == int(ev.success.sum()) and len(online.optima) >= 1
+    table = np.unique(np.round(ev.objective.dropna().to_numpy(), 6))
+    np.testing.assert_allclose(sorted(o.objective for o in online.optima), table, rtol=1e-5)
+
+
 def test_table3_samples_with_its_own_sampler_and_refuses_guided_arms_without_ddpm(tabletop20):
     from trajdiff.config import ParamsError, render_profile, validate
     from trajdiff.time_to_solution import prepare_arms

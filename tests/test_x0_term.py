@@ -240,6 +240,8 @@ def test_the_paper_terms_params_are_unchanged():
         "guide_rescale",
     ]
     assert p.loss_term("vanilla") is None and "constrained_x0" not in p.loss  # not in the profiles' variants
+    limited = p.loss_term("constrained").model_copy(update={"k_max": 50})  # k_max is dumped only when set
+    assert limited.model_dump()["k_max"] == 50
     assert p.loss["vanilla"].model_dump() == {}
 
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import os
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PROFILES, PROJECTION_PRECISIONS, SAMPLERS, ParamsError, write_profile
@@ -90,29 +92,119 @@ def check_request(n_samples: int, x_dim: int, model: Path | None) -> str | None:
     )
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """What `trajdiff solve` runs when an option is not given: Table 3's arm for this request (arm_recipe)."""
+
+    arm: str  # the arm whose recipe it is (constrained_proj, uniform_proj, ...), or "" without params for the problem
+    samples: int
+    workers: int
+    guidance: float
+    sampler: str
+    ddim_steps: int
+    project_steps: int
+    project_lr: float
+    project_precision: str
+    solver: str  # a solver.settings entry
+    max_iter: int
+
+
+def _params_for(path: str | None):
+    """The params whose val-chosen recipe is the default: --params, else ./params.yaml, else the default profile."""
+    from .config import load_params, render_profile, validate
+
+    if path:
+        return load_params(path)
+    return load_params("params.yaml") if Path("params.yaml").exists() else validate(render_profile("default"))
+
+
+def recipe_for(params, problem, variant: str, *, project: bool) -> Recipe:
+    """The defaults of a request: the arm `variant` (a model's, or "uniform") with the projection or without it.
+
+    A problem params do not configure gets the command's plain defaults (16 candidates, 1 process, DDPM, w = 4,
+    no projection, IPOPT's defaults).
+    """
+    from .arms import ARMS
+    from .time_to_solution import arm_recipe
+
+    name = problem.name
+    if name not in params.problems:
+        return Recipe("", 16, 1, 4.0, "ddpm", 50, 0, 0.03, "fp32", "ipopt", 500)
+    arm = f"{variant}_proj" if project and f"{variant}_proj" in ARMS else variant
+    arm = arm if arm in ARMS else ("constrained_proj" if project else "constrained")
+    sampling, projection = arm_recipe(params, name, arm)
+    if not project:  # --project-steps 0 asked for: the raw arm's refinement is none, its lr etc. stay the params'
+        projection = dataclasses.replace(projection, steps=0)
+    tts = params.time_to_solution.get(name)
+    wp = params.warmstart.get(name)
+    return Recipe(
+        arm=arm,
+        samples=tts.k if tts else 16,
+        workers=params.solver.workers,
+        guidance=sampling.guidance,
+        sampler=sampling.sampler,
+        ddim_steps=sampling.ddim_steps,
+        project_steps=projection.steps or (params.projection.for_problem(name).steps if project else 0),
+        project_lr=projection.lr,
+        project_precision=projection.precision,
+        solver=(wp.solvers.get(arm, "ipopt") if wp else "ipopt"),
+        max_iter=params.generate[name].max_iter,
+    )
+
+
+def _model_variant(path: Path) -> str:
+    """The arm a train-stage model file was trained as (its config's variant; "constrained" when unreadable)."""
+    try:
+        from .diffusion.checkpoint import load_checkpoint
+
+        return str(load_checkpoint(path, mmap=True)["config"].get("variant") or "constrained")
+    except Exception:
+        return "constrained"
+
+
+def _resolve_model(args) -> Path | None:
+    """--model as a local file (downloaded for an MLflow URI), None for uniform guesses; raises FileNotFoundError."""
+    from .tracking import download_model, download_registered_weights
+
+    if not args.model or args.model == UNIFORM:
+        return None
+    model = Path(args.model)
+    if args.model.startswith("runs:/"):
+        model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+    elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
+        model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
+    if not model.exists():
+        raise FileNotFoundError(f"model file not found: {model}")
+    return model
+
+
+def _fill(args, recipe: Recipe) -> None:
+    """Every option the user did not give (None) takes the recipe's value."""
+    for key in ("samples", "workers", "guidance", "sampler", "ddim_steps", "project_steps", "project_lr",
+                "project_precision", "solver"):  # fmt: skip
+        if getattr(args, key) is None:
+            setattr(args, key, getattr(recipe, key))
+
+
 def _solve(args) -> int:
-    from .online import make_params, plot_result, solve_online
-    from .problems import get_problem
+    from .online import make_params, plot_result
 
     try:
+        from .problems import get_problem
+
         problem = get_problem(args.problem, implementation=args.implementation)
         p = make_params(problem, goal=args.goal, obstacles=args.obstacle or [])
-    except ValueError as err:
+        params = _params_for(args.params)
+    except (ValueError, ParamsError) as err:
         logger.error("%s", err)
         return 2
-    from .tracking import TrackingError, download_model, download_registered_weights
+    from .tracking import TrackingError
 
-    model = None
     try:
-        if args.model and args.model != UNIFORM:
-            model = Path(args.model)
-            if args.model.startswith("runs:/"):
-                model = download_model(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-            elif args.model.startswith("models:/"):  # the registry: only its weights-only .pt file is loaded
-                model = download_registered_weights(args.model, Path(tempfile.mkdtemp(prefix="trajdiff-model-")))
-            if not model.exists():
-                logger.error("model file not found: %s", model)
-                return 2
+        model = _resolve_model(args)
+        project = args.project_steps is None or args.project_steps > 0
+        recipe = recipe_for(params, problem, _model_variant(model) if model else UNIFORM, project=project)
+        _fill(args, recipe)
         if refused := check_request(args.samples, problem.x_dim, model):
             logger.error("%s", refused)
             return 2
@@ -123,12 +215,54 @@ def _solve(args) -> int:
                 args.sampler,
             )
             return 2
-        result = solve_online(
+        if args.solver not in params.solver.settings:
+            logger.error("--solver %s: not in solver.settings (%s)", args.solver, ", ".join(params.solver.settings))
+            return 2
+        result = _run(args, problem, p, params, model, recipe)
+    except (ValueError, TrackingError, FileNotFoundError) as err:  # a bad model file or URI (named), bad options
+        logger.error("%s", err)
+        return 2
+    except (MemoryError, RuntimeError) as err:  # an allocation the estimate let through
+        if not isinstance(err, MemoryError) and "alloc" not in str(err).lower():
+            raise
+        logger.error("--samples %d: out of memory (%s); ask for fewer samples", args.samples, str(err)[:120])
+        return 2
+    print(result.table())  # the command's result, on stdout
+    if args.png:
+        logger.info("wrote %s", plot_result(problem, p, result, Path(args.png)))
+    return 0 if result.optima else 1
+
+
+def _run(args, problem, p, params, model: Path | None, recipe: Recipe):
+    """Load the model and start the solver processes (before the clock), then solve_online: Table 3's path."""
+    import time
+
+    from .online import LoadedModel, solve_online
+    from .solver_pool import SolverPool
+    from .warmstart import menu_specs
+
+    t0 = time.perf_counter()
+    loaded = LoadedModel.load(model, problem) if model is not None else None
+    load_s = time.perf_counter() - t0
+    spec = menu_specs(problem, params.solver, [args.solver], max_iter=recipe.max_iter)[args.solver]
+    t1 = time.perf_counter()
+    with SolverPool([spec], workers=args.workers) as pool:
+        pool_s = time.perf_counter() - t1
+        what = f"the recipe of {recipe.arm} (params)" if recipe.arm else "no recipe in params for this problem"
+        sampler = f"{args.sampler} {args.ddim_steps} steps" if args.sampler != "ddpm" else "ddpm"
+        logger.info(
+            "%s: %d candidates, %s, w %g, projection %d steps, solver %s on %d process(es); model loaded in %.3f s, "
+            "solvers ready in %.3f s (both before the clock)",
+            what, args.samples, sampler if model else "uniform guesses", args.guidance, args.project_steps,
+            args.solver, args.workers, load_s, pool_s,
+        )  # fmt: skip
+        return solve_online(
             problem,
             p,
-            model_path=model,
+            model_path=loaded,
             n_samples=args.samples,
-            workers=args.workers,
+            pool=pool,
+            solver=spec,
             guidance=args.guidance,
             sampler=args.sampler,
             ddim_steps=args.ddim_steps,
@@ -141,18 +275,6 @@ def _solve(args) -> int:
             if args.guide_steps
             else None,
         )
-    except (ValueError, TrackingError) as err:  # a bad model file or URI (named), or options the model cannot take
-        logger.error("%s", err)
-        return 2
-    except (MemoryError, RuntimeError) as err:  # an allocation the estimate let through
-        if not isinstance(err, MemoryError) and "alloc" not in str(err).lower():
-            raise
-        logger.error("--samples %d: out of memory (%s); ask for fewer samples", args.samples, str(err)[:120])
-        return 2
-    print(result.table())  # the command's result, on stdout
-    if args.png:
-        logger.info("wrote %s", plot_result(problem, p, result, Path(args.png)))
-    return 0 if result.optima else 1
 
 
 def main(argv=None) -> int:
@@ -175,33 +297,34 @@ def main(argv=None) -> int:
         default=UNIFORM,
         help="train-stage model file, an MLflow runs:/ or models:/<name>@<alias> URI, or 'uniform'",
     )
-    s.add_argument("--samples", type=_positive_int, default=16, help="candidates to sample and solve (>= 1)")
     s.add_argument(
-        "--workers", type=_positive_int, default=1, help="1 = solve in this process (fastest first solution)"
+        "--params",
+        metavar="PATH",
+        help="the params whose val-chosen recipe fills every option not given (default: ./params.yaml, else the "
+        "default profile); the recipe is Table 3's arm: <model's variant>_proj, or uniform_proj",
     )
-    s.add_argument("--guidance", type=_weight, default=4.0, help="CFG weight w (>= 0; the paper: 4)")
+    s.add_argument("--samples", type=_positive_int, help="candidates to sample and solve (>= 1; recipe: its k)")
     s.add_argument(
-        "--sampler", choices=list(SAMPLERS), default="ddpm", help="reverse process (dpmpp2m: DPM-Solver++(2M))"
+        "--workers", type=_positive_int, help="solver processes (1 = in this process; recipe: solver.workers)"
     )
-    s.add_argument("--ddim-steps", type=_positive_int, default=50, help="steps of ddim and dpmpp2m (>= 1)")
+    s.add_argument("--guidance", type=_weight, help="CFG weight w (>= 0; the paper: 4; recipe: sampling.guidance)")
+    s.add_argument(
+        "--sampler", choices=list(SAMPLERS), help="reverse process (dpmpp2m: DPM-Solver++(2M); recipe: Table 3's)"
+    )
+    s.add_argument("--ddim-steps", type=_positive_int, help="steps of ddim and dpmpp2m (>= 1; recipe: Table 3's)")
+    s.add_argument("--solver", metavar="NAME", help="a solver.settings entry (recipe: warmstart.<problem>.solvers)")
     s.add_argument("--seed", type=int, default=0, help="seed of the sampling generator")
     s.add_argument("--precision", choices=["fp32", "bf16"], default="fp32", help="denoiser under autocast")
     s.add_argument(
         "--project-steps",
         type=_nonnegative_int,
-        default=0,
         metavar="M",
         help="terminal projection of the candidates before the solves: Adam steps on V at most "
-        "(0 = none; the pipeline: 300)",
+        "(0 = none; recipe: projection.steps of the problem)",
     )
+    s.add_argument("--project-lr", type=_positive_float, help="projection Adam step size (> 0; recipe: projection.lr)")
     s.add_argument(
-        "--project-lr", type=_positive_float, default=0.03, help="projection Adam step size (> 0; the pipeline: 0.03)"
-    )
-    s.add_argument(
-        "--project-precision",
-        choices=PROJECTION_PRECISIONS,
-        default="fp32",
-        help="projection arithmetic (the pipeline: fp32)",
+        "--project-precision", choices=PROJECTION_PRECISIONS, help="projection arithmetic (recipe: projection's)"
     )
     s.add_argument(
         "--guide-steps",

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
 from .arms import ARMS, present
 from .io import write_bytes_atomic
@@ -250,6 +250,17 @@ class ViolationTermParams(_Strict):
     guided: bool
     guide_scale: float = Field(ge=0)
     guide_rescale: float = Field(ge=0, le=1)
+    k_max: int | None = Field(
+        None, ge=0, description="the term only on kept rows with 0-based step <= k_max (None: every step, the paper)"
+    )
+
+    @model_serializer(mode="wrap")
+    def _paper_dump(self, handler):
+        """k_max only when set: the paper's term dumps (model files, resume keys) the keys it always had."""
+        out = handler(self)
+        if out.get("k_max", 0) is None:
+            del out["k_max"]
+        return out
 
     @property
     def uses_curve(self) -> bool:

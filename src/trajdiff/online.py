@@ -88,10 +88,11 @@ class OnlineResult:
                 + ("none" if ready is None else f"{ready:.3f} s (sampling + projection)")
             )
         first = "none" if self.time_to_first_feasible_s is None else f"{self.time_to_first_feasible_s:.3f} s"
+        best = f", the best (t_f {self.optima[0].objective:.4f}) after {self.optima[0].found_after_s:.3f} s"
         lines.append(
             f"{len(self.optima)} distinct optima from {self.n_converged}/{self.n_candidates} converged starts; "
-            f"sampling {self.sample_s:.3f} s (model loading {self.load_s:.3f} s), first feasible after {first}, "
-            f"total {self.total_s:.3f} s"
+            f"sampling {self.sample_s:.3f} s (model loading {self.load_s:.3f} s), first feasible after {first}"
+            f"{best if self.optima else ''}, total {self.total_s:.3f} s"
         )
         return "\n".join(lines)
 
@@ -208,26 +209,29 @@ def solve_online(
     sampling: OnlineSampling | None = None,
     projection: OnlineProjection | None = None,
     pool: SolverPool | None = None,
+    solver: SolverSpec | None = None,
     **keywords,
 ) -> OnlineResult:
-    """Sample n candidates (or uniform guesses when model_path is None) and warm-start IPOPT from each.
+    """Sample n candidates (or uniform guesses when model_path is None) and warm-start the solver from each.
 
-    The steps: instance -> draw_candidates -> refine (the projection) -> solve_candidates -> distinct_optima (and
-    _before_solve: the candidates' feasibility). With project_steps > 0 the candidates first take the terminal
-    projection (`trajdiff.projection.project`: Adam on V in the model's normalised box, or the problem's default
-    box for uniform guesses), and the solves start from the projected candidates; project_steps == 0 is the plain
-    call, bit for bit. With workers == 1 the solves run in this process, in order (no start-up cost); with more,
-    in a process pool and the first feasible solution is taken as soon as any solve finishes; with a `pool` (a
-    SolverPool built beforehand) there, with its first spec (workers unused).
+    The steps are run_instance's (instance -> draw_candidates -> refine -> solve_candidates, the path Table 3
+    times), then distinct_optima and the candidates' feasibility before any solve. With project_steps > 0 the
+    candidates first take the terminal projection (`trajdiff.projection.project`: Adam on V in the model's
+    normalised box, or the problem's default box for uniform guesses); project_steps == 0 is the plain call, bit
+    for bit. The solves run in `pool` (a SolverPool built beforehand: `trajdiff solve` and Table 3 start it before
+    the clock), or else in one built for this call with `workers` processes (1: in this process, the solver built
+    at the first solve; more: processes started at the first solves, inside the clock).
 
     Args:
         problem: the problem; p: the instance's parameters [P] (see make_params).
         model_path: a train-stage model file, a LoadedModel (no loading in the call: load_s == 0; its weights are
             the ones it was loaded with, whatever use_ema says), None (uniform guesses), UniformGuesses or Retrieval.
-        n_samples: candidates; workers: solver processes; seed: the sampling's; threads: torch intra-op threads.
+        n_samples: candidates; workers: solver processes without a pool; seed: the sampling's; threads: torch
+            intra-op threads.
         dedupe_tol: two feasible solutions whose objectives differ by less are one optimum.
         sampling: OnlineSampling, or its fields as keywords (guidance, sampler, ddim_steps, use_ema, precision, guide).
         projection: OnlineProjection, or its fields as the keywords project_steps, project_lr, project_precision.
+        solver: the solver of every candidate (default: the pool's first spec, else IPOPT's defaults).
     Returns:
         OnlineResult; its times are wall seconds from the call's start (model loading included).
     Raises:
@@ -239,21 +243,65 @@ def solve_online(
     no_other_keywords(keywords, "solve_online")
     _check_projection(projection)
     torch.set_num_threads(threads)
+    spec = solver or (pool.specs[0] if pool is not None else SolverSpec.for_problem(problem))
     t0 = time.perf_counter()
-    x0, norm, load_s = draw_candidates(problem, p, model_path, n_samples, seed, sampling)
-    sample_s = time.perf_counter() - t0
-    proj = refine(problem, norm, p, x0, projection)
-    x0, project_s = (x0, 0.0) if proj is None else (proj.x, time.perf_counter() - t0 - sample_s)
-    found = _solves(problem, p, x0, workers, t0, pool)
+    own = pool is None
+    pool = SolverPool([spec], workers=workers, warm_up=False) if own else pool
+    try:
+        run = run_instance(problem, p, model_path, k=n_samples, seed=seed, sampling=sampling,
+                           projection=projection, pool=pool, spec=spec, t0=t0)  # fmt: skip
+    finally:
+        if own:
+            pool.close()
+    found = [(when, r) for when, _, r in run.found]
     optima, first = distinct_optima(problem, p, found, dedupe_tol)
     n_conv = sum(1 for _, r in found if r.success)
     result = OnlineResult(
-        optima, len(x0), n_conv, sample_s, time.perf_counter() - t0, first, candidates=x0, load_s=load_s
+        optima, len(run.x), n_conv, run.sample_s, time.perf_counter() - t0, first, candidates=run.x, load_s=run.load_s
     )
-    if proj is not None:
-        result.project_steps, result.project_lr, result.project_s = projection.steps, projection.lr, project_s
-    _before_solve(result, problem, p, proj, _model_guide(model_path, sampling.guide))
+    if run.projection is not None:
+        result.project_steps, result.project_lr = projection.steps, projection.lr
+        result.project_s = run.ready_s - run.sample_s
+    _before_solve(result, problem, p, run.projection, _model_guide(model_path, sampling.guide))
     return result
+
+
+@dataclass(frozen=True)
+class InstanceRun:
+    """What run_instance did for one instance; its times are seconds from the instance's arrival (t0).
+
+    Attributes:
+        x: the starts handed to the solver, physical [k, D] (the refined candidates when there was a refinement);
+        projection: the refinement's ProjectionResult (None without one); found: [(seconds to the solve's end,
+        candidate index, SolveResult)] in finishing order; load_s: loading a model file (part of sample_s);
+        sample_s, ready_s: when the candidates were drawn, and refined.
+    """
+
+    x: np.ndarray
+    projection: object
+    found: list
+    load_s: float
+    sample_s: float
+    ready_s: float
+
+
+def run_instance(problem: Problem, p, source, *, k: int, seed: int, sampling: OnlineSampling,
+                 projection: OnlineProjection, pool: SolverPool, spec: SolverSpec, t0: float | None = None
+                 ) -> InstanceRun:  # fmt: skip
+    """One instance as a user meets it: draw_candidates -> refine -> solve_candidates, the clock from t0.
+
+    The one path of `trajdiff solve` (solve_online) and of Table 3 (time_to_solution.run_table).
+    Args:
+        p: the instance [P]; source: see solve_online's model_path; k: candidates; seed: the draw's;
+        pool, spec: the solver processes and the solver; t0: the instance's arrival (default: now).
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    x0, norm, load_s = draw_candidates(problem, p, source, k, seed, sampling)
+    sample_s = time.perf_counter() - t0
+    proj = refine(problem, norm, p, x0, projection)
+    x0 = x0 if proj is None else proj.x
+    ready_s = time.perf_counter() - t0
+    return InstanceRun(x0, proj, solve_candidates(pool, spec, p, x0, t0), load_s, sample_s, ready_s)
 
 
 def _model_guide(model_path, guide: dict | None) -> dict | None:
@@ -344,20 +392,6 @@ def solve_candidates(pool: SolverPool, spec: SolverSpec, p, x0, t0: float) -> li
     return pool.solve([(spec, p, x) for x in x0], t0)
 
 
-def _solves(problem: Problem, p, x0, workers: int, t0: float, pool=None) -> list[tuple[float, object]]:
-    """solve_online's solves: [(wall seconds since t0 when a solve finished, its result)], in finishing order."""
-    if pool is not None:
-        return [(when, r) for when, _, r in solve_candidates(pool, pool.specs[0], p, x0, t0)]
-    if workers == 1:
-        solver, found = problem.build_solver(), []
-        for x in x0:
-            r = solver.solve(p, x)
-            found.append((time.perf_counter() - t0, r))
-        return found
-    with SolverPool([SolverSpec.for_problem(problem)], workers=workers, warm_up=False) as pool:
-        return [(when, r) for when, _, r in solve_candidates(pool, pool.specs[0], p, x0, t0)]
-
-
 def distinct_optima(problem: Problem, p, found, dedupe_tol: float) -> tuple[list[Optimum], float | None]:
     """The distinct feasible optima of the solves (best objective first), and when the first feasible one came."""
     optima, first = [], None
@@ -428,6 +462,7 @@ __all__ = [
     "get_problem",
     "make_params",
     "plot_result",
+    "run_instance",
     "solve_candidates",
     "solve_online",
 ]

@@ -30,7 +30,8 @@ class SolverPool:
     Args:
         specs: the solver specs the tasks will use (each worker builds every one at start-up; a spec not listed is
             built at its first task); workers: solver processes (1: in this process); warm_up: start every worker
-            process now (else at the first tasks, as a plain ProcessPoolExecutor does).
+            process and build the solvers now (else at the first tasks, as a plain ProcessPoolExecutor does; with
+            workers == 1, each solver at its first task).
     """
 
     def __init__(self, specs: Sequence[SolverSpec], *, workers: int = 1, warm_up: bool = True):
@@ -40,7 +41,7 @@ class SolverPool:
         self._solvers: dict = {}
         self._pool: ProcessPoolExecutor | None = None
         if workers == 1:
-            self._solvers = {s: s.build() for s in self.specs}
+            self._solvers = {s: s.build() for s in self.specs} if warm_up else {}
             return
         self._pool = ProcessPoolExecutor(
             workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(self.specs,)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,9 +18,7 @@ from .online import (
     OnlineSampling,
     Retrieval,
     UniformGuesses,
-    draw_candidates,
-    refine,
-    solve_candidates,
+    run_instance,
 )
 from .problems import FEASIBLE_TOL, Problem
 from .solve import SolverSpec
@@ -61,39 +59,24 @@ def prepare_arms(
     """
     from .sampler import check_retrieval, sampling_precision
 
-    name = problem.name
-    tp = params.time_to_solution.get(name)  # its sampler and steps override the sampling section's
-    sampler, steps = (tp.sampler, tp.steps) if tp else (None, None)
-    s = params.sampling.model_copy(
-        update={"sampler": sampler or params.sampling.sampler, "ddim_steps": steps or params.sampling.ddim_steps}
-    )
-    proj = params.projection.for_problem(name)
+    name, s = problem.name, params.sampling
     out, loaded = {}, {}  # loaded: model file -> (LoadedModel, its resolved precision), one load per file
     for arm in ordered(names):
-        raw, chain = root(arm), [arm]
-        while get_arm(chain[-1]).base:
-            chain.append(get_arm(chain[-1]).base)
-        guided = any(get_arm(a).source == "guided" for a in chain)
-        guide = params.sampling.violation_guidance[name].model_dump() if guided else None
-        projection = OnlineProjection(
-            steps=proj.steps if get_arm(arm).source == "refine" else 0,
-            lr=proj.lr,
-            precision=proj.precision,
-            stall_window=proj.stall_window,
-            stall_ratio=proj.stall_ratio,
-        )
+        raw = root(arm)
+        sampling, projection = arm_recipe(params, name, arm)
         source = get_arm(raw).source
-        sampling = OnlineSampling(s.guidance[name], s.sampler, s.ddim_steps, s.use_ema, "fp32", guide)
         if source == "model":
             for seed in params.seeds:
                 path = model_dir / f"{raw}-{seed}.pt"
                 if path not in loaded:
                     model = LoadedModel.load(path, problem, use_ema=s.use_ema)
-                    cfg = s.model_copy(update={"batch_size": k})
+                    cfg = s.model_copy(
+                        update={"batch_size": k, "sampler": sampling.sampler, "ddim_steps": sampling.ddim_steps}
+                    )
                     loaded[path] = model, sampling_precision(cfg, problem, model.model, rows=k).precision
             sources = {seed: loaded[model_dir / f"{raw}-{seed}.pt"][0] for seed in params.seeds}
             precision = loaded[model_dir / f"{raw}-{params.seeds[0]}.pt"][1]
-            sampling = OnlineSampling(s.guidance[name], s.sampler, s.ddim_steps, s.use_ema, precision, guide)
+            sampling = dataclasses.replace(sampling, precision=precision)
         elif source == "retrieval":
             check_retrieval(problem, index, k)  # k neighbours exist: refused here, not inside an instance's clock
             sources = {0: Retrieval(index, norm)}
@@ -104,27 +87,36 @@ def prepare_arms(
     return out
 
 
+def arm_recipe(params: Params, problem_name: str, arm: str) -> tuple[OnlineSampling, OnlineProjection]:
+    """An arm's sampling and refinement as Table 3 runs them (and `trajdiff solve` by default).
+
+    The sampler and its steps are time_to_solution.<problem>'s (else the sampling section's), the CFG weight and
+    EMA choice the sampling section's, the violation guidance its problem's entry for a guided arm (else none),
+    and the projection the problem's projection params for a refine arm (else steps 0). The precision is fp32
+    here; prepare_arms resolves a model's own (sampler.sampling_precision at batch k).
+    """
+    s, tp = params.sampling, params.time_to_solution.get(problem_name)
+    chain = [arm]
+    while get_arm(chain[-1]).base:
+        chain.append(get_arm(chain[-1]).base)
+    guided = any(get_arm(a).source == "guided" for a in chain)
+    guide = s.violation_guidance[problem_name].model_dump() if guided else None
+    sampler = (tp.sampler if tp else None) or s.sampler
+    steps = (tp.steps if tp else None) or s.ddim_steps
+    proj = params.projection.for_problem(problem_name)
+    projection = OnlineProjection(
+        steps=proj.steps if get_arm(arm).source == "refine" else 0,
+        lr=proj.lr,
+        precision=proj.precision,
+        stall_window=proj.stall_window,
+        stall_ratio=proj.stall_ratio,
+    )
+    return OnlineSampling(s.guidance[problem_name], sampler, steps, s.use_ema, "fp32", guide), projection
+
+
 def draw_seed(sampling_seed: int, model_seed: int, problem_id: int) -> int:
     """The torch seed of one (model seed, instance)'s candidates: each run of the table draws its own noise."""
     return sampling_seed * 1_000_003 + model_seed * 7_919 + int(problem_id) * 104_729
-
-
-def run_once(problem: Problem, pool: SolverPool, arm: ArmRun, model_seed: int, p: np.ndarray, k: int, seed: int):
-    """One arm on one instance, the clock from the instance's arrival: candidates -> refinement -> pool solves.
-
-    Args:
-        p: the instance [P]; k: candidates; seed: the draw's (draw_seed).
-    Returns:
-        (found: [(seconds from the arrival to the solve's end, candidate index, SolveResult)] in finishing order,
-        the seconds at which the candidates were drawn, and at which they were refined).
-    """
-    t0 = time.perf_counter()
-    x0, norm, _ = draw_candidates(problem, p, arm.sources[model_seed], k, seed, arm.sampling)
-    sample_s = time.perf_counter() - t0
-    proj = refine(problem, norm, p, x0, arm.projection)
-    x0 = x0 if proj is None else proj.x
-    ready_s = time.perf_counter() - t0
-    return solve_candidates(pool, arm.spec, p, x0, t0), sample_s, ready_s
 
 
 def run_table(
@@ -154,9 +146,10 @@ def run_table(
     for pid, p in zip(ids, params):
         for j in rng.permutation(len(runs)):
             name, seed = runs[j]
-            found, sample_s, ready_s = run_once(
-                problem, pool, arms[name], seed, p, k, draw_seed(sampling_seed, seed, pid)
-            )
+            arm = arms[name]
+            run = run_instance(problem, p, arm.sources[seed], k=k, seed=draw_seed(sampling_seed, seed, pid),
+                               sampling=arm.sampling, projection=arm.projection, pool=pool, spec=arm.spec)  # fmt: skip
+            found, sample_s, ready_s = run.found, run.sample_s, run.ready_s
             x = np.stack([r.x for _, _, r in found])
             with torch.no_grad():
                 v = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(np.repeat(p[None], len(x), 0)))

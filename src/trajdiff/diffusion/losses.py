@@ -41,6 +41,8 @@ class ViolationTermOptions:
     (mu_draws fresh forward samples of each row's x0).  mu_floor: mu is floored here.  mu_lag: compare x~_{t-1}
     with ground truth at step t - mu_lag (1: the paper's and the authors' indexing).  vio_variance: "beta" or
     "posterior" for the one-step reverse sample.  guided, guide_scale, guide_rescale: the authors' variant.
+    k_max: the term only on kept rows with 0-based step t <= k_max (None: every step, the paper), averaged over
+    those rows (beyond the paper: where in k the term acts, issue 26 item 2).
     """
 
     lam: float = 0.1
@@ -52,8 +54,11 @@ class ViolationTermOptions:
     guided: bool = False
     guide_scale: float = 6.0
     guide_rescale: float = 0.7
+    k_max: int | None = None
 
     def __post_init__(self):
+        if self.k_max is not None and self.k_max < 0:
+            raise ValueError(f"violation term: k_max must be >= 0 or None, got {self.k_max}")
         if self.mu_mode not in MU_MODES:
             raise ValueError(f"unknown mu_mode {self.mu_mode!r}; expected one of {MU_MODES}")
         if self.vio_variance not in ("beta", "posterior"):
@@ -202,12 +207,14 @@ def _term_draws(x0, generator, opts):
 
 def _violation_term_rows(model, schedule, fp: ForwardPass, generator, **term_fns) -> dict | None:
     """The paper term's kept rows (violation_rows), drawing z and mu's noise first (as long as a violation term is
-    on, even when every condition is dropped and the term is zero); None when no condition was kept.
+    on, even when every condition is dropped and the term is zero); None when no condition was kept (or, with
+    k_max, no kept row has t <= k_max). The draws do not depend on k_max.
 
     term_fns: violation_fn, mu_curve, opts, prediction, clip (violation_rows).
     """
-    z, mu_noise = _term_draws(fp.x0, generator, term_fns["opts"])
-    keep = ~fp.drop
+    opts = term_fns["opts"]
+    z, mu_noise = _term_draws(fp.x0, generator, opts)
+    keep = ~fp.drop if opts.k_max is None else ~fp.drop & (fp.t <= opts.k_max)
     if not bool(keep.any()):
         return None
     return violation_rows(model, schedule, fp, keep, z, mu_noise, **term_fns)
