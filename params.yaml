@@ -117,7 +117,8 @@ time_to_solution:
     k: 4
     order_seed: 0
     sampler: ddim
-    steps: 5
+    steps: 2
+    project: false
     arms: &id002 [constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]
   twocar:
     n_problems: 100

@@ -120,7 +120,8 @@ warmstart:                    # Table 2: test problems x samples per seed, all m
 
 time_to_solution:             # Table 3 (spec 6b): one test instance at a time, k candidates drawn for it alone, solved
   # on solver.workers processes built once; each arm's solver is warmstart.<problem>.solvers'
-  # sampler ddim, 5 steps: on val as often near-best as DDPM-500 at 1/500 of its cost (decisions.md#solver-menu)
-  tabletop: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 5, arms: &table3_arms [constrained,
-      constrained_proj, uniform, uniform_proj, nearest, nearest_proj]}
+  # tabletop: ddim 2 steps and `trajdiff solve` without the projection, chosen on val by the time to within 1 % of
+  # the best per instance (decisions.md#per-instance-recipe); twocar: ddim 5 (decisions.md#table-3-sampler)
+  tabletop: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 2, project: false, arms: &table3_arms [
+      constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]}
   twocar: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 5, arms: *table3_arms}

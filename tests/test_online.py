@@ -320,13 +320,14 @@ def test_the_cli_defaults_are_table3s_recipe():
 
     params = validate(render_profile("default"))
     tabletop, twocar = get_problem("tabletop"), get_problem("twocar")
-    r = recipe_for(params, tabletop, "constrained", project=True)
-    assert (r.arm, r.samples, r.workers, r.sampler, r.ddim_steps) == ("constrained_proj", 4, 2, "ddim", 5)
-    assert (r.guidance, r.project_steps, r.project_lr, r.solver, r.max_iter) == (4.0, 300, 0.03, "ipopt_mu3", 500)
-    raw = recipe_for(params, tabletop, "constrained", project=False)
-    assert (raw.arm, raw.project_steps, raw.solver) == ("constrained", 0, "ipopt")
-    u = recipe_for(params, twocar, "uniform", project=True)
-    assert (u.arm, u.project_steps, u.solver, u.guidance) == ("uniform_proj", 200, "ipopt", 0.0)
+    r = recipe_for(params, tabletop, "constrained")  # the tabletop's val choice: raw candidates, DDIM 2
+    assert (r.arm, r.samples, r.workers, r.sampler, r.ddim_steps) == ("constrained", 4, 2, "ddim", 2)
+    assert (r.guidance, r.project_steps, r.solver, r.max_iter) == (4.0, 0, "ipopt", 500)
+    proj = recipe_for(params, tabletop, "constrained", project=True)
+    assert (proj.arm, proj.project_steps, proj.project_lr, proj.solver) == ("constrained_proj", 300, 0.03, "ipopt_mu3")
+    u = recipe_for(params, twocar, "uniform")  # the two-car projects (time_to_solution.twocar.project)
+    assert (u.arm, u.project_steps, u.solver, u.guidance, u.ddim_steps) == ("uniform_proj", 200, "ipopt", 0.0, 5)
+    assert recipe_for(params, twocar, "vanilla", project=False).arm == "vanilla"
     only_tabletop = params.model_copy(update={"problems": ("tabletop",)})  # twocar not configured: plain defaults
     plain = recipe_for(only_tabletop, twocar, "uniform", project=True)
     assert (plain.arm, plain.samples, plain.workers, plain.sampler, plain.project_steps) == ("", 16, 1, "ddpm", 0)
@@ -339,8 +340,12 @@ def test_the_cli_runs_the_recipe_and_prints_the_first_and_the_best(capsys, caplo
     argv = ["solve", "--problem", "tabletop", "--goal", "9", "9", *obstacle_args, "--png", "", "--workers", "1"]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "the recipe of uniform_proj (params): 4 candidates" in caplog.text and "solver ipopt_mu3" in caplog.text
-    assert re.search(r"before any solve: [0-4]/4 candidates feasible .* \(300 Adam steps at most", out)
+    assert "the recipe of uniform (params): 4 candidates" in caplog.text and "solver ipopt on 1" in caplog.text
+    assert "before any solve" not in out  # the tabletop recipe does not project
     assert re.search(r"first feasible after [0-9.]+ s, the best \(t_f [0-9.]+\) after [0-9.]+ s", out)
+    assert main([*argv, "--project-steps", "300"]) == 0 and "the recipe of uniform_proj" in caplog.text
+    assert re.search(
+        r"before any solve: [0-4]/4 candidates feasible .* \(300 Adam steps at most", capsys.readouterr().out
+    )
     assert main([*argv, "--solver", "snopt"]) == 2 and "--solver snopt: not in solver.settings" in caplog.text
     assert main([*argv, "--params", "nope.yaml"]) == 2 and "params file not found: nope.yaml" in caplog.text

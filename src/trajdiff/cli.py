@@ -118,8 +118,9 @@ def _params_for(path: str | None):
     return load_params("params.yaml") if Path("params.yaml").exists() else validate(render_profile("default"))
 
 
-def recipe_for(params, problem, variant: str, *, project: bool) -> Recipe:
-    """The defaults of a request: the arm `variant` (a model's, or "uniform") with the projection or without it.
+def recipe_for(params, problem, variant: str, *, project: bool | None = None) -> Recipe:
+    """The defaults of a request: the arm `variant` (a model's, or "uniform") with the projection or without it
+    (None: time_to_solution.<problem>.project, the refinement chosen on val).
 
     A problem params do not configure gets the command's plain defaults (16 candidates, 1 process, DDPM, w = 4,
     no projection, IPOPT's defaults).
@@ -130,12 +131,13 @@ def recipe_for(params, problem, variant: str, *, project: bool) -> Recipe:
     name = problem.name
     if name not in params.problems:
         return Recipe("", 16, 1, 4.0, "ddpm", 50, 0, 0.03, "fp32", "ipopt", 500)
+    tts = params.time_to_solution.get(name)
+    project = (tts.project if tts else True) if project is None else project
     arm = f"{variant}_proj" if project and f"{variant}_proj" in ARMS else variant
     arm = arm if arm in ARMS else ("constrained_proj" if project else "constrained")
     sampling, projection = arm_recipe(params, name, arm)
     if not project:  # --project-steps 0 asked for: the raw arm's refinement is none, its lr etc. stay the params'
         projection = dataclasses.replace(projection, steps=0)
-    tts = params.time_to_solution.get(name)
     wp = params.warmstart.get(name)
     return Recipe(
         arm=arm,
@@ -202,7 +204,7 @@ def _solve(args) -> int:
 
     try:
         model = _resolve_model(args)
-        project = args.project_steps is None or args.project_steps > 0
+        project = None if args.project_steps is None else args.project_steps > 0  # None: the recipe's choice
         recipe = recipe_for(params, problem, _model_variant(model) if model else UNIFORM, project=project)
         _fill(args, recipe)
         if refused := check_request(args.samples, problem.x_dim, model):

@@ -132,6 +132,10 @@ class TimeToSolutionParams(_Strict):
         default=None, description="the learned arms' sampler in Table 3; None: sampling.sampler"
     )
     steps: int | None = Field(default=None, ge=1, description="its steps (ddim, dpmpp2m); None: sampling.ddim_steps")
+    project: bool = Field(
+        default=True,
+        description="`trajdiff solve`'s default refinement: the arm <variant>_proj (true) or the raw <variant> (false)",
+    )
 
 
 # ---- shared sections ----------------------------------------------------------------------
