@@ -328,12 +328,15 @@ stages:
       - src/trajdiff/time_to_solution.py
       - src/trajdiff/headline.py    # the headline block of reports/report.md
       - src/trajdiff/report_sampling.py
+      - src/trajdiff/report_diagnostics.py   # where the constraint term acts, from metrics/train/<problem>/*_diag.csv
+      - src/trajdiff/diffusion/diagnostics.py
       - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py
       - tables
       - gt
       - samples/test
       - metrics/sample/test        # the projection's cost and moves per sample
+      - metrics/train              # the constraint terms' training diagnostics
       - data
     params:
       - problems

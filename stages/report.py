@@ -11,6 +11,7 @@ from trajdiff.headline import with_headline
 from trajdiff.io import read_json, read_parquet, write_bytes_atomic, write_json
 from trajdiff.machine import machine_tags
 from trajdiff.report import claims, render_markdown
+from trajdiff.report_diagnostics import diagnostics_section
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
 from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
@@ -201,6 +202,8 @@ def main() -> None:
             figures["Ground-truth violation of forward-noised training data (paper Fig. 4)"] = gt_curves_figure(
                 curves, figdir / "gt_curves.png"
             )
+        diagnostics, diag_figures = diagnostics_section(problems, params.variants, params.seeds, figdir)
+        figures.update(diag_figures)
         write_json(summary, out / "summary.json")
         write_json(table2_headline(summary, problems), Path("metrics/headline/table2.json"))
         rel = {cap: Path(path).relative_to(out).as_posix() for cap, path in figures.items()}
@@ -220,6 +223,8 @@ def main() -> None:
                 "Verdicts use the two-level paired bootstrap.",
                 "",
                 markdown_sampling(summary, problems),
+                "",
+                *diagnostics,
             ]
         )
         md = render_markdown(
