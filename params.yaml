@@ -120,6 +120,8 @@ time_to_solution:
     steps: 2
     project: false
     arms: &id002 [constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]
+    rank:
+      nearest: {draw: 16, solve: 2, penalty: 1.0}
   twocar:
     n_problems: 100
     k: 4

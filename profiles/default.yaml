@@ -122,6 +122,8 @@ time_to_solution:             # Table 3 (spec 6b): one test instance at a time, 
   # on solver.workers processes built once; each arm's solver is warmstart.<problem>.solvers'
   # tabletop: ddim 2 steps and `trajdiff solve` without the projection, chosen on val by the time to within 1 % of
   # the best per instance (decisions.md#per-instance-recipe); twocar: ddim 5 (decisions.md#table-3-sampler)
+  # and retrieval ranks 16 neighbours by t_f + V and solves the best 2 (decisions.md#per-instance-recipe)
   tabletop: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 2, project: false, arms: &table3_arms [
-      constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj]}
+      constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj], rank: {nearest: {draw: 16,
+        solve: 2, penalty: 1.0}}}
   twocar: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 5, arms: *table3_arms}

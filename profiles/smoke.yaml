@@ -13,5 +13,5 @@ warmstart:
   tabletop: {n_problems: 3, n_samples: 2}
   twocar: {n_problems: 3, n_samples: 2}
 time_to_solution:
-  tabletop: {n_problems: 2, k: 2}
+  tabletop: {n_problems: 2, k: 2, rank: {nearest: {draw: 4, solve: 2, penalty: 1.0}}}
   twocar: {n_problems: 2, k: 2}

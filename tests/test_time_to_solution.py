@@ -236,6 +236,51 @@ def test_trajdiff_solve_and_table3_run_one_path(tabletop20):
     np.testing.assert_allclose(sorted(o.objective for o in online.optima), table, rtol=1e-5)
 
 
+def test_a_rank_rule_solves_the_best_scored_of_more_candidates(tabletop20):
+    """rank: draw 6, refine, solve the 2 lowest t_f + penalty * V (by hand from the same draw and refinement)."""
+    from trajdiff.online import OnlineRanking, draw_candidates, rank_candidates, refine, run_instance
+
+    problem, _, p = tabletop20
+    spec, uniform, proj = (
+        SolverSpec.for_problem(problem),
+        UniformGuesses(problem.normaliser()),
+        OnlineProjection(steps=5),
+    )
+    x, norm, _ = draw_candidates(problem, p[0], uniform, 6, 7, OnlineSampling())
+    refined = refine(problem, norm, p[0], x, proj)
+    score = refined.x[:, 0] + 10.0 * refined.violation
+    rank = OnlineRanking(draw=6, solve=2, penalty=10.0)
+    assert list(rank_candidates(problem, p[0], refined.x, refined, rank)) == list(np.argsort(score)[:2])
+    with SolverPool([spec]) as pool:
+        run = run_instance(problem, p[0], uniform, k=4, seed=7, sampling=OnlineSampling(), projection=proj, pool=pool,
+                           spec=spec, rank=rank)  # fmt: skip
+    assert len(run.found) == 2
+    np.testing.assert_array_equal(run.x, refined.x[np.argsort(score)[:2]])
+    raw = rank_candidates(problem, p[0], x, None, OnlineRanking(6, 3, 0.0))  # no refinement: t_f alone at penalty 0
+    assert list(raw) == list(np.argsort(x[:, 0], kind="stable")[:3])
+
+
+def test_rank_rules_are_checked_and_reach_the_arm(tabletop20):
+    from trajdiff.config import ParamsError, render_profile, validate
+    from trajdiff.time_to_solution import prepare_arms
+
+    raw = render_profile("default")
+    raw["time_to_solution"]["tabletop"]["rank"] = {"uniform": {"draw": 3, "solve": 2, "penalty": 1.0}}
+    problem, spec = tabletop20[0], SolverSpec.for_problem(tabletop20[0])
+    arms = ["uniform", "uniform_proj"]
+    solvers = {a: ("ipopt", spec) for a in arms}
+    ready = prepare_arms(
+        problem, validate(raw), arms, solvers, norm=problem.normaliser(), index=None, model_dir=None, k=2
+    )
+    assert (ready["uniform"].rank.draw, ready["uniform"].rank.solve) == (3, 2) and ready["uniform_proj"].rank is None
+    raw["time_to_solution"]["tabletop"]["rank"] = {"uniform": {"draw": 1, "solve": 2, "penalty": 1.0}}
+    with pytest.raises(ParamsError, match=r"time_to_solution.tabletop.rank.uniform: solve=2 exceeds draw=1"):
+        validate(raw)
+    raw["time_to_solution"]["tabletop"]["rank"] = {"snopt": {"draw": 2, "solve": 1, "penalty": 1.0}}
+    with pytest.raises(ParamsError, match=r"time_to_solution.tabletop.rank: 'snopt' is not a registered arm"):
+        validate(raw)
+
+
 def test_table3_samples_with_its_own_sampler_and_refuses_guided_arms_without_ddpm(tabletop20):
     from trajdiff.config import ParamsError, render_profile, validate
     from trajdiff.time_to_solution import prepare_arms

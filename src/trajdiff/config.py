@@ -121,6 +121,15 @@ class WarmstartParams(_Strict):
     )
 
 
+class RankRule(_Strict):
+    """Draw more candidates than are solved: the `solve` lowest of t_f + penalty * V (after the arm's refinement)
+    among `draw` candidates of the instance (online.OnlineRanking)."""
+
+    draw: int = Field(ge=1, description="candidates drawn and refined for the instance")
+    solve: int = Field(ge=1, description="of them, the best ones solved")
+    penalty: float = Field(ge=0, description="the score's weight of V: t_f + penalty * V")
+
+
 class TimeToSolutionParams(_Strict):
     """Table 3 (time to solution, spec 6b): test instances one at a time, each arm's k candidates solved at once."""
 
@@ -132,6 +141,9 @@ class TimeToSolutionParams(_Strict):
         default=None, description="the learned arms' sampler in Table 3; None: sampling.sampler"
     )
     steps: int | None = Field(default=None, ge=1, description="its steps (ddim, dpmpp2m); None: sampling.ddim_steps")
+    rank: dict[str, RankRule] = Field(
+        default_factory=dict, description="arm -> its rank rule, chosen on val (an arm not named solves its k)"
+    )
     project: bool = Field(
         default=True,
         description="`trajdiff solve`'s default refinement: the arm <variant>_proj (true) or the raw <variant> (false)",
@@ -436,6 +448,11 @@ class Params(_Strict):
             unknown = [a for a in tts.arms or [] if a not in ARMS]
             if unknown:
                 raise ValueError(f"time_to_solution.{p}.arms: {unknown} are not registered arms ({list(ARMS)})")
+            for arm, rule in tts.rank.items():
+                if arm not in ARMS:
+                    raise ValueError(f"time_to_solution.{p}.rank: {arm!r} is not a registered arm ({list(ARMS)})")
+                if rule.solve > rule.draw:
+                    raise ValueError(f"time_to_solution.{p}.rank.{arm}: solve={rule.solve} exceeds draw={rule.draw}")
             if (tts.sampler or self.sampling.sampler) != "ddpm":
                 guided = [a for a in tts.arms or present(self.variants) if _guided(a)]
                 if guided:

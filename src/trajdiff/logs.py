@@ -9,6 +9,19 @@ import sys
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler on whatever sys.stderr is when a record is written (a redirection or a test's capture
+    swaps sys.stderr after the handler was made)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # StreamHandler.__init__ sets it; the current sys.stderr is used instead
+        pass
+
+
 def setup_logging(*, level: str | None = None) -> None:
     """Send the project's log records and Python warnings to stderr, once per process (a stage's first call).
 
@@ -21,7 +34,7 @@ def setup_logging(*, level: str | None = None) -> None:
     level = (level or os.environ.get("TRAJDIFF_LOG_LEVEL") or "INFO").upper()
     root = logging.getLogger()
     if not any(getattr(h, "_trajdiff", False) for h in root.handlers):
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%H:%M:%S"))
         handler._trajdiff = True
         root.addHandler(handler)

@@ -285,21 +285,46 @@ class InstanceRun:
     ready_s: float
 
 
+@dataclass(frozen=True)
+class OnlineRanking:
+    """Draw `draw` candidates, refine them, solve only the `solve` lowest of t_f + penalty * V (config.RankRule)."""
+
+    draw: int
+    solve: int
+    penalty: float
+
+
+def rank_candidates(problem: Problem, p, x: np.ndarray, proj, rank: OnlineRanking) -> np.ndarray:
+    """The indices of the rank.solve lowest scores t_f + penalty * V of the refined candidates x [n, D] (V after
+    the refinement `proj`, else of x itself), best first; ties keep the draw's order."""
+    if proj is not None:
+        v = np.asarray(proj.violation, float)
+    else:
+        with torch.no_grad():
+            v = problem.violation(torch.as_tensor(x), torch.as_tensor(np.repeat(p[None], len(x), 0))).numpy()
+    return np.argsort(x[:, 0] + rank.penalty * v, kind="stable")[: rank.solve]
+
+
 def run_instance(problem: Problem, p, source, *, k: int, seed: int, sampling: OnlineSampling,
-                 projection: OnlineProjection, pool: SolverPool, spec: SolverSpec, t0: float | None = None
-                 ) -> InstanceRun:  # fmt: skip
-    """One instance as a user meets it: draw_candidates -> refine -> solve_candidates, the clock from t0.
+                 projection: OnlineProjection, pool: SolverPool, spec: SolverSpec, t0: float | None = None,
+                 rank: OnlineRanking | None = None) -> InstanceRun:  # fmt: skip
+    """One instance as a user meets it: draw_candidates -> refine -> (rank) -> solve_candidates, the clock from t0.
 
     The one path of `trajdiff solve` (solve_online) and of Table 3 (time_to_solution.run_table).
     Args:
-        p: the instance [P]; source: see solve_online's model_path; k: candidates; seed: the draw's;
-        pool, spec: the solver processes and the solver; t0: the instance's arrival (default: now).
+        p: the instance [P]; source: see solve_online's model_path; k: candidates (with `rank`: rank.draw are
+        drawn and rank.solve of them solved); seed: the draw's; pool, spec: the solver processes and the solver;
+        t0: the instance's arrival (default: now).
+    Returns:
+        InstanceRun; its x are the candidates solved.
     """
     t0 = time.perf_counter() if t0 is None else t0
-    x0, norm, load_s = draw_candidates(problem, p, source, k, seed, sampling)
+    x0, norm, load_s = draw_candidates(problem, p, source, rank.draw if rank else k, seed, sampling)
     sample_s = time.perf_counter() - t0
     proj = refine(problem, norm, p, x0, projection)
     x0 = x0 if proj is None else proj.x
+    if rank is not None:
+        x0 = x0[rank_candidates(problem, p, x0, proj, rank)]
     ready_s = time.perf_counter() - t0
     return InstanceRun(x0, proj, solve_candidates(pool, spec, p, x0, t0), load_s, sample_s, ready_s)
 
@@ -454,6 +479,7 @@ def plot_result(problem: Problem, p: np.ndarray, result: OnlineResult, path: Pat
 
 __all__ = [
     "OnlineProjection",
+    "OnlineRanking",
     "OnlineResult",
     "OnlineSampling",
     "Optimum",

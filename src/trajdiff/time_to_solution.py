@@ -15,6 +15,7 @@ from .config import Params
 from .online import (
     LoadedModel,
     OnlineProjection,
+    OnlineRanking,
     OnlineSampling,
     Retrieval,
     UniformGuesses,
@@ -36,7 +37,8 @@ class ArmRun:
     Attributes:
         name: the arm (trajdiff.arms); sources: model seed -> a LoadedModel, UniformGuesses or Retrieval (online's
         candidate sources; an arm without a model has one, under seed 0); sampling: the model's sampling (unused
-        otherwise); projection: the terminal projection (steps 0: none); spec, setting: the solver and its name.
+        otherwise); projection: the terminal projection (steps 0: none); spec, setting: the solver and its name;
+        rank: the arm's rank rule (time_to_solution.<problem>.rank), None: its k candidates are solved.
     """
 
     name: str
@@ -45,6 +47,7 @@ class ArmRun:
     projection: OnlineProjection
     spec: SolverSpec
     setting: str = "ipopt"
+    rank: OnlineRanking | None = None
 
 
 def prepare_arms(
@@ -83,7 +86,12 @@ def prepare_arms(
         else:
             sources = {0: UniformGuesses(norm)}
         setting, spec = solvers[arm]
-        out[arm] = ArmRun(arm, sources, sampling, projection, spec, setting)
+        tts = params.time_to_solution.get(name)
+        rule = tts.rank.get(arm) if tts else None
+        rank = OnlineRanking(rule.draw, rule.solve, rule.penalty) if rule else None
+        if rank is not None and source == "retrieval":
+            check_retrieval(problem, index, rank.draw)
+        out[arm] = ArmRun(arm, sources, sampling, projection, spec, setting, rank)
     return out
 
 
@@ -148,7 +156,8 @@ def run_table(
             name, seed = runs[j]
             arm = arms[name]
             run = run_instance(problem, p, arm.sources[seed], k=k, seed=draw_seed(sampling_seed, seed, pid),
-                               sampling=arm.sampling, projection=arm.projection, pool=pool, spec=arm.spec)  # fmt: skip
+                               sampling=arm.sampling, projection=arm.projection, pool=pool, spec=arm.spec,
+                               rank=arm.rank)  # fmt: skip
             found, sample_s, ready_s = run.found, run.sample_s, run.ready_s
             x = np.stack([r.x for _, _, r in found])
             with torch.no_grad():
