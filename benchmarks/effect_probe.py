@@ -192,7 +192,11 @@ def variant_term(params, variant: str, args):
 def diag_summary(rows: list[dict]) -> dict:
     """Per bucket, the means over the last quarter of the diagnostic rows: V/mu_GT, mu_GT, g_vio / g_diff."""
     tail = rows[-max(len(rows) // 4, 1) :] if rows else []
-    mean = lambda key: round(sum(r[key] for r in tail) / len(tail), 4) if tail else None  # noqa: E731
+
+    def mean(key):  # NaN rows (a bucket that saw no row in a window) are skipped
+        vals = [r[key] for r in tail if r[key] == r[key]]
+        return round(sum(vals) / len(vals), 4) if vals else None
+
     out = {"g_ratio": mean("g_ratio")}
     for b in bucket_labels():
         out[b] = {s: mean(f"{s}_{b}") for s in ("ratio", "mu", "g_ratio")}
