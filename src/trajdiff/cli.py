@@ -303,7 +303,8 @@ def main(argv=None) -> int:
         "--params",
         metavar="PATH",
         help="the params whose val-chosen recipe fills every option not given (default: ./params.yaml, else the "
-        "default profile); the recipe is Table 3's arm: <model's variant>_proj, or uniform_proj",
+        "default profile); the recipe is Table 3's arm: the model's variant (or uniform), + _proj where "
+        "time_to_solution.<problem>.project",
     )
     s.add_argument("--samples", type=_positive_int, help="candidates to sample and solve (>= 1; recipe: its k)")
     s.add_argument(
