@@ -291,7 +291,7 @@ class X0TermParams(_Strict):
 
     kind: ClassVar[str] = "x0"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
 
-    lam: float = Field(1e-3, ge=0, description="lambda of the term (not on the paper's lambda's scale: x0_term)")
+    lam: float = Field(3e-4, ge=0, description="lambda of the term (not on the paper's lambda's scale: x0_term)")
     weight: Literal["alpha_bar", "snr", "none"] = Field(
         "alpha_bar", description="w(k): abar_k, min(SNR_k, snr_max) / snr_max with SNR = abar / (1 - abar), or 1"
     )

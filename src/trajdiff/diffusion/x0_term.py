@@ -22,7 +22,7 @@ class X0TermOptions:
     lam: lambda of the term; its scale is not the paper's lambda: with s = mu_GT(0), w V(x^0) / s is ~10^2 on the
         two-car, and in a small two-car run (500 steps) the term's gradient norm was 0.8-1.7 x L_diff's at
         lam = 1e-3 (the paper's term at lam = 0.1: 0.13-0.16; at lam = 0.1 this one's was ~20, and L_diff rose).
-        The default 1e-3 is a starting point for a sweep, not a tuned value.
+        The default 3e-4 was chosen on val as the one lam that improves both problems (docs/decisions.md#x0-term).
     weight: w(k), how much x^0_k is trusted: "alpha_bar" (abar_k), "snr" (min(abar_k / (1 - abar_k), snr_max) /
         snr_max, in [0, 1]) or "none" (1).  snr_max: the SNR's cap.
     k_max: the term only on rows with 0-based step t <= k_max (None: every step), averaged over those rows.
@@ -32,7 +32,7 @@ class X0TermOptions:
         (raw V).  mu_floor: floor of s.
     """
 
-    lam: float = 1e-3
+    lam: float = 3e-4
     weight: str = "alpha_bar"
     snr_max: float = 5.0
     k_max: int | None = None
