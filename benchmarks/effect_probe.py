@@ -32,6 +32,7 @@ from trajdiff.diffusion.train import TrainData
 from trajdiff.evaluate import violation_stats
 from trajdiff.generate import params_from_table
 from trajdiff.models import load_normaliser, split_tensors
+from trajdiff.report_diagnostics import tail_means
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
 from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
@@ -190,17 +191,14 @@ def variant_term(params, variant: str, args):
 
 
 def diag_summary(rows: list[dict]) -> dict:
-    """Per bucket, the means over the last quarter of the diagnostic rows: V/mu_GT, mu_GT, g_vio / g_diff."""
-    tail = rows[-max(len(rows) // 4, 1) :] if rows else []
-
-    def mean(key):  # NaN rows (a bucket that saw no row in a window) are skipped
-        vals = [r[key] for r in tail if r[key] == r[key]]
-        return round(sum(vals) / len(vals), 4) if vals else None
-
-    out = {"g_ratio": mean("g_ratio")}
-    for b in bucket_labels():
-        out[b] = {s: mean(f"{s}_{b}") for s in ("ratio", "mu", "g_ratio")}
-    return out
+    """Per bucket, the means over the last quarter of the diagnostic rows (report_diagnostics.tail_means): V/mu_GT,
+    mu_GT, g_vio / g_diff."""
+    keys = ["g_ratio"] + [f"{s}_{b}" for b in bucket_labels() for s in ("ratio", "mu", "g_ratio")]
+    m = {k: (None if v != v else round(v, 4)) for k, v in tail_means(rows, keys).items()}
+    return {
+        "g_ratio": m["g_ratio"],
+        **{b: {s: m[f"{s}_{b}"] for s in ("ratio", "mu", "g_ratio")} for b in bucket_labels()},
+    }
 
 
 if __name__ == "__main__":

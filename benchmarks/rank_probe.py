@@ -35,7 +35,7 @@ from trajdiff.arms import get_arm, root
 from trajdiff.generate import load_split
 from trajdiff.machine import cpu_info, isa_level
 from trajdiff.models import load_normaliser
-from trajdiff.online import draw_candidates, refine
+from trajdiff.online import candidate_violation, draw_candidates, refine
 from trajdiff.problems import FEASIBLE_TOL
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import retrieval_index
@@ -51,11 +51,7 @@ def ready(problem, p, arm, n: int, seed: int):
     x, norm, _ = draw_candidates(problem, p, arm.sources[min(arm.sources)], n, seed, arm.sampling)
     proj = refine(problem, norm, p, x, arm.projection)
     ready_s = time.perf_counter() - t0
-    if proj is not None:
-        return proj.x, ready_s, np.asarray(proj.violation, float)
-    with torch.no_grad():
-        v = problem.violation(torch.as_tensor(x), torch.as_tensor(np.repeat(p[None], n, 0))).numpy()
-    return x, ready_s, v
+    return (x if proj is None else proj.x), ready_s, candidate_violation(problem, p, x, proj)
 
 
 def schedule_end(solve_s: np.ndarray, workers: int) -> np.ndarray:

@@ -216,16 +216,17 @@ def yaml_params(proj) -> dict:
     return yaml.safe_load((proj / "params.yaml").read_text())
 
 
+def _uniform_parts(problem, *, steps: int):
+    """IPOPT defaults, uniform guesses in the problem's box and a projection of `steps` Adam steps."""
+    return SolverSpec.for_problem(problem), UniformGuesses(problem.normaliser()), OnlineProjection(steps=steps)
+
+
 def test_trajdiff_solve_and_table3_run_one_path(tabletop20):
     """solve_online (trajdiff solve) and run_table (Table 3) on the same instance, draw and solver: the same solves."""
     from trajdiff.time_to_solution import draw_seed
 
     problem, ids, p = tabletop20
-    spec, uniform, proj = (
-        SolverSpec.for_problem(problem),
-        UniformGuesses(problem.normaliser()),
-        OnlineProjection(steps=50),
-    )
+    spec, uniform, proj = _uniform_parts(problem, steps=50)
     arms = {"uniform_proj": ArmRun("uniform_proj", {0: uniform}, OnlineSampling(), proj, spec)}
     with SolverPool([spec]) as pool:
         ev = run_table(problem, pool, arms, ids[:1], p[:1], k=3, order_seed=0)
@@ -241,11 +242,7 @@ def test_a_rank_rule_solves_the_best_scored_of_more_candidates(tabletop20):
     from trajdiff.online import OnlineRanking, draw_candidates, rank_candidates, refine, run_instance
 
     problem, _, p = tabletop20
-    spec, uniform, proj = (
-        SolverSpec.for_problem(problem),
-        UniformGuesses(problem.normaliser()),
-        OnlineProjection(steps=5),
-    )
+    spec, uniform, proj = _uniform_parts(problem, steps=5)
     x, norm, _ = draw_candidates(problem, p[0], uniform, 6, 7, OnlineSampling())
     refined = refine(problem, norm, p[0], x, proj)
     score = refined.x[:, 0] + 10.0 * refined.violation

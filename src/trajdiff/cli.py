@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import math
 import os
@@ -135,9 +134,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
     project = (tts.project if tts else True) if project is None else project
     arm = f"{variant}_proj" if project and f"{variant}_proj" in ARMS else variant
     arm = arm if arm in ARMS else ("constrained_proj" if project else "constrained")
-    sampling, projection = arm_recipe(params, name, arm)
-    if not project:  # --project-steps 0 asked for: the raw arm's refinement is none, its lr etc. stay the params'
-        projection = dataclasses.replace(projection, steps=0)
+    sampling, projection = arm_recipe(params, name, arm)  # a raw arm's projection has steps 0, the params' lr
     wp = params.warmstart.get(name)
     return Recipe(
         arm=arm,
@@ -146,7 +143,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
         guidance=sampling.guidance,
         sampler=sampling.sampler,
         ddim_steps=sampling.ddim_steps,
-        project_steps=projection.steps or (params.projection.for_problem(name).steps if project else 0),
+        project_steps=projection.steps,
         project_lr=projection.lr,
         project_precision=projection.precision,
         solver=(wp.solvers.get(arm, "ipopt") if wp else "ipopt"),

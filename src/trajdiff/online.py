@@ -294,14 +294,18 @@ class OnlineRanking:
     penalty: float
 
 
+def candidate_violation(problem: Problem, p, x: np.ndarray, proj) -> np.ndarray:
+    """V [n] of the candidates x [n, D] of instance p [P] before any solve: the refinement's (proj), else computed."""
+    if proj is not None:
+        return np.asarray(proj.violation, float)
+    with torch.no_grad():
+        return problem.violation(torch.as_tensor(x), torch.as_tensor(np.repeat(p[None], len(x), 0))).numpy()
+
+
 def rank_candidates(problem: Problem, p, x: np.ndarray, proj, rank: OnlineRanking) -> np.ndarray:
     """The indices of the rank.solve lowest scores t_f + penalty * V of the refined candidates x [n, D] (V after
     the refinement `proj`, else of x itself), best first; ties keep the draw's order."""
-    if proj is not None:
-        v = np.asarray(proj.violation, float)
-    else:
-        with torch.no_grad():
-            v = problem.violation(torch.as_tensor(x), torch.as_tensor(np.repeat(p[None], len(x), 0))).numpy()
+    v = candidate_violation(problem, p, x, proj)
     return np.argsort(x[:, 0] + rank.penalty * v, kind="stable")[: rank.solve]
 
 
@@ -440,12 +444,7 @@ def _before_solve(result: OnlineResult, problem: Problem, p, proj, guide: dict |
     """The candidates' V and feasibility before any solve, into result (with a projection or a guidance)."""
     if proj is None and not guide:
         return
-    x0 = result.candidates
-    if proj is not None:
-        v = proj.violation
-    else:
-        with torch.no_grad():
-            v = problem.violation(torch.as_tensor(x0), torch.as_tensor(np.repeat(p[None], len(x0), 0))).numpy()
+    v = candidate_violation(problem, p, result.candidates, proj)
     n_ok = int((v < FEASIBLE_TOL).sum())
     result.guide = dict(guide) if guide else None
     result.candidate_violation, result.n_feasible_before_solve = v, n_ok

@@ -63,10 +63,13 @@ def prepare_arms(
     from .sampler import check_retrieval, sampling_precision
 
     name, s = problem.name, params.sampling
+    tts = params.time_to_solution.get(name)
     out, loaded = {}, {}  # loaded: model file -> (LoadedModel, its resolved precision), one load per file
     for arm in ordered(names):
         raw = root(arm)
         sampling, projection = arm_recipe(params, name, arm)
+        rule = tts.rank.get(arm) if tts else None
+        rank = OnlineRanking(rule.draw, rule.solve, rule.penalty) if rule else None
         source = get_arm(raw).source
         if source == "model":
             for seed in params.seeds:
@@ -80,17 +83,12 @@ def prepare_arms(
             sources = {seed: loaded[model_dir / f"{raw}-{seed}.pt"][0] for seed in params.seeds}
             precision = loaded[model_dir / f"{raw}-{params.seeds[0]}.pt"][1]
             sampling = dataclasses.replace(sampling, precision=precision)
-        elif source == "retrieval":
-            check_retrieval(problem, index, k)  # k neighbours exist: refused here, not inside an instance's clock
+        elif source == "retrieval":  # enough neighbours for k (or the rank rule's draw): refused here, not in a clock
+            check_retrieval(problem, index, rank.draw if rank else k)
             sources = {0: Retrieval(index, norm)}
         else:
             sources = {0: UniformGuesses(norm)}
         setting, spec = solvers[arm]
-        tts = params.time_to_solution.get(name)
-        rule = tts.rank.get(arm) if tts else None
-        rank = OnlineRanking(rule.draw, rule.solve, rule.penalty) if rule else None
-        if rank is not None and source == "retrieval":
-            check_retrieval(problem, index, rank.draw)
         out[arm] = ArmRun(arm, sources, sampling, projection, spec, setting, rank)
     return out
 
