@@ -13,6 +13,7 @@ from trajdiff.machine import machine_tags
 from trajdiff.report import claims, render_markdown
 from trajdiff.report_diagnostics import diagnostics_section
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
+from trajdiff.report_table3 import load_table3
 from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
 from trajdiff.tracking import stage_run
 
@@ -193,6 +194,7 @@ def main() -> None:
             for k in keys:
                 summary[k][name] = r[k]
             figures.update(r["figures"])
+        summary["table3"] = load_table3(problems)  # the README's Table 3 (the time_to_solution stages' headlines)
         curves = {
             n: read_parquet(Path("gt") / n / "curve.parquet")
             for n in problems

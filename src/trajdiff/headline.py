@@ -1,4 +1,4 @@
-"""The README's headline tables (Table 1, Table 2, the terminal projection), rendered from reports/summary.json."""
+"""The README's headline tables (Tables 1-3, the terminal projection), rendered from reports/summary.json."""
 
 from __future__ import annotations
 
@@ -111,6 +111,43 @@ def _projection(summary: dict, problems: list[str]) -> list[str]:
     return rows
 
 
+def _table3(summary: dict, problems: list[str]) -> list[str]:
+    """Table 3 (time to solution) in one row per arm and a column pair per problem whose stage ran; [] if none."""
+    t3 = {p: summary["table3"][p] for p in problems if p in summary.get("table3", {})}
+    if not t3:
+        return []
+    ms = lambda v: "never" if v is None else f"{1000 * v:.1f}"  # noqa: E731  (None: no such solve)
+    pct = lambda v: "∞" if v is None else f"{100 * v:.2f} %"  # noqa: E731
+    metric_arms = [a for h in t3.values() for a, v in h.items() if isinstance(v, dict) and "t_within_1pct_s" in v]
+    rows = [
+        "| test arm | " + " | ".join(f"{p}: first feasible / within 1 % ms | {p}: gap at 20 ms" for p in t3) + " |",
+        "|---|" + "---|---|" * len(t3),
+    ]
+    for a in arms.ordered(set(metric_arms)):
+        cells = [
+            f"{ms(h[a]['t_first_feasible_s'])} / {ms(h[a]['t_within_1pct_s'])} | {pct(h[a]['gap_at_20ms'])}"
+            if a in h
+            else "— | —"
+            for h in t3.values()
+        ]
+        rows.append(f"| {a} | " + " | ".join(cells) + " |")
+    ratios = []
+    for h in t3.values():
+        r = h.get("ratio_within_1pct") or {}
+        ci = f" [{_f(r.get('lo'))}, {_f(r.get('hi'))}]" if r.get("lo") is not None else ""
+        est = f"{h['best_learned']} / {h['best_baseline']}: {_f(r['estimate'])}×{ci}" if r.get("estimate") else "—"
+        ratios += [est, ""]
+    rows.append("| best learned / best baseline, within 1 %, 95 % CI | " + " | ".join(ratios) + " |")
+    return [
+        "**Table 3: time to solution, one instance at a time** (beyond the paper: the model preloaded, k candidates "
+        "drawn for the instance alone and solved in parallel; medians over test instances pooled over seeds; gap to "
+        "the best known objective).",
+        "",
+        *rows,
+        "",
+    ]
+
+
 def _claims(summary: dict, problems: list[str]) -> list[str]:
     """The verdicts of the paper's claims (a)-(d) and the projection's (e)-(g), one row a claim."""
     verdicts = {p: {**summary["claims"][p], **summary["sampling"][p]["claims"]} for p in problems}
@@ -127,7 +164,8 @@ def render_headline(summary: dict) -> str:
     Args:
         summary: reports/summary.json as a dict (the report stage's output).
     Returns:
-        markdown from START to END: Table 1, Table 2, the terminal projection and the claims' verdicts.
+        markdown from START to END: Table 1, Table 2, the terminal projection, Table 3 (where summary has
+        "table3") and the claims' verdicts.
     """
     problems = list(summary["claims"])
     lines = [
@@ -147,6 +185,7 @@ def render_headline(summary: dict) -> str:
         "",
         *_projection(summary, problems),
         "",
+        *_table3(summary, problems),
         "**The claims**, judged with the two-level paired bootstrap (model seeds, then problems; `reports/report.md`):",
         "",
         *_claims(summary, problems),

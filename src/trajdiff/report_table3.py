@@ -48,12 +48,18 @@ def markdown_table3(tables: dict, problems) -> str:
     return "\n".join(lines + [""] + [f"- {n}" for n in notes])
 
 
+def load_table3(problems, root: Path = Path(".")) -> dict:
+    """{problem: the time_to_solution stage's headline} (root/tables/test/<problem>/time_to_solution.json), for the
+    problems whose stage has run."""
+    paths = {p: root / "tables" / "test" / p / "time_to_solution.json" for p in problems}
+    return {p: read_json(path)[p] for p, path in paths.items() if path.exists()}
+
+
 def table3_section(problems, root: Path = Path(".")) -> list[str]:
     """Table 3 (time to solution) and its anytime curves, for the problems whose time_to_solution stage has run:
     root/tables/test/<problem>/time_to_solution.json, and the figure root/plots/time_to_solution/<problem>.png
     (linked from reports/); [] when no problem has one."""
-    paths = {p: root / "tables" / "test" / p / "time_to_solution.json" for p in problems}
-    tables = {p: read_json(path)[p] for p, path in paths.items() if path.exists()}
+    tables = load_table3(problems, root)
     if not tables:
         return []
     figs = [p for p in tables if (root / "plots" / "time_to_solution" / f"{p}.png").exists()]
