@@ -101,7 +101,6 @@ def main() -> None:
     problem = problem_from(params, args.problem)
     data = Path("data") / args.problem
     norm = load_normaliser(data)
-    x_tr, y_tr = split_tensors(problem, norm, data, "train")
     ids, p = evaluation_problems(
         problem,
         pd.read_parquet(data / "problems.parquet"),
@@ -119,6 +118,7 @@ def main() -> None:
         for variant in args.variants:
             term = variant_term(params, variant, args)  # the arm's term, with the overrides
             constrained = term is not None
+            x_tr, y_tr = split_tensors(problem, norm, data, "train", near_best=get_arm(variant).near_best)
             t0 = time.perf_counter()
             trainer = build_trainer(  # the train stage's model, loss and Trainer, with this probe's overrides
                 problem,

@@ -66,6 +66,17 @@ def test_registration_rules(monkeypatch):
     register_arm(Arm("ablation", "Ablation", "red", "model", violation_term=True))
     with pytest.raises(ValueError, match="needs source 'model'"):
         Arm("retrieved_term", "x", "red", "retrieval", violation_term=True)
+    with pytest.raises(ValueError, match="near_best needs source 'model'"):
+        Arm("near_retrieval", "x", "red", "retrieval", near_best=0.01)
+    with pytest.raises(ValueError, match="a gap >= 0"):
+        Arm("near_negative", "x", "red", "model", near_best=-0.1)
+    best = arms.get_arm("constrained_best")
+    assert (
+        best.trained
+        and best.violation_term
+        and best.near_best == 0.01
+        and arms.get_arm("constrained").near_best is None
+    )
     derived = arms.refined("ablation")
     assert derived.name == "ablation_proj" and derived.seeded and derived.label == "Ablation + proj."
     g = arms.guided("ablation")

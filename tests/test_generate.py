@@ -186,3 +186,29 @@ def test_sizes_group_is_the_old_keywords(tmp_path):
         generate(problem, SolverSpec("tabletop"), tmp_path / "x", workers=1, **missing)
     with pytest.raises(TypeError, match="unexpected keyword argument 'n_tests'"):
         generate(problem, SolverSpec("tabletop"), tmp_path / "x", workers=1, n_tests=1, **kw)
+
+
+def test_near_best_keeps_the_solutions_within_the_gap_of_their_instance_best():
+    from trajdiff.generate import DataError, near_best_solutions
+
+    sols = pd.DataFrame({"problem_id": [1, 1, 1, 2, 2], "objective": [10.0, 10.08, 12.0, 5.0, 5.06]})
+    # instance 1: best 10, keeps <= 10.1 (10, 10.08); instance 2: best 5, keeps <= 5.05 (5 only)
+    assert near_best_solutions(sols, 0.01, where="s").index.tolist() == [0, 1, 3]
+    assert near_best_solutions(sols, 0.0, where="s").index.tolist() == [0, 3]
+    assert len(near_best_solutions(sols, 0.5, where="s")) == 5
+    with pytest.raises(ValueError, match="near_best must be"):
+        near_best_solutions(sols, -0.01, where="s")
+    with pytest.raises(DataError, match="no objective column"):
+        near_best_solutions(sols.drop(columns="objective"), 0.01, where="s")
+
+
+@pytest.mark.parametrize("name", ["tabletop", "twocar"])
+def test_near_best_split_is_the_best_objective_rows_of_the_full_split(small_data, name):
+    problem = get_problem(name)
+    x, _, ids = load_split(problem, small_data[name], "train")
+    xb, _, idb = load_split(problem, small_data[name], "train", near_best=0.0)
+    assert set(idb) == set(ids) and len(xb) <= len(x)
+    for pid in set(ids):  # the rows kept are those at the instance's least t_f (x[0] is the objective)
+        np.testing.assert_array_equal(
+            np.sort(xb[idb == pid, 0]), np.sort(x[ids == pid, 0][x[ids == pid, 0] == x[ids == pid, 0].min()])
+        )

@@ -25,6 +25,9 @@ class Arm:
             of violation_term and x0_term.
         compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
         base: the arm a "refine" or "guided" arm starts from.
+        near_best: a model arm trained only on the solutions within this relative objective gap of their
+            instance's best (issue 24 item 4: the prior aimed at the best optimum; generate.load_split); None: on
+            every local optimum of the data (the paper).
     """
 
     name: str
@@ -35,12 +38,15 @@ class Arm:
     x0_term: bool = False
     compare_with: tuple[str, ...] = field(default=())
     base: str | None = None
+    near_best: float | None = None
 
     def __post_init__(self):
         if self.violation_term and self.x0_term:
             raise ValueError(f"arm {self.name!r}: violation_term and x0_term exclude each other")
         if (self.violation_term or self.x0_term) and self.source != "model":
             raise ValueError(f"arm {self.name!r}: a loss term needs source 'model', got {self.source!r}")
+        if self.near_best is not None and (self.source != "model" or not self.near_best >= 0):
+            raise ValueError(f"arm {self.name!r}: near_best needs source 'model' and a gap >= 0, got {self}")
 
     @property
     def trained(self) -> bool:
@@ -180,6 +186,20 @@ register_arm(
         "model",
         x0_term=True,
         compare_with=("uniform", "vanilla", "constrained"),
+    )
+)
+# Beyond the paper (issue 24 item 4): the paper's loss on the near-best data only, the solutions within 1 % of
+# their instance's best objective (the two-car's data: 30 % of its rows), so that its samples land in the best
+# basin more often. Not in the profiles' variants: variants=[vanilla,constrained,constrained_best].
+register_arm(
+    Arm(
+        "constrained_best",
+        "Constr. Diff. (near-best data)",
+        "darkgoldenrod",
+        "model",
+        violation_term=True,
+        compare_with=("uniform", "constrained", "nearest"),
+        near_best=0.01,
     )
 )
 # Sampling-time constraint handling (terminal projection, trajdiff.projection) on each of the three: a 2 x 2

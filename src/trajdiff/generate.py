@@ -246,9 +246,14 @@ def _read_checked(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     return df
 
 
-def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def load_split(
+    problem: Problem, data_dir: Path, split: str, *, near_best: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Solutions of one split: (x [M, D] physical, p [M, P], problem_id [M]).
 
+    Args:
+        near_best: None, every solution (the data's local optima); else only the solutions whose objective is
+            within this relative gap of the best of their instance (objective <= best + near_best * |best|).
     Raises:
         DataError: a missing file or column, a solution of another dimension than problem.x_dim, a non-finite
             number, or a solution of a problem_id that problems.parquet does not have.
@@ -261,6 +266,8 @@ def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray
         raise DataError(f"{data_dir}/solutions.parquet: problem_ids {unknown[:5].tolist()} not in problems.parquet")
     probs = probs[probs.split == split]
     sols = sols[sols.problem_id.isin(probs.problem_id)]
+    if near_best is not None:
+        sols = near_best_solutions(sols, near_best, where=data_dir / "solutions.parquet")
     p_by_id = dict(zip(probs.problem_id, params_from_table(problem, probs)))
     x = np.stack(sols.x.to_numpy()) if len(sols) else np.zeros((0, problem.x_dim))
     p = np.stack([p_by_id[i] for i in sols.problem_id]) if len(sols) else np.zeros((0, problem.param_dim))
@@ -279,6 +286,16 @@ def load_split(problem: Problem, data_dir: Path, split: str) -> tuple[np.ndarray
         )
         raise DataError(f"{data_dir}/{where}: non-finite numbers ({int(bad.sum())} such {split} solutions)")
     return x, p, sols.problem_id.to_numpy()
+
+
+def near_best_solutions(sols: pd.DataFrame, gap: float, *, where) -> pd.DataFrame:
+    """The rows of solutions.parquet whose objective is within the relative `gap` (>= 0) of their instance's best."""
+    if not (gap >= 0 and np.isfinite(gap)):
+        raise ValueError(f"near_best must be a finite number >= 0, got {gap}")
+    if "objective" not in sols.columns:
+        raise DataError(f"{where}: no objective column, which near-best training data needs")
+    best = sols.groupby("problem_id").objective.transform("min")
+    return sols[sols.objective <= best + gap * best.abs()]
 
 
 NORMALISATIONS = ("box", "standard")

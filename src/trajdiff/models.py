@@ -67,15 +67,18 @@ def load_normaliser(data_dir: Path, problem: Problem | None = None) -> Normalise
     return norm
 
 
-def split_tensors(problem: Problem, norm: Normaliser, data_dir: Path, split: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x normalised and clipped to the box [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions.
+def split_tensors(
+    problem: Problem, norm: Normaliser, data_dir: Path, split: str, *, near_best: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x normalised and clipped to the box [M, D], y in [0, 1] [M, d_y]) float32 tensors of one split's solutions
+    (near_best: only those near their instance's best objective, generate.load_split).
 
     The box is norm.unit_bounds(): [-1, 1] for the box normaliser, the physical box's image for the standard one.
     The train split must have solutions, all inside the box (to BOX_TOL); val solutions are clipped.
     Raises:
         DataError: no train solutions, or a train solution outside the box, naming the file and problem_id.
     """
-    x, p, ids = load_split(problem, data_dir, split)
+    x, p, ids = load_split(problem, data_dir, split, near_best=near_best)
     z, (z_lo, z_hi) = norm.x_to_unit(x), norm.unit_bounds()
     if split == "train":
         if not len(x):

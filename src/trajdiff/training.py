@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from .arms import get_arm
 from .diffusion.checkpoint import discard_stale_checkpoint
 from .diffusion.diagnostics import diag_columns, draw_diagnostics
 from .diffusion.losses import HybridLoss
@@ -73,12 +74,14 @@ def build_loss(problem, norm, schedule, x_train, *, prediction: str, p_uncond: f
     )
 
 
-def load_training_data(params, problem_name: str):
-    """(problem, normaliser, TrainData) of the train stage: data/<problem>'s train and val solutions, normalised."""
+def load_training_data(params, problem_name: str, variant: str | None = None):
+    """(problem, normaliser, TrainData) of the train stage: data/<problem>'s train and val solutions, normalised;
+    for an arm with near_best (arms.Arm), only the solutions near their instance's best objective, in both splits."""
     problem, data = problem_from(params, problem_name), Path("data") / problem_name
     norm = load_normaliser(data, problem)
-    x_tr, y_tr = split_tensors(problem, norm, data, "train")
-    x_va, y_va = split_tensors(problem, norm, data, "val")
+    near_best = get_arm(variant).near_best if variant is not None else None
+    x_tr, y_tr = split_tensors(problem, norm, data, "train", near_best=near_best)
+    x_va, y_va = split_tensors(problem, norm, data, "val", near_best=near_best)
     return problem, norm, TrainData(x_tr, y_tr, x_va, y_va)
 
 
@@ -111,7 +114,7 @@ def stage_trainer(params, problem_name: str, variant: str, *, seed: int = 0, pre
 
     precision: the autocast precision (default: train.precision, auto resolved by train_precision on 1 thread).
     """
-    problem, norm, data = load_training_data(params, problem_name)
+    problem, norm, data = load_training_data(params, problem_name, variant)
     tp = params.train.for_problem(problem_name)
     if precision or tp.precision == "auto":
         precision = precision or train_precision(params, problem_name, threads=torch.get_num_threads()).precision
@@ -170,7 +173,7 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
         MLflow (diag_history: the violation term's diagnostic rows, empty for a vanilla model).
     """
     set_threads(job.threads)
-    problem, norm, data = load_training_data(params, job.problem)
+    problem, norm, data = load_training_data(params, job.problem, job.variant)
     tp, mp, term = params.train.for_problem(job.problem), params.model, params.loss_term(job.variant)
     precision = job.precision or train_precision(params, job.problem, job.threads).precision
     tp = tp.model_copy(update={"precision": precision})  # the model file records the precision it trained at
