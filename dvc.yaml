@@ -244,6 +244,7 @@ stages:
         - stages/time_to_solution.py
         - src/trajdiff/time_to_solution.py
         - src/trajdiff/online.py
+        - src/trajdiff/online_result.py
         - src/trajdiff/solver_pool.py
         - src/trajdiff/solve.py
         - src/trajdiff/warmstart.py            # arm_solvers, best_known
