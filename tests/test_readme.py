@@ -11,10 +11,12 @@ import pytest
 
 from trajdiff import headline
 from trajdiff.headline import END, START, render_headline, replace_block, with_headline
+from trajdiff.report_table3 import load_table3
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = json.loads((ROOT / "reports" / "summary.json").read_text(encoding="utf-8"))
 README = (ROOT / "README.md").read_text(encoding="utf-8")
+TABLE3 = load_table3(list(SUMMARY["claims"]), ROOT)  # the time_to_solution stages' committed outputs
 # A numbered work period (the word for a work period followed by its number) has no place in the project's files.
 PERIOD = "session"  # the examples below are assembled, so that this file does not name one itself
 WORK_PERIOD = re.compile(r"\bsessions? \d", re.IGNORECASE)
@@ -33,7 +35,7 @@ def _slug(heading: str) -> str:
 
 def test_readme_headline_block_is_rendered_from_the_committed_summary():
     assert README.count(START) == 1 and README.count(END) == 1
-    assert _block(README) == render_headline(SUMMARY), "README headline is stale: run `make readme`"
+    assert _block(README) == render_headline(SUMMARY, TABLE3), "README headline is stale: run `make readme`"
 
 
 def test_a_changed_number_changes_the_block_and_fails_the_check(tmp_path):
@@ -42,13 +44,13 @@ def test_a_changed_number_changes_the_block_and_fails_the_check(tmp_path):
     arm["feasible_permille"] += 0.1  # one printed digit (107.2 -> 107.3)
     assert render_headline(changed) != render_headline(SUMMARY)
     changed["twocar"]["uniform_proj"]["table2"]["time_median"] += 1e-3  # Table 2's and the projection's numbers too
-    new = render_headline(changed)
+    new = render_headline(changed, TABLE3)
     assert "107.3 (58.3)" in new and "0.0186" in new
     # the command line refreshes a README copy, and --check fails on the stale one
     (tmp_path / "summary.json").write_text(json.dumps(changed), encoding="utf-8")
     readme = tmp_path / "README.md"
     readme.write_text(README, encoding="utf-8")
-    args = ["--readme", str(readme), "--summary", str(tmp_path / "summary.json")]
+    args = ["--readme", str(readme), "--summary", str(tmp_path / "summary.json"), "--tables-root", str(ROOT)]
     assert headline.main([*args, "--check"]) == 1
     assert readme.read_text(encoding="utf-8") == README
     assert headline.main(args) == 0
@@ -64,7 +66,7 @@ def test_a_change_below_the_printed_rounding_leaves_the_block():
 
 def test_headline_tables_have_at_most_8_rows():
     tables, rows = [], 0
-    for line in render_headline(SUMMARY).splitlines():
+    for line in render_headline(SUMMARY, TABLE3).splitlines():
         if line.startswith("|"):
             rows += 1
         elif rows:
@@ -127,7 +129,7 @@ def test_every_link_to_a_decision_names_a_heading_of_docs_decisions():
 
 
 def test_table3_joins_the_headline_when_the_summary_has_it():
-    assert "Table 3" not in render_headline({k: v for k, v in SUMMARY.items() if k != "table3"})
+    assert "Table 3" not in render_headline({k: v for k, v in SUMMARY.items() if k != "table3"}, {})
     arm = {"t_first_feasible_s": 0.012, "t_within_1pct_s": 0.0305, "gap_at_20ms": None, "gap_at_50ms": 0.004}
     head = {
         "constrained": arm,
@@ -136,11 +138,12 @@ def test_table3_joins_the_headline_when_the_summary_has_it():
         "best_baseline": "nearest",
         "ratio_within_1pct": {"estimate": 0.5, "lo": 0.25, "hi": 0.75},
         "k": 4,
+        "machine": {"machine.cpu": "X", "machine.isa": "AMX", "machine.cores": "2"},
     }
-    changed = {**copy.deepcopy(SUMMARY), "table3": {"twocar": head}}
-    block = render_headline(changed)
+    block = render_headline(copy.deepcopy(SUMMARY), {"twocar": head})
+    assert block == render_headline({**SUMMARY, "table3": {"twocar": head}})  # the report stage's summary key
     assert "| test arm | twocar: first feasible / within 1 % ms | twocar: gap at 20 ms |" in block
     assert "| constrained | 12.0 / 30.5 | ∞ |" in block and "| nearest | 12.0 / never | 1.25 % |" in block
     ratio_row = "| best learned / best baseline, within 1 %, 95 % CI | constrained / nearest: 0.50× [0.25, 0.75] |  |"
     assert ratio_row in block
-    assert block.index("Table 3") < block.index("**The claims**")
+    assert block.index("Table 3") < block.index("**The claims**") and "measured on X (AMX, 2 cores)" in block

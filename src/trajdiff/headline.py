@@ -12,6 +12,7 @@ from . import arms
 from .arms import BASELINE, PRIMARY, REFINED_BASELINE, REFINED_PRIMARY
 from .logs import setup_logging
 from .report import paper_table
+from .report_table3 import load_table3
 
 logger = logging.getLogger(__name__)
 
@@ -111,11 +112,14 @@ def _projection(summary: dict, problems: list[str]) -> list[str]:
     return rows
 
 
-def _table3(summary: dict, problems: list[str]) -> list[str]:
-    """Table 3 (time to solution) in one row per arm and a column pair per problem whose stage ran; [] if none."""
-    t3 = {p: summary["table3"][p] for p in problems if p in summary.get("table3", {})}
+def _table3(table3: dict, problems: list[str]) -> list[str]:
+    """Table 3 (time to solution) in one row per arm and a column pair per problem whose stage ran; [] if none.
+
+    table3: {problem: the time_to_solution stage's headline} (report_table3.load_table3)."""
+    t3 = {p: table3[p] for p in problems if p in table3}
     if not t3:
         return []
+    machine = next(iter(t3.values())).get("machine", {})
     ms = lambda v: "never" if v is None else f"{1000 * v:.1f}"  # noqa: E731  (None: no such solve)
     pct = lambda v: "∞" if v is None else f"{100 * v:.2f} %"  # noqa: E731
     metric_arms = [a for h in t3.values() for a, v in h.items() if isinstance(v, dict) and "t_within_1pct_s" in v]
@@ -141,7 +145,9 @@ def _table3(summary: dict, problems: list[str]) -> list[str]:
     return [
         "**Table 3: time to solution, one instance at a time** (beyond the paper: the model preloaded, k candidates "
         "drawn for the instance alone and solved in parallel; medians over test instances pooled over seeds; gap to "
-        "the best known objective).",
+        f"the best known objective; rendered from `tables/test/<problem>/time_to_solution.json`, measured on "
+        f"{machine.get('machine.cpu', '?')} ({machine.get('machine.isa', '?')}, {machine.get('machine.cores', '?')} "
+        "cores)).",
         "",
         *rows,
         "",
@@ -158,11 +164,12 @@ def _claims(summary: dict, problems: list[str]) -> list[str]:
     return rows
 
 
-def render_headline(summary: dict) -> str:
+def render_headline(summary: dict, table3: dict | None = None) -> str:
     """The headline block of the README and of reports/report.md, markers included.
 
     Args:
         summary: reports/summary.json as a dict (the report stage's output).
+        table3: {problem: the time_to_solution stage's headline}; None: summary's "table3" (if any).
     Returns:
         markdown from START to END: Table 1, Table 2, the terminal projection, Table 3 (where summary has
         "table3") and the claims' verdicts.
@@ -185,7 +192,7 @@ def render_headline(summary: dict) -> str:
         "",
         *_projection(summary, problems),
         "",
-        *_table3(summary, problems),
+        *_table3(summary.get("table3", {}) if table3 is None else table3, problems),
         "**The claims**, judged with the two-level paired bootstrap (model seeds, then problems; `reports/report.md`):",
         "",
         *_claims(summary, problems),
@@ -227,12 +234,15 @@ def main(argv=None) -> int:
     ap.add_argument("--readme", default="README.md", help="the markdown file holding the headline block")
     ap.add_argument("--summary", default="reports/summary.json", help="the report stage's summary")
     ap.add_argument("--check", action="store_true", help="only check that the block is up to date")
+    ap.add_argument("--tables-root", default=".", help="where tables/test/<problem>/time_to_solution.json are")
     args = ap.parse_args(argv)
     setup_logging()
     path = Path(args.readme)
     text = path.read_text(encoding="utf-8")
     try:
-        new = replace_block(text, render_headline(json.loads(Path(args.summary).read_text(encoding="utf-8"))))
+        summary = json.loads(Path(args.summary).read_text(encoding="utf-8"))
+        table3 = load_table3(list(summary["claims"]), Path(args.tables_root))
+        new = replace_block(text, render_headline(summary, table3))
     except ValueError as err:
         logger.error("%s: %s", path, err)
         return 2
