@@ -362,10 +362,12 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "val",
             "claims",
             "sampling",
+            "table3",
             *problems,
         }
         and summary["profile"] == "smoke"
     )
+    assert summary["table3"] == {}  # this fake project ran no time_to_solution stage
     assert summary["machine"]["machine.isa"] and summary["machine"]["machine.cpu"]  # where its timings were taken
     t2_head = json.loads((tmp_path / "metrics/headline/table2.json").read_text())
     assert t2_head == {
