@@ -133,7 +133,7 @@ def test_table3_joins_the_headline_when_the_summary_has_it():
     arm = {"t_first_feasible_s": 0.012, "t_within_1pct_s": 0.0305, "gap_at_20ms": None, "gap_at_50ms": 0.004}
     head = {
         "constrained": arm,
-        "nearest": {**arm, "t_within_1pct_s": None, "gap_at_20ms": 0.0125},
+        "nearest": {**arm, "t_within_1pct_s": None, "gap_at_50ms": 0.0125},
         "best_learned": "constrained",
         "best_baseline": "nearest",
         "ratio_within_1pct": {"estimate": 0.5, "lo": 0.25, "hi": 0.75},
@@ -142,8 +142,8 @@ def test_table3_joins_the_headline_when_the_summary_has_it():
     }
     block = render_headline(copy.deepcopy(SUMMARY), {"twocar": head})
     assert block == render_headline({**SUMMARY, "table3": {"twocar": head}})  # the report stage's summary key
-    assert "| test arm | twocar: first feasible / within 1 % ms | twocar: gap at 20 ms |" in block
-    assert "| constrained | 12.0 / 30.5 | ∞ |" in block and "| nearest | 12.0 / never | 1.25 % |" in block
+    assert "| test arm | twocar: first feasible / within 1 % ms | twocar: gap at 50 ms |" in block
+    assert "| constrained | 12.0 / 30.5 | 0.40 % |" in block and "| nearest | 12.0 / never | 1.25 % |" in block
     ratio_row = "| best learned / best baseline, within 1 %, 95 % CI | constrained / nearest: 0.50× [0.25, 0.75] |  |"
     assert ratio_row in block
     assert block.index("Table 3") < block.index("**The claims**") and "measured on X (AMX, 2 cores)" in block

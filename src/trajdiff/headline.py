@@ -124,12 +124,12 @@ def _table3(table3: dict, problems: list[str]) -> list[str]:
     pct = lambda v: "∞" if v is None else f"{100 * v:.2f} %"  # noqa: E731
     metric_arms = [a for h in t3.values() for a, v in h.items() if isinstance(v, dict) and "t_within_1pct_s" in v]
     rows = [
-        "| test arm | " + " | ".join(f"{p}: first feasible / within 1 % ms | {p}: gap at 20 ms" for p in t3) + " |",
+        "| test arm | " + " | ".join(f"{p}: first feasible / within 1 % ms | {p}: gap at 50 ms" for p in t3) + " |",
         "|---|" + "---|---|" * len(t3),
     ]
     for a in arms.ordered(set(metric_arms)):
         cells = [
-            f"{ms(h[a]['t_first_feasible_s'])} / {ms(h[a]['t_within_1pct_s'])} | {pct(h[a]['gap_at_20ms'])}"
+            f"{ms(h[a]['t_first_feasible_s'])} / {ms(h[a]['t_within_1pct_s'])} | {pct(h[a]['gap_at_50ms'])}"
             if a in h
             else "— | —"
             for h in t3.values()
