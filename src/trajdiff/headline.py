@@ -1,4 +1,4 @@
-"""The README's headline tables (Tables 1-3, the terminal projection), rendered from reports/summary.json."""
+"""The README's headline tables (Tables 1-3, the projection), from reports/summary.json and Table 3's outputs."""
 
 from __future__ import annotations
 
