@@ -151,7 +151,7 @@ def score_rules(df: pd.DataFrame, args) -> None:
             t = np.asarray(times)
             row = dict(problem=args.problem, arm=name, rule=rule, n=len(t), m=args.m, steps=args.steps)
             row.update(within_1pct=float(np.isfinite(t).mean()), median_t_within_1pct_s=float(np.median(t)))
-            row.update(candidate_within_1pct=float((g[g.i < args.k].gap <= 0.01).mean()))  # one solve reaches it
+            row.update(candidate_within_1pct=float((g[g.i < args.k].gap <= NEAR).mean()))  # one solve reaches it
             row.update(solves_per_instance=solves / len(t), ready_k_ms=1e3 * float(g.ready_k.median()))
             row.update(ready_m_ms=1e3 * float(g.ready_m.median()), solve_ms=1e3 * float(g.solve_s.median()))
             emit({**row, **machine}, args.out)

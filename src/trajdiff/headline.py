@@ -12,7 +12,7 @@ from . import arms
 from .arms import BASELINE, PRIMARY, REFINED_BASELINE, REFINED_PRIMARY
 from .logs import setup_logging
 from .report import paper_table
-from .report_table3 import load_table3
+from .report_table3 import load_table3, ms, pct
 
 logger = logging.getLogger(__name__)
 
@@ -120,8 +120,6 @@ def _table3(table3: dict, problems: list[str]) -> list[str]:
     if not t3:
         return []
     machine = next(iter(t3.values())).get("machine", {})
-    ms = lambda v: "never" if v is None else f"{1000 * v:.1f}"  # noqa: E731  (None: no such solve)
-    pct = lambda v: "∞" if v is None else f"{100 * v:.2f} %"  # noqa: E731
     metric_arms = [a for h in t3.values() for a, v in h.items() if isinstance(v, dict) and "t_within_1pct_s" in v]
     rows = [
         "| test arm | " + " | ".join(f"{p}: first feasible / within 1 % ms | {p}: gap at 50 ms" for p in t3) + " |",
@@ -139,7 +137,8 @@ def _table3(table3: dict, problems: list[str]) -> list[str]:
     for h in t3.values():
         r = h.get("ratio_within_1pct") or {}
         ci = f" [{_f(r.get('lo'))}, {_f(r.get('hi'))}]" if r.get("lo") is not None else ""
-        est = f"{h['best_learned']} / {h['best_baseline']}: {_f(r['estimate'])}×{ci}" if r.get("estimate") else "—"
+        est = f"{h['best_learned']} / {h['best_baseline']}: {_f(r.get('estimate'))}×{ci}"
+        est = est if r.get("estimate") is not None else "—"
         ratios += [est, ""]
     rows.append("| best learned / best baseline, within 1 %, 95 % CI | " + " | ".join(ratios) + " |")
     return [

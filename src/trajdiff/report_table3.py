@@ -9,17 +9,20 @@ from .io import read_json
 from .time_to_solution import BUDGETS_S
 
 
+def ms(v: float | None) -> str:
+    """A Table 3 time in ms; None (no such solve: inf) is "never"."""
+    return "never" if v is None else f"{1000 * v:.1f}"
+
+
+def pct(v: float | None) -> str:
+    """A Table 3 relative gap in %; None (no solution yet: inf) is "∞"."""
+    return "∞" if v is None else f"{100 * v:.2f} %"
+
+
 def markdown_table3(tables: dict, problems) -> str:
     """Table 3 as markdown: per problem and arm the medians of summarise(), then the best learned / best baseline
     ratio with its interval, then the machine. tables: problem -> summarise()'s headline (with k, workers, machine).
     A time or gap of None is "never" (no such solve; inf)."""
-
-    def ms(v) -> str:
-        return "never" if v is None else f"{1000 * v:.1f}"
-
-    def pct(v) -> str:
-        return "∞" if v is None else f"{100 * v:.2f} %"
-
     lines = [
         "| test | arm | first feasible ms | within 1 % ms | gap at 20 ms | gap at 50 ms |",
         "|---|---|---|---|---|---|",
