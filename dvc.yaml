@@ -298,6 +298,7 @@ stages:
       - stages/evaluate.py
       - src/trajdiff/arms.py
       - src/trajdiff/evaluate.py
+      - src/trajdiff/bootstrap.py
       - src/trajdiff/figures.py
       - src/trajdiff/splits.py
       - samples/${item.split}/${item.problem}
@@ -333,6 +334,7 @@ stages:
       - src/trajdiff/diffusion/diagnostics.py
       - src/trajdiff/figures.py
       - src/trajdiff/evaluate.py
+      - src/trajdiff/bootstrap.py
       - tables
       - gt
       - samples/test

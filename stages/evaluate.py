@@ -4,14 +4,13 @@ import argparse
 from pathlib import Path
 
 from trajdiff.arms import present
+from trajdiff.bootstrap import paired_bootstrap, seed_pair_wins
 from trajdiff.evaluate import (
     headline,
     load_samples,
     log_violation_quantiles,
     objective_stats,
-    paired_bootstrap,
     refined_comparisons,
-    seed_pair_wins,
     table1,
     table1_frame,
     with_rel_objective,

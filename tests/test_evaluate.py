@@ -6,13 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from trajdiff.bootstrap import _stat_fn, _weighted_q, ci_excludes_zero, paired_bootstrap, seed_pair_wins
 from trajdiff.evaluate import (
-    _stat_fn,
-    _weighted_q,
     candidate_batches,
-    ci_excludes_zero,
-    paired_bootstrap,
-    seed_pair_wins,
     table1,
     table1_frame,
     table2,

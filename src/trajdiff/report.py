@@ -6,7 +6,7 @@ import numpy as np
 
 from . import arms
 from .arms import BASELINE, PRIMARY
-from .evaluate import ci_excludes_zero
+from .bootstrap import ci_excludes_zero
 from .figures import problem_label
 from .problems import PROBLEMS
 from .report_table3 import table3_section
