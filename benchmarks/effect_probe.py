@@ -36,7 +36,7 @@ from trajdiff.report_diagnostics import tail_means
 from trajdiff.runtime import load_params, problem_from, set_threads
 from trajdiff.sampler import model_samples, samples_table
 from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
-from trajdiff.training import build_trainer
+from trajdiff.training import build_trainer, train_precision
 
 
 def main() -> None:
@@ -91,6 +91,10 @@ def main() -> None:
             if v is not None
         }
     )
+    if tp.precision == "auto":  # as the train stage resolves it: bf16 only where native and measured faster
+        choice = train_precision(params, args.problem, args.threads)
+        print(f"train precision auto -> {choice.precision} ({choice.reason})", flush=True)
+        tp = tp.model_copy(update={"precision": choice.precision})
     mp = mp.model_copy(
         update={
             k: v
