@@ -326,6 +326,7 @@ stages:
       - stages/report.py
       - src/trajdiff/arms.py
       - src/trajdiff/report.py
+      - src/trajdiff/report_claims.py
       - src/trajdiff/report_table3.py   # Table 3, from tables/test/<problem>/time_to_solution.json
       - src/trajdiff/time_to_solution.py
       - src/trajdiff/headline.py    # the headline block of reports/report.md

@@ -10,7 +10,8 @@ from trajdiff.generate import params_from_table
 from trajdiff.headline import with_headline
 from trajdiff.io import read_json, read_parquet, write_bytes_atomic, write_json
 from trajdiff.machine import machine_tags
-from trajdiff.report import claims, render_markdown
+from trajdiff.report import render_markdown
+from trajdiff.report_claims import claims
 from trajdiff.report_diagnostics import diagnostics_section
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
 from trajdiff.report_table3 import load_table3

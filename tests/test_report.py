@@ -17,7 +17,8 @@ from trajdiff.config import render_profile
 from trajdiff.generate import instances_table, params_from_table, split_instances
 from trajdiff.io import write_json, write_parquet
 from trajdiff.problems import get_problem
-from trajdiff.report import claims, markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
+from trajdiff.report import markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
+from trajdiff.report_claims import claims
 from trajdiff.sampler import samples_table
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"

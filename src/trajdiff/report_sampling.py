@@ -6,7 +6,7 @@ from __future__ import annotations
 from . import arms
 from .arms import REFINED_BASELINE, REFINED_PRIMARY
 from .figures import problem_label
-from .report import _ci_text, _directional, num
+from .report_claims import ci_text, directional, num
 
 TARGET_FEASIBLE_PERMILLE = 950.0  # issue #11: constrained_proj raw feasible ratio on test
 MAX_COST_RATIO = 0.5  # issue #11: the projection at most half the unguided sampling time per sample
@@ -23,7 +23,7 @@ SAMPLING_CLAIMS = {
 def _cis(items) -> str:
     """'what: interval; ...' for (what, bootstrap, unit) triples ('no data' where a bootstrap is empty)."""
     return "; ".join(
-        f"{what}: {_ci_text(b, unit) if b and b.get('estimate') is not None else 'no data'}" for what, b, unit in items
+        f"{what}: {ci_text(b, unit) if b and b.get('estimate') is not None else 'no data'}" for what, b, unit in items
     )
 
 
@@ -49,7 +49,7 @@ def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
             f"{num(ratio, 3)}× the sampling time per sample (limit {MAX_COST_RATIO}×)",
         )
     fu = refined.get(f"{a}_vs_{u}", {})
-    vf, vo = _directional(fu.get("feasible_permille"), False), _directional(fu.get("rel_objective_median"), True)
+    vf, vo = directional(fu.get("feasible_permille"), False), directional(fu.get("rel_objective_median"), True)
     verdict = (
         "supported" if vf == vo == "supported" else "not supported" if "not supported" in (vf, vo) else "inconclusive"
     )
@@ -62,7 +62,7 @@ def sampling_claims(t1: dict, refined: dict, cost: dict) -> dict:
     out["f"] = (verdict, text)
     fv = refined.get(f"{a}_vs_{b}", {})
     out["g"] = (
-        _directional(fv.get("feasible_permille"), False),
+        directional(fv.get("feasible_permille"), False),
         _cis(
             [
                 ("feasible ratio", fv.get("feasible_permille"), "‰"),
