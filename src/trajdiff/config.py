@@ -32,13 +32,13 @@ from .config_sections import (
     SamplingParams,
     SolverParams,
     SolverSetting,
+    StrictSection,
     TimeToSolutionParams,
     TrainParams,
     ViolationGuidanceParams,
     ViolationTermParams,
     WarmstartParams,
     X0TermParams,
-    _Strict,
 )
 from .io import write_bytes_atomic
 
@@ -111,7 +111,7 @@ def no_other_keywords(keywords: dict, where: str) -> None:
         raise TypeError(f"{where}() got an unexpected keyword argument {next(iter(keywords))!r}")
 
 
-class Params(_Strict):
+class Params(StrictSection):
     profile: Literal["smoke", "default", "paper"]
     problems: tuple[ProblemName, ...] = Field(min_length=1)
     variants: tuple[str, ...] = Field(min_length=1, description="the trained arms (arms.ARMS with source 'model')")

@@ -7,7 +7,7 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
 
-class _Strict(BaseModel):
+class StrictSection(BaseModel):
     """Unknown keys, NaN / inf, and true / false where a number belongs are errors, not silent conversions."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -25,7 +25,7 @@ ProblemName = Annotated[str, Field(pattern=r"^[A-Za-z_]\w*$")]  # a registered p
 
 
 # ---- per-problem sections ----------------------------------------------------------------
-class ProblemParams(_Strict):
+class ProblemParams(StrictSection):
     n_steps: int = Field(ge=2, le=1000)
     radius_range: tuple[float, float]
     implementation: str | None = Field(
@@ -33,7 +33,7 @@ class ProblemParams(_Strict):
     )
 
 
-class GenerateParams(_Strict):
+class GenerateParams(StrictSection):
     n_train: int = Field(ge=1)
     n_val: int = Field(ge=1)
     n_test: int = Field(ge=1)
@@ -54,7 +54,7 @@ class GenerateParams(_Strict):
     )
 
 
-class SampleSizeParams(_Strict):
+class SampleSizeParams(StrictSection):
     n_test_problems: int = Field(ge=1, description="unseen test problems for Table 1 (the first of generate's n_test)")
     n_samples: int = Field(ge=1, description="samples per test problem and model seed")
     n_val_problems: int = Field(ge=1, description="val problems whose raw samples decide recipes (no solves needed)")
@@ -67,7 +67,7 @@ class SampleSizeParams(_Strict):
         return (self.n_val_problems, self.n_val_samples) if split == "val" else (self.n_test_problems, self.n_samples)
 
 
-class WarmstartParams(_Strict):
+class WarmstartParams(StrictSection):
     n_problems: int = Field(ge=1, description="test problems fed to the solver (Table 2)")
     n_samples: int = Field(ge=1, description="candidates per problem and model seed")
     order_seed: int = Field(ge=0, description="seed of the permutation that interleaves all methods' solves")
@@ -81,7 +81,7 @@ class WarmstartParams(_Strict):
     )
 
 
-class RankRule(_Strict):
+class RankRule(StrictSection):
     """Draw more candidates than are solved: the `solve` lowest of t_f + penalty * V (after the arm's refinement)
     among `draw` candidates of the instance (online.OnlineRanking)."""
 
@@ -90,7 +90,7 @@ class RankRule(_Strict):
     penalty: float = Field(ge=0, description="the score's weight of V: t_f + penalty * V")
 
 
-class TimeToSolutionParams(_Strict):
+class TimeToSolutionParams(StrictSection):
     """Table 3 (time to solution, spec 6b): test instances one at a time, each arm's k candidates solved at once."""
 
     n_problems: int = Field(ge=1, description="test problems solved one at a time (the first of the data's test split)")
@@ -111,7 +111,7 @@ class TimeToSolutionParams(_Strict):
 
 
 # ---- shared sections ----------------------------------------------------------------------
-class SolverSetting(_Strict):
+class SolverSetting(StrictSection):
     """One entry of the warm-start solver menu: a CasADi nlpsol plugin, its options, and the safety net."""
 
     method: Literal["ipopt", "sqpmethod"]
@@ -124,7 +124,7 @@ class SolverSetting(_Strict):
 DEFAULT_SOLVER = "ipopt"  # the setting of an arm that warmstart.<problem>.solvers does not name
 
 
-class SolverParams(_Strict):
+class SolverParams(StrictSection):
     method: Literal["ipopt", "sqpmethod"] = Field(description="the data generator's solver (generate stage)")
     workers: int = Field(ge=1, le=256)
     settings: dict[str, SolverSetting] = Field(
@@ -139,13 +139,13 @@ class SolverParams(_Strict):
         return self
 
 
-class GTParams(_Strict):
+class GTParams(StrictSection):
     n_points: int = Field(ge=1)
     n_draws: int = Field(ge=1)
     seed: int = Field(ge=0)
 
 
-class ModelParams(_Strict):
+class ModelParams(StrictSection):
     denoiser: Literal["unet", "mlp"]
     prediction: Literal["eps", "v"]
     diffusion_steps: int = Field(ge=2, le=10_000)
@@ -157,7 +157,7 @@ class ModelParams(_Strict):
     null_token: Literal["learned", "zeros"]
 
 
-class _PerProblem(_Strict):
+class _PerProblem(StrictSection):
     """A section whose `per_problem` field overrides its other keys for one problem (for_problem)."""
 
     per_problem: dict[str, dict[str, Any]]
@@ -204,7 +204,7 @@ class TrainParams(_PerProblem):
     )
 
 
-class RuntimeParams(_Strict):
+class RuntimeParams(StrictSection):
     """Where the work runs: torch threads of every stage, the torch device (auto: CUDA when present), and how many
     models the train stage trains at once (each in its own process with threads // train_workers threads)."""
 
@@ -213,7 +213,7 @@ class RuntimeParams(_Strict):
     train_workers: int = Field(default=1, ge=1, le=64, description="models trained at once (processes)")
 
 
-class ViolationTermParams(_Strict):
+class ViolationTermParams(StrictSection):
     """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) of an arm with violation_term."""
 
     kind: ClassVar[str] = "violation"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
@@ -244,7 +244,7 @@ class ViolationTermParams(_Strict):
         return self.mu_mode == "curve"
 
 
-class X0TermParams(_Strict):
+class X0TermParams(StrictSection):
     """The x0-estimate term L = L_diff + lam * mean_k(w(k) V(clip(x^0_k)) / s) of an arm with x0_term (issue 26
     item 3, not the paper's; diffusion.x0_term.X0TermOptions). Every key has a default: loss.<arm>: {} is the term
     at these values."""
@@ -268,11 +268,11 @@ class X0TermParams(_Strict):
         return self.scale == "mu_gt0"
 
 
-class NoLossOptions(_Strict):
+class NoLossOptions(StrictSection):
     """loss.<arm> of an arm trained with the plain diffusion loss: {}."""
 
 
-class ViolationGuidanceParams(_Strict):
+class ViolationGuidanceParams(StrictSection):
     """Gradient guidance by V in the last reverse steps (the *_guided arms; diffusion.guidance.ViolationGuidance)."""
 
     last_steps: int = Field(ge=0, description="guided final reverse steps k (0: the guided arms equal the raw ones)")
@@ -283,7 +283,7 @@ class ViolationGuidanceParams(_Strict):
 SAMPLERS = ("ddpm", "ddim", "dpmpp2m")  # the reverse processes of diffusion.sampling.sample
 
 
-class SamplingParams(_Strict):
+class SamplingParams(StrictSection):
     guidance: dict[str, Annotated[float, Field(ge=0)]] = Field(
         min_length=1, description="CFG weight w per problem (paper: 4)"
     )
@@ -331,7 +331,7 @@ class ProjectionParams(_PerProblem):
         return self.model_dump(exclude={"per_problem"})
 
 
-class EvaluateParams(_Strict):
+class EvaluateParams(StrictSection):
     bootstrap: int = Field(ge=10, description="replicates of each paired bootstrap")
     seed: int = Field(ge=0)
     candidates_k: tuple[int, ...] = Field(min_length=1, description="batch sizes k of the k-candidates Table 2 view")
