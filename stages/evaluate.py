@@ -13,6 +13,7 @@ from trajdiff.evaluate import (
     refined_comparisons,
     table1,
     table1_frame,
+    trained_comparisons,
     with_rel_objective,
 )
 from trajdiff.figures import violation_cdf_figure, violation_hist_figure
@@ -53,6 +54,7 @@ def main() -> None:
         }
         pairs = {s: seed_pair_wins(samples, stat=s) for s in STATS}
         refined = refined_comparisons(samples, n_boot=cfg.bootstrap, seed=cfg.seed)
+        trained = trained_comparisons(samples, n_boot=cfg.bootstrap, seed=cfg.seed)
         objective = objective_stats(samples)
         write_json(
             {
@@ -61,6 +63,7 @@ def main() -> None:
                 "bootstrap_given_models": given,
                 "seed_pairs": pairs,
                 "refined": refined,
+                "trained": trained,
                 "objective": objective,
                 "split": args.split,
                 "profile": params.profile,
@@ -81,6 +84,7 @@ def main() -> None:
                 "bootstrap_given_models": given,
                 "seed_pair_wins": {s: pairs[s]["wins"] for s in STATS},
                 "refined": refined,
+                "trained": {k: {s: v[s] for s in STATS} for k, v in trained.items()},
                 "objective": objective,
             }
         )

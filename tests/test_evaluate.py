@@ -13,6 +13,7 @@ from trajdiff.evaluate import (
     table1_frame,
     table2,
     time_bootstraps,
+    trained_comparisons,
     violation_stats,
 )
 
@@ -255,6 +256,27 @@ def test_seed_pair_wins_by_hand():
     w = seed_pair_wins(df, stat="q25")
     assert w["pairs"] == 4 and w["wins"] == 1 and w["ties"] == 0  # only (0 vs 4): 0.75 < 5.75
     assert w["per_pair"] == [[0, 4, -5.0], [0, 5, 0.5625], [1, 4, 5.0], [1, 5, 10.5625]]
+
+
+def test_trained_comparisons_cover_the_other_trained_arms_by_hand():
+    # the x0 arm is registered with compare_with (uniform, vanilla, constrained); the paper's pair is left to
+    # table1.json's "bootstrap". q25 (h = 0.75): x0 seed 0 [0, 1, 2, 3] -> 0.75; vanilla seed 4 [5..8] -> 5.75
+    df = pd.concat(
+        [
+            _samples("constrained_x0", 0, [0, 1, 2, 3], [0, 0, 1, 1]),
+            _samples("vanilla", 4, [5, 6, 7, 8], [0, 0, 1, 1]),
+            _samples("constrained", 1, [10, 11, 12, 13], [0, 0, 1, 1]),
+        ]
+    )
+    out = trained_comparisons(df, n_boot=50, seed=0)
+    assert sorted(out) == ["constrained_x0_vs_constrained", "constrained_x0_vs_vanilla"]
+    x0_v = out["constrained_x0_vs_vanilla"]
+    assert x0_v["q25"]["estimate"] == pytest.approx(0.75 - 5.75)
+    assert x0_v["q25"]["a"] == "constrained_x0" and x0_v["q25"]["b"] == "vanilla"
+    assert x0_v["q25"]["resampled"] == "seeds+problems"
+    assert x0_v["feasible_permille"]["estimate"] == pytest.approx(250.0)  # one of x0's four is 0 < 1e-3
+    assert x0_v["seed_pairs_q25"]["wins"] == 1 and x0_v["seed_pairs_q25"]["pairs"] == 1
+    assert out["constrained_x0_vs_constrained"]["q25"]["estimate"] == pytest.approx(0.75 - 10.75)
 
 
 def _simulate(rng, n_seeds, n_problems=60, n=4, tau=0.6, mu=(-1.0, -1.3)):

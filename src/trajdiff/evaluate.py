@@ -9,7 +9,7 @@ import pandas as pd
 
 from . import arms
 from .arms import BASELINE, PRIMARY
-from .bootstrap import json_float, paired_bootstrap
+from .bootstrap import json_float, paired_bootstrap, seed_pair_wins
 from .io import DataError, read_parquet
 from .problems import FEASIBLE_TOL
 
@@ -303,5 +303,25 @@ def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dic
             "feasible_permille": paired_bootstrap(samples, stat="feasible_permille", **kw),
             "q25": paired_bootstrap(samples, stat="q25", **kw),
             "rel_objective_median": paired_bootstrap(feasible, stat="median", value="rel_objective", **kw),
+        }
+    return out
+
+
+def trained_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dict:
+    """Two-level paired bootstraps and seed-pair wins of each trained arm against the arms it is compared with,
+    beyond the paper's pair (whose are table1.json's "bootstrap" and "seed_pairs"): e.g. constrained_x0 - vanilla.
+
+    Returns:
+        {"<a>_vs_<b>": {"q25": ..., "feasible_permille": ..., "seed_pairs_q25": seed_pair_wins(...)}}.
+    """
+    out = {}
+    for a, b in arms.comparisons(set(samples.method)):
+        if not arms.get_arm(a).trained or (a, b) == tuple(PRIMARY):
+            continue
+        kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
+        out[f"{a}_vs_{b}"] = {
+            "q25": paired_bootstrap(samples, stat="q25", **kw),
+            "feasible_permille": paired_bootstrap(samples, stat="feasible_permille", **kw),
+            "seed_pairs_q25": seed_pair_wins(samples, a=a, b=b, stat="q25"),
         }
     return out
