@@ -11,7 +11,7 @@ from trajdiff.headline import with_headline
 from trajdiff.io import read_json, read_parquet, write_bytes_atomic, write_json
 from trajdiff.machine import machine_tags
 from trajdiff.report import render_markdown
-from trajdiff.report_claims import claims
+from trajdiff.report_claims import claims, markdown_trained
 from trajdiff.report_diagnostics import diagnostics_section
 from trajdiff.report_sampling import markdown_sampling, sampling_claims
 from trajdiff.report_table3 import load_table3
@@ -92,6 +92,7 @@ def problem_report(params, name: str, figdir: Path) -> dict:
         "bootstrap": {**t1["bootstrap"], "time_median": tboot},
         "bootstrap_given_models": {**t1["bootstrap_given_models"], "time_median": tgiven},
         "seed_pairs": t1["seed_pairs"],
+        "trained": t1.get("trained", {}),
         "candidates": candidate_batches(warm, ev.candidates_k) if warm is not None else {},
     }
 
@@ -178,7 +179,7 @@ def main() -> None:
     params = load_params()
     problems = list(params.problems)
     out, figdir = Path("reports"), Path("reports") / "figures"
-    keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "candidates", "val", "sampling")
+    keys = ("bootstrap", "bootstrap_given_models", "seed_pairs", "trained", "candidates", "val", "sampling")
     summary = {"profile": params.profile, "machine": machine_tags(), "claims": {}, **{k: {} for k in keys}}
     figures = {}
     stage_params = {"evaluate": params.evaluate.model_dump(), "problems": problems, "seeds": list(params.seeds)}
@@ -227,6 +228,7 @@ def main() -> None:
                 "",
                 markdown_sampling(summary, problems),
                 "",
+                *markdown_trained(summary["trained"], problems),
                 *diagnostics,
             ]
         )

@@ -259,13 +259,15 @@ def test_seed_pair_wins_by_hand():
 
 
 def test_trained_comparisons_cover_the_other_trained_arms_by_hand():
-    # the x0 arm is registered with compare_with (uniform, vanilla, constrained); the paper's pair is left to
-    # table1.json's "bootstrap". q25 (h = 0.75): x0 seed 0 [0, 1, 2, 3] -> 0.75; vanilla seed 4 [5..8] -> 5.75
+    # the x0 arm is compared with uniform, vanilla and constrained; only the trained two count, and the paper's
+    # pair is left to table1.json's "bootstrap". q25 (h = 0.75): x0 seed 0 [0, 1, 2, 3] -> 0.75; vanilla seed 4
+    # [5, 6, 7, 8] -> 5.75; constrained seed 1 -> 10.75
     df = pd.concat(
         [
             _samples("constrained_x0", 0, [0, 1, 2, 3], [0, 0, 1, 1]),
             _samples("vanilla", 4, [5, 6, 7, 8], [0, 0, 1, 1]),
             _samples("constrained", 1, [10, 11, 12, 13], [0, 0, 1, 1]),
+            _samples("uniform", 0, [20, 21, 22, 23], [0, 0, 1, 1]),  # not a trained arm: Table 1's baseline
         ]
     )
     out = trained_comparisons(df, n_boot=50, seed=0)

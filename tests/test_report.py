@@ -18,7 +18,7 @@ from trajdiff.generate import instances_table, params_from_table, split_instance
 from trajdiff.io import write_json, write_parquet
 from trajdiff.problems import get_problem
 from trajdiff.report import markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
-from trajdiff.report_claims import claims
+from trajdiff.report_claims import claims, markdown_trained
 from trajdiff.sampler import samples_table
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
@@ -359,6 +359,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "bootstrap",
             "bootstrap_given_models",
             "seed_pairs",
+            "trained",
             "candidates",
             "val",
             "claims",
@@ -445,3 +446,24 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
     figs = [f"{n}_{kind}.png" for n in problems for kind in kinds] + ["gt_curves.png"]
     for f in figs:
         assert (tmp_path / "reports" / "figures" / f).stat().st_size > 0 and f"](figures/{f})" in md
+
+
+def test_markdown_trained_rows_by_hand_and_no_section_without_other_trained_arms():
+    def boot(a, b, est, lo, hi):
+        return {"a": a, "b": b, "estimate": est, "lo": lo, "hi": hi}
+
+    trained = {
+        "twocar": {
+            "constrained_x0_vs_vanilla": {
+                "q25": boot("constrained_x0", "vanilla", -0.5, -0.8, -0.25),
+                "feasible_permille": boot("constrained_x0", "vanilla", 2.0, -1.0, 5.0),
+                "seed_pairs_q25": {"wins": 9, "pairs": 9},
+            }
+        },
+        "tabletop": {},
+    }
+    lines = markdown_trained(trained, ["tabletop", "twocar"])
+    row = [line for line in lines if line.startswith("| Two-car")]
+    assert len(row) == 1 and "Constr. Diff. (x0 term) − Diffusion" in row[0]
+    assert "| -0.500 [-0.800, -0.250] | 2.0 [-1.0, 5.0] | 9 / 9 |" in row[0]
+    assert markdown_trained({"tabletop": {}, "twocar": {}}, ["tabletop", "twocar"]) == []

@@ -308,15 +308,15 @@ def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dic
 
 
 def trained_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dict:
-    """Two-level paired bootstraps and seed-pair wins of each trained arm against the arms it is compared with,
-    beyond the paper's pair (whose are table1.json's "bootstrap" and "seed_pairs"): e.g. constrained_x0 - vanilla.
+    """Two-level paired bootstraps and seed-pair wins of each trained arm against the trained arms it is compared
+    with, beyond the paper's pair (whose are table1.json's "bootstrap" and "seed_pairs"): constrained_x0 - vanilla.
 
     Returns:
         {"<a>_vs_<b>": {"q25": ..., "feasible_permille": ..., "seed_pairs_q25": seed_pair_wins(...)}}.
     """
     out = {}
     for a, b in arms.comparisons(set(samples.method)):
-        if not arms.get_arm(a).trained or (a, b) == tuple(PRIMARY):
+        if not (arms.get_arm(a).trained and arms.get_arm(b).trained) or (a, b) == tuple(PRIMARY):
             continue
         kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
         out[f"{a}_vs_{b}"] = {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import arms
 from .arms import BASELINE, PRIMARY
 from .bootstrap import ci_excludes_zero
 from .figures import problem_label
@@ -167,3 +168,33 @@ def markdown_claims(all_claims: dict) -> str:
         lines += ["", f"**{problem_label(p)}**", ""]
         lines += [f"- ({k}) *{c['claim']}* — **{c['verdict']}**. {c['text']}." for k, c in all_claims[p].items()]
     return "\n".join(lines)
+
+
+def markdown_trained(trained: dict, problems) -> list[str]:
+    """The section on the trained arms beyond the paper's pair, each against the trained arms it is compared with
+    (table1.json's "trained"): the two-level intervals of q25 and the feasible ratio, and the seed pairs; [] if none.
+    """
+
+    def cell(b: dict, digits: int) -> str:
+        return f"{num(b.get('estimate'), digits)} [{num(b.get('lo'), digits)}, {num(b.get('hi'), digits)}]"
+
+    rows = [
+        f"| {problem_label(p)} | {arms.label(c['q25']['a'])} − {arms.label(c['q25']['b'])} | {cell(c['q25'], 3)} | "
+        f"{cell(c['feasible_permille'], 1)} | {c['seed_pairs_q25']['wins']} / {c['seed_pairs_q25']['pairs']} |"
+        for p in problems
+        for c in (trained.get(p) or {}).values()
+    ]
+    if not rows:
+        return []
+    return [
+        "## Beyond the paper: the other trained arms",
+        "",
+        "Test, raw samples: the differences a − b of the 25 %-quantile of V (lower is better) and of the feasible "
+        "ratio (higher is better), each with its two-level paired 95 % interval (model seeds, then problems), and "
+        "the seed pairs (seed of a, seed of b) whose q25 favours a.",
+        "",
+        "| problem | a − b | Δ q25 of V [95 % CI] | Δ feasible ‰ [95 % CI] | seed pairs favouring a (q25) |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
