@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .arms import get_arm, present, root
 from .config import Params, load_params
 from .diffusion.losses import HybridLoss
 from .diffusion.precision import AutocastModel, resolve_precision
@@ -209,6 +210,8 @@ def stage_estimates(
             arms = w.arms or ["constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"]
             per = sum(1.0 if a == "uniform" else WARM_SOLVE_FRACTION for a in arms)
             secs = start_s + w.n_problems * w.n_samples * len(params.seeds) * per * c.solve_s / workers
+        elif kind == "time_to_solution":
+            secs = start_s + _time_to_solution_s(params, name, c)
         else:  # register, evaluate: MLflow logging and bootstraps
             secs = 2.0 + (params.evaluate.bootstrap * 2e-3 if kind == "evaluate" else 0.0)
         est[stage] = fixed + secs
@@ -232,6 +235,28 @@ def _sample_s(params: Params, name: str, c: Calibration, *, uniform: bool, stage
     reverse += batches * (passes + guided) * c.forward_call_s + guided * c.v_grad_call_s
     # the raw and the guided arm are projected, ~15 % of their row-steps active
     return reverse + 2 * project + rows * 2 * 0.15 * proj.steps * c.v_grad_per_row_s
+
+
+def _time_to_solution_s(params: Params, name: str, c: Calibration) -> float:
+    """Table 3: per test instance, each arm's run (one per model seed for a trained arm): its candidates drawn for
+    the instance alone and refined, then its solves on the solver workers, all k of them waited for."""
+    tts = params.time_to_solution.get(name)
+    if tts is None:
+        return 0.0
+    steps = params.model.diffusion_steps if (tts.sampler or params.sampling.sampler) == "ddpm" else None
+    steps = steps or tts.steps or params.sampling.ddim_steps
+    proj, workers, per_instance = params.projection.for_problem(name), params.solver.workers, 0.0
+    for arm in tts.arms or present(params.variants):
+        base = root(arm)
+        rule = tts.rank.get(arm)
+        draw, solves = (rule.draw, rule.solve) if rule else (tts.k, tts.k)
+        t = -(-solves // workers) * c.solve_s * (1.0 if arm == "uniform" else WARM_SOLVE_FRACTION)
+        if get_arm(base).trained:
+            t += steps * (c.forward_call_s + draw * c.forward_per_row_s)
+        if get_arm(arm).source == "refine":
+            t += proj.steps * c.v_grad_call_s
+        per_instance += t * (len(params.seeds) if get_arm(base).trained else 1)
+    return tts.n_problems * per_instance
 
 
 def pipeline_stages() -> tuple[list[str], float]:
