@@ -1,4 +1,4 @@
-"""Paper Tables 1-2: raw-sample violation statistics and warm-start statistics (their intervals: bootstrap)."""
+"""Paper Tables 1-2: raw-sample violation and warm-start statistics (their intervals: trajdiff.bootstrap)."""
 
 from __future__ import annotations
 
