@@ -243,6 +243,7 @@ stages:
       deps:
         - stages/time_to_solution.py
         - src/trajdiff/time_to_solution.py
+        - src/trajdiff/bootstrap.py      # json_float
         - src/trajdiff/online.py
         - src/trajdiff/online_result.py
         - src/trajdiff/solver_pool.py

@@ -123,6 +123,7 @@ def test_time_to_solution_estimate_by_hand(tmp_path, monkeypatch):
     raw["problems"], raw["variants"], raw["seeds"] = ["tabletop"], ["vanilla", "constrained"], [0, 1]
     raw["solver"]["workers"] = 2
     raw["projection"].update(steps=10, per_problem={})
+    raw["sampling"]["guidance"]["tabletop"] = 0.0  # no CFG: one denoiser pass a step
     raw["time_to_solution"]["tabletop"] = {
         "n_problems": 5, "k": 3, "order_seed": 0, "sampler": "ddim", "steps": 2,
         "arms": ["constrained", "constrained_proj", "uniform", "nearest"],
@@ -139,6 +140,10 @@ def test_time_to_solution_estimate_by_hand(tmp_path, monkeypatch):
     uniform, nearest = 2 * 0.1, 1 * warm  # one run each; nearest ranks 8 neighbours and solves the best 1
     per_instance = constrained + projected + uniform + nearest
     assert est["time_to_solution@tabletop"] == pytest.approx(3.0 + 1.5 * 2.0 + 2.0 + 5 * per_instance)
+    raw["sampling"]["guidance"]["tabletop"] = 4.0  # CFG doubles the passes of the two trained runs' sampling
+    (tmp_path / "params.yaml").write_text(json.dumps(raw))
+    cfg = stage_estimates(load_params(tmp_path / "params.yaml"), {"tabletop": cal}, 2.0, ["time_to_solution@tabletop"])
+    assert cfg["time_to_solution@tabletop"] - est["time_to_solution@tabletop"] == pytest.approx(5 * 2 * 2 * sample)
 
 
 @pytest.mark.slow

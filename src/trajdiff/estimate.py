@@ -30,6 +30,7 @@ from .models import build_model
 from .problems import get_problem
 from .sampler import sampling_precision
 from .solve import SolverSpec
+from .time_to_solution import arm_recipe
 from .training import train_workers
 
 # A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and opens its first MLflow
@@ -239,23 +240,23 @@ def _sample_s(params: Params, name: str, c: Calibration, *, uniform: bool, stage
 
 def _time_to_solution_s(params: Params, name: str, c: Calibration) -> float:
     """Table 3: per test instance, each arm's run (one per model seed for a trained arm): its candidates drawn for
-    the instance alone and refined, then its solves on the solver workers, all k of them waited for."""
+    the instance alone and refined as time_to_solution.arm_recipe says, then its solves on the solver workers, all
+    k of them waited for."""
     tts = params.time_to_solution.get(name)
     if tts is None:
         return 0.0
-    steps = params.model.diffusion_steps if (tts.sampler or params.sampling.sampler) == "ddpm" else None
-    steps = steps or tts.steps or params.sampling.ddim_steps
-    proj, workers, per_instance = params.projection.for_problem(name), params.solver.workers, 0.0
+    per_instance = 0.0
     for arm in tts.arms or present(params.variants):
-        base = root(arm)
-        rule = tts.rank.get(arm)
+        sampling, projection = arm_recipe(params, name, arm)
+        rule, trained = tts.rank.get(arm), get_arm(root(arm)).trained
         draw, solves = (rule.draw, rule.solve) if rule else (tts.k, tts.k)
-        t = -(-solves // workers) * c.solve_s * (1.0 if arm == "uniform" else WARM_SOLVE_FRACTION)
-        if get_arm(base).trained:
-            t += steps * (c.forward_call_s + draw * c.forward_per_row_s)
-        if get_arm(arm).source == "refine":
-            t += proj.steps * c.v_grad_call_s
-        per_instance += t * (len(params.seeds) if get_arm(base).trained else 1)
+        t = -(-solves // params.solver.workers) * c.solve_s * (1.0 if arm == "uniform" else WARM_SOLVE_FRACTION)
+        if trained:
+            steps = params.model.diffusion_steps if sampling.sampler == "ddpm" else sampling.ddim_steps
+            passes = steps * (2 if sampling.guidance > 0 else 1)  # CFG: a conditional and an unconditional pass
+            t += passes * (c.forward_call_s + draw * c.forward_per_row_s)
+        t += projection.steps * c.v_grad_call_s
+        per_instance += t * (len(params.seeds) if trained else 1)
     return tts.n_problems * per_instance
 
 

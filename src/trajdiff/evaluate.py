@@ -298,11 +298,11 @@ def refined_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dic
     for a, b in arms.comparisons(present):
         if not arms.get_arm(a).sampling_time:
             continue
-        kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
         out[f"{a}_vs_{b}"] = {
-            "feasible_permille": paired_bootstrap(samples, stat="feasible_permille", **kw),
-            "q25": paired_bootstrap(samples, stat="q25", **kw),
-            "rel_objective_median": paired_bootstrap(feasible, stat="median", value="rel_objective", **kw),
+            **_violation_bootstraps(samples, a, b, n_boot=n_boot, seed=seed),
+            "rel_objective_median": paired_bootstrap(
+                feasible, a=a, b=b, stat="median", value="rel_objective", n_boot=n_boot, seed=seed
+            ),
         }
     return out
 
@@ -312,16 +312,20 @@ def trained_comparisons(samples: pd.DataFrame, *, n_boot: int, seed: int) -> dic
     with, beyond the paper's pair (whose are table1.json's "bootstrap" and "seed_pairs"): constrained_x0 - vanilla.
 
     Returns:
-        {"<a>_vs_<b>": {"q25": ..., "feasible_permille": ..., "seed_pairs_q25": seed_pair_wins(...)}}.
+        {"<a>_vs_<b>": {"feasible_permille": ..., "q25": ..., "seed_pairs_q25": seed_pair_wins(...)}}.
     """
     out = {}
     for a, b in arms.comparisons(set(samples.method)):
         if not (arms.get_arm(a).trained and arms.get_arm(b).trained) or (a, b) == tuple(PRIMARY):
             continue
-        kw = dict(a=a, b=b, n_boot=n_boot, seed=seed)
         out[f"{a}_vs_{b}"] = {
-            "q25": paired_bootstrap(samples, stat="q25", **kw),
-            "feasible_permille": paired_bootstrap(samples, stat="feasible_permille", **kw),
+            **_violation_bootstraps(samples, a, b, n_boot=n_boot, seed=seed),
             "seed_pairs_q25": seed_pair_wins(samples, a=a, b=b, stat="q25"),
         }
     return out
+
+
+def _violation_bootstraps(samples: pd.DataFrame, a: str, b: str, *, n_boot: int, seed: int) -> dict:
+    """Two-level paired bootstraps of a - b: the feasible ratio and the q25 of V over all samples."""
+    stats = ("feasible_permille", "q25")
+    return {s: paired_bootstrap(samples, a=a, b=b, stat=s, n_boot=n_boot, seed=seed) for s in stats}

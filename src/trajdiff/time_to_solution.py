@@ -11,6 +11,7 @@ import pandas as pd
 import torch
 
 from .arms import get_arm, label, ordered, root
+from .bootstrap import json_float
 from .config import Params
 from .online import (
     LoadedModel,
@@ -251,10 +252,6 @@ def _draws(rng, b: int, n: int) -> np.ndarray:
     return rng.integers(0, n, size=(b, n))
 
 
-def _f(x) -> float | None:
-    return float(x) if x is not None and np.isfinite(x) else None
-
-
 def summarise(events: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0, n_grid: int = 48) -> tuple[dict, dict]:
     """Table 3 of one problem from with_gaps(events): medians, the best arms, their ratio, the anytime curves.
 
@@ -269,7 +266,7 @@ def summarise(events: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0, n_grid
     """
     runs, ids = per_run(events), np.sort(events.problem_id.unique())
     arms = ordered(runs.arm.unique())
-    head = {a: {m: _f(np.median(runs[runs.arm == a][m])) for m in METRICS} for a in arms}
+    head = {a: {m: json_float(np.median(runs[runs.arm == a][m])) for m in METRICS} for a in arms}
     med = {a: float(np.median(runs[runs.arm == a].t_within_1pct_s)) for a in arms}
     learned = [a for a in arms if get_arm(root(a)).trained]
     base = [a for a in arms if not get_arm(root(a)).trained]
@@ -287,7 +284,7 @@ def summarise(events: pd.DataFrame, *, n_boot: int = 2000, seed: int = 0, n_grid
         r = r[~np.isnan(r)]
         est = med[head["best_learned"]] / med[head["best_baseline"]] if med[head["best_baseline"]] else np.inf
         lo, hi = np.quantile(r, [0.025, 0.975], method="inverted_cdf") if len(r) else (np.nan, np.nan)
-        ratio = {"estimate": _f(est), "lo": _f(lo), "hi": _f(hi)}
+        ratio = {"estimate": json_float(est), "lo": json_float(lo), "hi": json_float(hi)}
     head["ratio_within_1pct"] = ratio
     t_max = max(float(events.t_end_s.max()), 2e-3)
     grid = np.geomspace(1e-3, t_max, n_grid)
