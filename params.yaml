@@ -70,6 +70,19 @@ loss:
   vanilla: {}
   constrained: {lam: 0.1, mu_mode: per_sample, mu_draws: 8, mu_floor: 0.001, vio_variance: beta, guided: false,
     guide_scale: 6.0, guide_rescale: 0.7}
+  constrained_both:
+    lam: 0.1
+    mu_mode: per_sample
+    mu_draws: 8
+    mu_floor: 0.001
+    vio_variance: beta
+    guided: false
+    guide_scale: 6.0
+    guide_rescale: 0.7
+    x0: {lam: 0.0003}
+    per_problem:
+      twocar:
+        x0: {lam: 0.001}
 sampling:
   guidance: {tabletop: 4.0, twocar: 0.0}
   violation_guidance:

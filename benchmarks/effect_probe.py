@@ -6,13 +6,15 @@ It is for choosing a recipe before a full `dvc exp run`; its numbers are not the
 A probe decides, so it never reads the test problems (spec §6): `--split test` is refused.
 
 A variant with a constraint term (the paper's, or constrained_x0's x0-estimate term, whose options default to
-X0TermParams' when params have no loss.constrained_x0) takes the overrides of its kind (--lam / --mu-mode, --x0-lam
-/ --x0-weight; --k-max for both) and reports its term's diagnostics per diffusion-step bucket (diffusion.diagnostics,
-means over the last quarter of training): V/mu_GT, mu_GT and the term's gradient norm over L_diff's.
+X0TermParams' when params have no loss.constrained_x0, or constrained_both's two) takes the overrides of its kinds
+(--lam / --mu-mode, --x0-lam / --x0-weight; --k-max for both) and reports its term's diagnostics per
+diffusion-step bucket (diffusion.diagnostics, means over the last quarter of training): V/mu_GT, mu_GT and the
+term's gradient norm over L_diff's.
 
     .venv/bin/python benchmarks/effect_probe.py --problem tabletop --epochs 220 --lr-schedule cosine \
         --variants vanilla constrained --seeds 0 --n-problems 100 --threads 1
     .venv/bin/python benchmarks/effect_probe.py --problem twocar --variants constrained_x0 --x0-lam 3e-3 --k-max 50
+    .venv/bin/python benchmarks/effect_probe.py --problem twocar --variants constrained_both --x0-lam 1e-3
 """
 
 import argparse
@@ -181,17 +183,25 @@ def main() -> None:
 
 
 def variant_term(params, variant: str, args):
-    """The variant's constraint-term params with this probe's overrides, or None (the plain loss)."""
+    """The variant's constraint-term params for args.problem with this probe's overrides, or None (the plain loss).
+
+    An arm with both terms (arms.Arm: violation_term and x0_term) takes the paper's overrides on its own keys and the
+    x0 ones (--x0-lam, --x0-weight) on its x0 term; --k-max goes to both.
+    """
     arm = get_arm(variant)
-    if arm.x0_term:
-        term = params.loss[variant] if variant in params.loss else X0TermParams()
-        update = dict(lam=args.x0_lam, weight=args.x0_weight, k_max=args.k_max)
-    elif arm.violation_term:
-        term = params.loss_term(variant) if variant in params.loss else params.loss_term("constrained")
-        update = dict(lam=args.lam, mu_mode=args.mu_mode, k_max=args.k_max)
-    else:
+    if not (arm.violation_term or arm.x0_term):
         return None
-    return term.model_copy(update={k: v for k, v in update.items() if v is not None})
+    own = variant in params.loss
+    x0_update = dict(lam=args.x0_lam, weight=args.x0_weight, k_max=args.k_max)
+    x0_update = {k: v for k, v in x0_update.items() if v is not None}
+    if not arm.violation_term:
+        term = params.loss_term(variant, args.problem) if own else X0TermParams()
+        return term.model_copy(update=x0_update)
+    term = params.loss_term(variant if own else "constrained", args.problem)
+    update = {k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode, k_max=args.k_max).items() if v is not None}
+    if arm.x0_term:
+        update["x0"] = (term.x0 or X0TermParams()).model_copy(update=x0_update)
+    return term.model_copy(update=update)
 
 
 def diag_summary(rows: list[dict]) -> dict:

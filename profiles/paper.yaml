@@ -17,3 +17,4 @@ warmstart:                      # the paper used 20 problems; ours >= 100 (spec 
 sampling: {guidance: {tabletop: 4.0, twocar: 4.0}, precision: fp32}   # the paper's w for both problems; fp32 as the paper
 loss:
   constrained: {mu_mode: curve}   # the paper's mu_GT(k) curve (spec §5)
+  constrained_both: {mu_mode: curve}   # its paper term as constrained's

@@ -206,8 +206,8 @@ def test_options_are_checked():
     with pytest.raises(ValueError, match="either as options= or as keywords"):
         HybridLoss(DDPMSchedule(n_steps=K), violation_fn=linear_v, mu_curve=CURVE, options=X0TermOptions(), lam=1.0)
     assert X0TermParams().model_dump() == X0TermOptions().__dict__  # the same keys and defaults
-    with pytest.raises(ValueError, match="exclude each other"):
-        Arm("both", "Both", "red", "model", violation_term=True, x0_term=True)
+    with pytest.raises(ValueError, match="a loss term needs source 'model'"):
+        Arm("both", "Both", "red", "uniform", x0_term=True)
 
 
 @pytest.fixture

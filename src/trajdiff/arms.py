@@ -21,8 +21,8 @@ class Arm:
             (config.ViolationTermParams); an arm without a term trains with the plain diffusion loss and
             loss.<name> = {}.
         x0_term: a model arm trained with the x0-estimate term (diffusion.x0_term, issue 26 item 3: V of the model's
-            clean estimate, weighted by w(k)); its options are params loss.<name> (config.X0TermParams). At most one
-            of violation_term and x0_term.
+            clean estimate, weighted by w(k)); its options are params loss.<name> (config.X0TermParams). Both flags:
+            an arm with both terms, whose loss.<name> is the paper term's options with the x0 term's under `x0`.
         compare_with: the arms this one is compared against (paired bootstraps, Table 2 time intervals).
         base: the arm a "refine" or "guided" arm starts from.
         near_best: a model arm trained only on the solutions within this relative objective gap of their
@@ -41,8 +41,6 @@ class Arm:
     near_best: float | None = None
 
     def __post_init__(self):
-        if self.violation_term and self.x0_term:
-            raise ValueError(f"arm {self.name!r}: violation_term and x0_term exclude each other")
         if (self.violation_term or self.x0_term) and self.source != "model":
             raise ValueError(f"arm {self.name!r}: a loss term needs source 'model', got {self.source!r}")
         if self.near_best is not None and (self.source != "model" or not self.near_best >= 0):
@@ -186,6 +184,20 @@ register_arm(
         "model",
         x0_term=True,
         compare_with=("uniform", "vanilla", "constrained"),
+    )
+)
+# Beyond the paper (issue 26 item 5): both terms, the paper's on the one-step reverse sample and the x0 one on the
+# clean estimate (loss.constrained_both: the paper's options, x0: the x0 term's), since on val the first carries the
+# tabletop's q25 and the second the two-car's. variants=[vanilla,constrained,constrained_both].
+register_arm(
+    Arm(
+        "constrained_both",
+        "Constr. Diff. (both terms)",
+        "crimson",
+        "model",
+        violation_term=True,
+        x0_term=True,
+        compare_with=("uniform", "vanilla", "constrained", "constrained_x0"),
     )
 )
 # Beyond the paper (issue 24 item 4): the paper's loss on the near-best data only, the solutions within 1 % of

@@ -137,7 +137,7 @@ class Params(StrictSection):
     @classmethod
     def _typed_loss_options(cls, loss: dict) -> dict:
         """Each arm's loss options as the class its registration asks for (the violation term's, the x0 term's, or
-        none: Arm.violation_term, Arm.x0_term)."""
+        none: Arm.violation_term, Arm.x0_term; both: the paper's with x0 set)."""
         out, problems = {}, []
         for arm, opts in loss.items():
             if arm not in ARMS or not ARMS[arm].trained:
@@ -147,6 +147,12 @@ class Params(StrictSection):
             kind = ViolationTermParams if term[0] else X0TermParams if term[1] else NoLossOptions
             try:
                 out[arm] = kind.model_validate(opts if opts is not None else {})
+                if kind is ViolationTermParams and (out[arm].x0 is not None) != term[1]:
+                    problems.append(
+                        f"loss.{arm}.x0: arm {arm!r} has both terms: give x0 (x0: {{}} for its defaults)"
+                        if term[1]
+                        else f"loss.{arm}.x0: arm {arm!r} is registered without the x0 term (arms.Arm.x0_term)"
+                    )
             except ValidationError as err:
                 problems += [
                     f"loss.{arm}.{'.'.join(map(str, e['loc']))}: {e['msg']}"
@@ -157,10 +163,13 @@ class Params(StrictSection):
             raise ValueError("; ".join(problems))
         return out
 
-    def loss_term(self, variant: str) -> ViolationTermParams | X0TermParams | None:
-        """The constraint-term options of a trained arm (the paper's or the x0 term's), None for the plain loss."""
+    def loss_term(self, variant: str, problem: str | None = None) -> ViolationTermParams | X0TermParams | None:
+        """The constraint-term options of a trained arm (the paper's or the x0 term's), None for the plain loss; with
+        `problem`, its per_problem overrides applied (what that problem's model trains with)."""
         opts = self.loss[variant]
-        return None if isinstance(opts, NoLossOptions) else opts
+        if isinstance(opts, NoLossOptions):
+            return None
+        return opts.for_problem(problem) if problem is not None else opts
 
     @model_validator(mode="after")
     def _every_problem_configured(self):
@@ -207,6 +216,7 @@ class Params(StrictSection):
             ("sampling.violation_guidance", self.sampling.violation_guidance),
             ("train.per_problem", self.train.per_problem),
             ("projection.per_problem", self.projection.per_problem),
+            *((f"loss.{arm}.per_problem", getattr(o, "per_problem", {})) for arm, o in self.loss.items()),
         ):
             unknown = sorted(set(names) - known)
             if unknown:

@@ -213,38 +213,7 @@ class RuntimeParams(StrictSection):
     train_workers: int = Field(default=1, ge=1, le=64, description="models trained at once (processes)")
 
 
-class ViolationTermParams(StrictSection):
-    """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) of an arm with violation_term."""
-
-    kind: ClassVar[str] = "violation"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
-
-    lam: float = Field(ge=0)
-    mu_mode: Literal["curve", "per_sample"]
-    mu_draws: int = Field(ge=1)
-    mu_floor: float = Field(gt=0)
-    vio_variance: Literal["beta", "posterior"]
-    guided: bool
-    guide_scale: float = Field(ge=0)
-    guide_rescale: float = Field(ge=0, le=1)
-    k_max: int | None = Field(
-        None, ge=0, description="the term only on kept rows with 0-based step <= k_max (None: every step, the paper)"
-    )
-
-    @model_serializer(mode="wrap")
-    def _paper_dump(self, handler):
-        """k_max only when set: the paper's term dumps (model files, resume keys) the keys it always had."""
-        out = handler(self)
-        if out.get("k_max", 0) is None:
-            del out["k_max"]
-        return out
-
-    @property
-    def uses_curve(self) -> bool:
-        """Whether the loss reads gt/<problem>/curve.parquet."""
-        return self.mu_mode == "curve"
-
-
-class X0TermParams(StrictSection):
+class X0TermParams(_PerProblem):
     """The x0-estimate term L = L_diff + lam * mean_k(w(k) V(clip(x^0_k)) / s) of an arm with x0_term (issue 26
     item 3, not the paper's; diffusion.x0_term.X0TermOptions). Every key has a default: loss.<arm>: {} is the term
     at these values."""
@@ -261,11 +230,52 @@ class X0TermParams(StrictSection):
         "mu_gt0", description="s: max(mu_GT(0), mu_floor) of the gt_violation curve, or 1 (raw V)"
     )
     mu_floor: float = Field(1e-3, gt=0, description="floor of s")
+    per_problem: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, exclude=True, description="overrides of the keys above for one problem"
+    )
 
     @property
     def uses_curve(self) -> bool:
         """Whether the loss reads gt/<problem>/curve.parquet (scale mu_gt0)."""
         return self.scale == "mu_gt0"
+
+
+class ViolationTermParams(_PerProblem):
+    """The constraint-aligned term L = L_diff + lam * mean(V / mu_GT) of an arm with violation_term, plus (with
+    x0) the x0-estimate term beside it (beyond the paper: an arm with both terms, issue 26 item 5)."""
+
+    kind: ClassVar[str] = "violation"  # diffusion.losses.TERM_OPTIONS: the loss's options class (not a field)
+
+    lam: float = Field(ge=0)
+    mu_mode: Literal["curve", "per_sample"]
+    mu_draws: int = Field(ge=1)
+    mu_floor: float = Field(gt=0)
+    vio_variance: Literal["beta", "posterior"]
+    guided: bool
+    guide_scale: float = Field(ge=0)
+    guide_rescale: float = Field(ge=0, le=1)
+    k_max: int | None = Field(
+        None, ge=0, description="the term only on kept rows with 0-based step <= k_max (None: every step, the paper)"
+    )
+    x0: X0TermParams | None = Field(None, description="the x0-estimate term added beside this one (None: the paper)")
+    # Not part of a dump: a problem's model records the values it was trained with (for_problem), not this map.
+    per_problem: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, exclude=True, description="overrides of the keys above for one problem"
+    )
+
+    @model_serializer(mode="wrap")
+    def _paper_dump(self, handler):
+        """k_max and x0 only when set: the paper's term dumps (model files, resume keys) the keys it always had."""
+        out = handler(self)
+        for key in ("k_max", "x0"):
+            if key in out and out[key] is None:
+                del out[key]
+        return out
+
+    @property
+    def uses_curve(self) -> bool:
+        """Whether the loss reads gt/<problem>/curve.parquet (either term)."""
+        return self.mu_mode == "curve" or (self.x0 is not None and self.x0.uses_curve)
 
 
 class NoLossOptions(StrictSection):

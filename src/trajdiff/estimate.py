@@ -98,7 +98,7 @@ def _time_train_steps(params: Params, problem, model, norm, out: Calibration, *,
     y = torch.rand(bs, problem.cond_dim, generator=gen)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     for variant in params.variants:
-        term = params.loss_term(variant)
+        term = params.loss_term(variant, name)
         loss = HybridLoss.from_params(
             schedule,
             prediction=params.model.prediction,

@@ -63,8 +63,9 @@ def diagnostics_section(problems, variants, seeds, figdir: Path, metrics: Path =
         "## Where the constraint term acts",
         "",
         "Training diagnostics of each arm with a constraint term (`diffusion/diagnostics.py`), by diffusion-step "
-        f"bucket ({', '.join(labels)}): the term's V / μ_GT (for constrained_x0: w · V(x̂0) / s) and the norm of its "
-        "gradient against L_diff's, means over the last quarter of training and over the seeds.",
+        f"bucket ({', '.join(labels)}): the term's V / μ_GT (for constrained_x0: w · V(x̂0) / s; for an arm with both "
+        "terms: the paper's) and the norm of its gradient against L_diff's, means over the last quarter of training "
+        "and over the seeds.",
         "",
         "| problem | arm | seeds | V / μ_GT by bucket | grad term / grad L_diff by bucket | all steps |",
         "|---|---|---|---|---|---|",

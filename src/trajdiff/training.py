@@ -26,7 +26,7 @@ from .models import build_model, load_mu_curve, load_normaliser, split_tensors, 
 from .runtime import device, problem_from, set_threads
 
 logger = logging.getLogger(__name__)
-CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "grad_norm")
+CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "x0_ratio_mean", "grad_norm")
 DIAG_EVERY = 100  # steps between the violation term's diagnostic rows (train.diag_every, when params have it)
 
 
@@ -125,7 +125,7 @@ def stage_trainer(params, problem_name: str, variant: str, *, seed: int = 0, pre
         data,
         model_params=params.model,
         train_params=tp,
-        term=params.loss_term(variant),
+        term=params.loss_term(variant, problem_name),
         seed=seed,
         gt_dir=Path("gt") / problem_name,
     )
@@ -174,7 +174,7 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
     """
     set_threads(job.threads)
     problem, norm, data = load_training_data(params, job.problem, job.variant)
-    tp, mp, term = params.train.for_problem(job.problem), params.model, params.loss_term(job.variant)
+    tp, mp, term = params.train.for_problem(job.problem), params.model, params.loss_term(job.variant, job.problem)
     precision = job.precision or train_precision(params, job.problem, job.threads).precision
     tp = tp.model_copy(update={"precision": precision})  # the model file records the precision it trained at
     config = job_config(params, job, tp, data)
@@ -201,7 +201,7 @@ def train_model(params, job: TrainJob, *, progress: bool = True, report=None) ->
 
 def job_config(params, job: TrainJob, tp, data: TrainData) -> dict:
     """The model file's "config" (and the resume key's params): job, model, train (tp, resolved), loss, sizes."""
-    term = params.loss_term(job.variant)
+    term = params.loss_term(job.variant, job.problem)
     return {
         "problem": job.problem,
         "variant": job.variant,
@@ -235,7 +235,7 @@ def _job_trainer(params, job: TrainJob, loaded, tp, config: dict, curve: Path | 
         data,
         model_params=params.model,
         train_params=tp,
-        term=params.loss_term(job.variant),
+        term=params.loss_term(job.variant, job.problem),
         seed=job.seed,
         gt_dir=Path("gt") / job.problem,
         device=str(device(params)),
@@ -294,13 +294,16 @@ def _write_csv(rows: list[dict], columns, path: Path) -> None:
 
 
 def write_curve(rows: list[dict], csv: Path, plot: Path, *, title: str, constrained: bool) -> None:
-    """The loss curve, log windows' means: CURVE_COLUMNS as csv, L_diff (and V / mu_GT when constrained) as png."""
+    """The loss curve, log windows' means: CURVE_COLUMNS as csv, L_diff (and V / mu_GT when constrained, the
+    x0 term's beside it) as png."""
     _write_csv(rows, CURVE_COLUMNS, csv)
     fig = new_figure(figsize=(5, 3))
     ax = fig.add_subplot()
     ax.plot([r["step"] for r in rows], [r["l_diff"] for r in rows], label="L_diff")
     if constrained:
         ax.plot([r["step"] for r in rows], [r["ratio_mean"] for r in rows], label="V / mu_GT")
+    if any(r.get("x0_ratio_mean", 0.0) > 0 for r in rows):  # both terms: the x0 term's too
+        ax.plot([r["step"] for r in rows], [r["x0_ratio_mean"] for r in rows], label="w V(x^0) / s")
     ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(title)
     save_figure(fig, plot)
 

@@ -42,7 +42,8 @@ class ViolationTermOptions:
     with ground truth at step t - mu_lag (1: the paper's and the authors' indexing).  vio_variance: "beta" or
     "posterior" for the one-step reverse sample.  guided, guide_scale, guide_rescale: the authors' variant.
     k_max: the term only on kept rows with 0-based step t <= k_max (None: every step, the paper), averaged over
-    those rows (beyond the paper: where in k the term acts, issue 26 item 2).
+    those rows (beyond the paper: where in k the term acts, issue 26 item 2).  x0: X0TermOptions of the
+    x0-estimate term added beside this one (beyond the paper: both terms, issue 26 item 5), or None (the paper).
     """
 
     lam: float = 0.1
@@ -55,8 +56,11 @@ class ViolationTermOptions:
     guide_scale: float = 6.0
     guide_rescale: float = 0.7
     k_max: int | None = None
+    x0: X0TermOptions | None = None
 
     def __post_init__(self):
+        if isinstance(self.x0, dict):  # from a params dump
+            object.__setattr__(self, "x0", X0TermOptions.of(**self.x0))
         if self.k_max is not None and self.k_max < 0:
             raise ValueError(f"violation term: k_max must be >= 0 or None, got {self.k_max}")
         if self.mu_mode not in MU_MODES:
@@ -66,8 +70,8 @@ class ViolationTermOptions:
 
     @property
     def needs_curve(self) -> bool:
-        """Whether the term reads the ground-truth curve mu_GT (mu_mode "curve")."""
-        return self.mu_mode == "curve"
+        """Whether the loss reads the ground-truth curve mu_GT (mu_mode "curve", or the x0 term's scale)."""
+        return self.mu_mode == "curve" or (self.x0 is not None and self.x0.needs_curve)
 
     @classmethod
     def of(cls, **options) -> "ViolationTermOptions":
@@ -281,7 +285,8 @@ def hybrid_loss(
         **term: its fields as keywords (lam, mu_mode, mu_draws, mu_floor, mu_lag, vio_variance, guided, ...).
     Returns:
         dict of scalar tensors: loss, l_diff, l_vio (mean raw V over kept rows), ratio_mean (mean V / mu),
-        floor_frac (fraction of kept rows where the floor binds); the last three are zeros when vanilla.
+        floor_frac (fraction of kept rows where the floor binds), zeros when vanilla; x0_ratio_mean, the x0 term's
+        mean w V(x^0) / s when it is beside the paper's (its lam times it is in loss, not in rows), else zero.
     """
     _check_prediction(prediction)
     opts = _term_options(options, term)
@@ -290,7 +295,7 @@ def hybrid_loss(
     fp = diffusion_pass(model, schedule, x0, y, generator=generator, prediction=prediction, p_uncond=p_uncond)
     l_diff = F.mse_loss(fp.out, fp.target)
     zero = l_diff.new_zeros(())
-    result = dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero)
+    result = dict(loss=l_diff, l_diff=l_diff, l_vio=zero, ratio_mean=zero, floor_frac=zero, x0_ratio_mean=zero)
     if rows:
         result["rows"] = _loss_rows(fp, opts.lam if violation_fn is not None else 0.0)
     if violation_fn is not None:
@@ -299,6 +304,10 @@ def hybrid_loss(
         kept = term_rows(model, schedule, fp, generator, **term_fns)
         if kept is not None:  # no kept (selected) row: the term is zero, result unchanged
             _record_term(result, kept, opts, rows=rows, dtype=fp.x0.dtype)
+        if isinstance(opts, ViolationTermOptions) and opts.x0 is not None:  # both terms: the x0 one draws nothing
+            x0_kept = x0_term_rows(model, schedule, fp, generator, **{**term_fns, "opts": opts.x0})
+            result["x0_ratio_mean"] = zero if x0_kept is None else x0_kept["ratio"].mean()
+            result["loss"] = result["loss"] + opts.x0.lam * result["x0_ratio_mean"]
     return result
 
 

@@ -17,7 +17,7 @@ from .diagnostics import BUCKET_EDGES, bucket_sums, diag_row, gradient_norms
 from .losses import HybridLoss
 from .precision import AutocastModel, grad_scaler
 
-LOG_KEYS = ("loss", "l_diff", "l_vio", "ratio_mean", "floor_frac")
+LOG_KEYS = ("loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "x0_ratio_mean")
 VAL_SEED = 1234  # fixed generator seed of the validation loss
 logger = logging.getLogger(__name__)
 
