@@ -95,5 +95,7 @@ def test_per_problem_loss_options():
         _params(["constrained_both"], constrained_both={**both, "per_problem": {"twocar": {"x0": {"lam": -1}}}})
     with pytest.raises(ParamsError, match=r"loss.constrained_both.per_problem has unknown problems \['two_car'\]"):
         _params(["constrained_both"], constrained_both={**both, "per_problem": {"two_car": {"x0": {"lam": 0.1}}}})
+    with pytest.raises(ParamsError, match=r"x0.per_problem: give a problem's x0 options as per_problem.<problem>.x0"):
+        _params(["constrained_both"], constrained_both={**CONSTRAINED, "x0": {"per_problem": {"twocar": {"lam": 1}}}})
     with pytest.raises(ParamsError, match=r"per_problem.twocar.lamda"):
         _params(["constrained"], constrained={**CONSTRAINED, "per_problem": {"twocar": {"lamda": 0.3}}})

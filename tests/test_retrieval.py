@@ -117,6 +117,7 @@ def test_the_arm_in_the_registry():
         "uniform",
         "nearest",
         "constrained_x0",
+        "constrained_both",
         "constrained_best",
     }
     have = arms.present(["vanilla", "constrained"])

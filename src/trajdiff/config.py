@@ -216,7 +216,7 @@ class Params(StrictSection):
             ("sampling.violation_guidance", self.sampling.violation_guidance),
             ("train.per_problem", self.train.per_problem),
             ("projection.per_problem", self.projection.per_problem),
-            *((f"loss.{arm}.per_problem", getattr(o, "per_problem", {})) for arm, o in self.loss.items()),
+            *((f"loss.{v}.per_problem", getattr(self.loss.get(v), "per_problem", {})) for v in self.variants),
         ):
             unknown = sorted(set(names) - known)
             if unknown:

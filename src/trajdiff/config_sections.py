@@ -263,6 +263,12 @@ class ViolationTermParams(_PerProblem):
         default_factory=dict, exclude=True, description="overrides of the keys above for one problem"
     )
 
+    @model_validator(mode="after")
+    def _per_problem_on_the_arm(self):
+        if self.x0 is not None and self.x0.per_problem:
+            raise ValueError("x0.per_problem: give a problem's x0 options as per_problem.<problem>.x0 of the arm")
+        return self
+
     @model_serializer(mode="wrap")
     def _paper_dump(self, handler):
         """k_max and x0 only when set: the paper's term dumps (model files, resume keys) the keys it always had."""
