@@ -67,7 +67,7 @@ train:
 
 loss:                         # per trained arm: vanilla has no options; constrained = the paper's hybrid loss
   vanilla: {}
-  constrained:
+  constrained: &paper_term    # (the anchor: constrained_both's paper term is this one)
     lam: 0.1                  # lambda of the hybrid loss
     mu_mode: per_sample       # curve = the gt_violation stage's mu_GT(k); per_sample = fresh draws [C]:
                               # docs/decisions.md#mu_gt-per-sample
@@ -77,15 +77,9 @@ loss:                         # per trained arm: vanilla has no options; constra
     guided: false             # true = the authors' guided x~ (two extra passes)
     guide_scale: 6.0
     guide_rescale: 0.7
-  constrained_both:           # beyond the paper, not in variants (6 more models): the paper's term (keys as
-    lam: 0.1                  # constrained's) plus the x0-estimate term beside it (docs/decisions.md#both-terms):
-    mu_mode: per_sample       # variants=[vanilla,constrained,constrained_both]
-    mu_draws: 8
-    mu_floor: 1.0e-3
-    vio_variance: beta
-    guided: false
-    guide_scale: 6.0
-    guide_rescale: 0.7
+  constrained_both:           # beyond the paper, not in variants (6 more models): constrained's term plus the
+    <<: *paper_term           # x0-estimate term beside it (docs/decisions.md#both-terms):
+                              # variants=[vanilla,constrained,constrained_both]
     x0: {lam: 3.0e-4}         # the x0 term's options (config.X0TermParams); its lambda is chosen per problem on val
     per_problem:              # a problem's overrides of these keys (x0: the whole mapping)
       twocar: {x0: {lam: 1.0e-3}}
