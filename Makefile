@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 run: setup  ## render the profile into params.yaml and run the whole pipeline
-	$(BIN)/python -m trajdiff.config use $(PROFILE)
+	$(BIN)/python -m trajdiff.infra.config use $(PROFILE)
 	$(BIN)/python -m trajdiff.estimate || echo "(no time estimate: the calibration failed; the pipeline runs anyway)"
 	TRAJDIFF_PIPELINE_ID=$(PROFILE)-$$(date +%Y%m%d-%H%M%S) $(BIN)/dvc repro
 
@@ -39,4 +39,4 @@ bench: setup
 
 .PHONY: readme
 readme: setup  ## rewrite the README's headline tables from reports/summary.json
-	$(BIN)/python -m trajdiff.headline --readme README.md
+	$(BIN)/python -m trajdiff.report.headline --readme README.md

@@ -7,8 +7,8 @@ stages:
       deps:
         - stages/generate.py
         - src/trajdiff/problems
-        - src/trajdiff/generate.py
-        - src/trajdiff/solve.py
+        - src/trajdiff/dataset/generate.py
+        - src/trajdiff/solving/parallel.py
       params:
         - problem.${item}
         - generate.${item}
@@ -27,8 +27,8 @@ stages:
       cmd: python stages/gt_violation.py --problem ${item}
       deps:
         - stages/gt_violation.py
-        - src/trajdiff/gt_violation.py
-        - src/trajdiff/models.py              # load_normaliser
+        - src/trajdiff/dataset/gt_violation.py
+        - src/trajdiff/modeling/models.py              # load_normaliser
         - src/trajdiff/diffusion/schedule.py
         - src/trajdiff/problems
         - data/${item}
@@ -55,9 +55,9 @@ stages:
       cmd: python stages/train.py --problem ${item}
       deps:
         - stages/train.py
-        - src/trajdiff/training.py
+        - src/trajdiff/modeling/training.py
         - src/trajdiff/diffusion
-        - src/trajdiff/models.py
+        - src/trajdiff/modeling/models.py
         - src/trajdiff/problems
         - data/${item}
         - gt/${item}/curve.parquet
@@ -82,9 +82,9 @@ stages:
       cmd: python stages/register.py --problem ${item}
       deps:
         - stages/register.py
-        - src/trajdiff/tracking.py
-        - src/trajdiff/models.py
-        - src/trajdiff/sampler.py
+        - src/trajdiff/infra/tracking.py
+        - src/trajdiff/modeling/models.py
+        - src/trajdiff/modeling/sampler.py
         - models/${item}
       params:
         - generate.${item}.seed
@@ -104,9 +104,9 @@ stages:
     cmd: python stages/sample.py --problem ${item.problem} --method ${item.variant} --seed ${item.seed} --split ${item.split}
     deps:
       - stages/sample.py
-      - src/trajdiff/sampler.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/splits.py
+      - src/trajdiff/modeling/sampler.py
+      - src/trajdiff/online/projection.py
+      - src/trajdiff/dataset/splits.py
       - src/trajdiff/diffusion/sampling.py
       - src/trajdiff/diffusion/guidance.py    # the *_guided arms
       - src/trajdiff/arms.py
@@ -114,7 +114,7 @@ stages:
       - src/trajdiff/diffusion/schedule.py
       - src/trajdiff/diffusion/precision.py
       - src/trajdiff/diffusion/denoiser.py
-      - src/trajdiff/models.py
+      - src/trajdiff/modeling/models.py
       - src/trajdiff/problems
       - data/${item.problem}/problems.parquet
       - data/${item.problem}/normalisation.json   # the projection runs' MLflow inputs
@@ -155,11 +155,11 @@ stages:
     cmd: python stages/sample.py --problem ${item.problem} --method uniform --split ${item.split}
     deps:
       - stages/sample.py
-      - src/trajdiff/sampler.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/splits.py
+      - src/trajdiff/modeling/sampler.py
+      - src/trajdiff/online/projection.py
+      - src/trajdiff/dataset/splits.py
       - src/trajdiff/arms.py
-      - src/trajdiff/models.py            # load_normaliser
+      - src/trajdiff/modeling/models.py            # load_normaliser
       - src/trajdiff/problems
       - data/${item.problem}/problems.parquet
       - data/${item.problem}/normalisation.json
@@ -186,12 +186,12 @@ stages:
     cmd: python stages/sample.py --problem ${item.problem} --method nearest --split ${item.split}
     deps:
       - stages/sample.py
-      - src/trajdiff/sampler.py
-      - src/trajdiff/projection.py
-      - src/trajdiff/splits.py
+      - src/trajdiff/modeling/sampler.py
+      - src/trajdiff/online/projection.py
+      - src/trajdiff/dataset/splits.py
       - src/trajdiff/arms.py
-      - src/trajdiff/models.py            # load_normaliser
-      - src/trajdiff/generate.py          # load_split: the train split's solutions
+      - src/trajdiff/modeling/models.py            # load_normaliser
+      - src/trajdiff/dataset/generate.py          # load_split: the train split's solutions
       - src/trajdiff/problems
       - data/${item.problem}/problems.parquet
       - data/${item.problem}/solutions.parquet
@@ -218,8 +218,8 @@ stages:
       deps:
         - stages/warmstart.py
         - src/trajdiff/arms.py
-        - src/trajdiff/warmstart.py
-        - src/trajdiff/solve.py
+        - src/trajdiff/evaluation/warmstart.py
+        - src/trajdiff/solving/parallel.py
         - src/trajdiff/problems
         - data/${item}/problems.parquet
         - data/${item}/attempts.parquet
@@ -242,19 +242,19 @@ stages:
       cmd: python stages/time_to_solution.py --problem ${item}
       deps:
         - stages/time_to_solution.py
-        - src/trajdiff/time_to_solution.py
-        - src/trajdiff/bootstrap.py      # json_float
-        - src/trajdiff/online.py
-        - src/trajdiff/online_result.py
-        - src/trajdiff/solver_pool.py
-        - src/trajdiff/solve.py
-        - src/trajdiff/warmstart.py            # arm_solvers, best_known
-        - src/trajdiff/sampler.py
-        - src/trajdiff/projection.py
+        - src/trajdiff/evaluation/time_to_solution.py
+        - src/trajdiff/evaluation/bootstrap.py      # json_float
+        - src/trajdiff/online/instance.py
+        - src/trajdiff/online/result.py
+        - src/trajdiff/solving/pool.py
+        - src/trajdiff/solving/parallel.py
+        - src/trajdiff/evaluation/warmstart.py            # arm_solvers, best_known
+        - src/trajdiff/modeling/sampler.py
+        - src/trajdiff/online/projection.py
         - src/trajdiff/arms.py
-        - src/trajdiff/splits.py
+        - src/trajdiff/dataset/splits.py
         - src/trajdiff/diffusion
-        - src/trajdiff/models.py
+        - src/trajdiff/modeling/models.py
         - src/trajdiff/problems
         - data/${item}/problems.parquet
         - data/${item}/attempts.parquet       # the data generator's best known objective of each instance
@@ -298,13 +298,13 @@ stages:
     deps:
       - stages/evaluate.py
       - src/trajdiff/arms.py
-      - src/trajdiff/evaluate.py
-      - src/trajdiff/bootstrap.py
-      - src/trajdiff/figures.py
-      - src/trajdiff/splits.py
+      - src/trajdiff/evaluation/paper_tables.py
+      - src/trajdiff/evaluation/bootstrap.py
+      - src/trajdiff/evaluation/figures.py
+      - src/trajdiff/dataset/splits.py
       - samples/${item.split}/${item.problem}
       - data/${item.problem}/attempts.parquet      # best known objective of each solved problem
-      - src/trajdiff/warmstart.py                  # best_known
+      - src/trajdiff/evaluation/warmstart.py                  # best_known
     params:
       - evaluate
       - seeds
@@ -326,17 +326,17 @@ stages:
     deps:
       - stages/report.py
       - src/trajdiff/arms.py
-      - src/trajdiff/report.py
-      - src/trajdiff/report_claims.py
-      - src/trajdiff/report_table3.py   # Table 3, from tables/test/<problem>/time_to_solution.json
-      - src/trajdiff/time_to_solution.py
-      - src/trajdiff/headline.py    # the headline block of reports/report.md
-      - src/trajdiff/report_sampling.py
-      - src/trajdiff/report_diagnostics.py   # where the constraint term acts, from metrics/train/<problem>/*_diag.csv
+      - src/trajdiff/report/document.py
+      - src/trajdiff/report/claims.py
+      - src/trajdiff/report/table3.py   # Table 3, from tables/test/<problem>/time_to_solution.json
+      - src/trajdiff/evaluation/time_to_solution.py
+      - src/trajdiff/report/headline.py    # the headline block of reports/report.md
+      - src/trajdiff/report/beyond_paper.py
+      - src/trajdiff/report/term_diagnostics.py   # where the constraint term acts, from metrics/train/<problem>/*_diag.csv
       - src/trajdiff/diffusion/diagnostics.py
-      - src/trajdiff/figures.py
-      - src/trajdiff/evaluate.py
-      - src/trajdiff/bootstrap.py
+      - src/trajdiff/evaluation/figures.py
+      - src/trajdiff/evaluation/paper_tables.py
+      - src/trajdiff/evaluation/bootstrap.py
       - tables
       - gt
       - samples/test

@@ -1,4 +1,4 @@
-# Rendered from profiles/ by `python -m trajdiff.config use default`; sweep with dvc exp run -S key=value.
+# Rendered from profiles/ by `python -m trajdiff.infra.config use default`; sweep with dvc exp run -S key=value.
 profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]

@@ -9,7 +9,7 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from trajdiff.arms import present
-from trajdiff.tracking import EXPERIMENT, tracking_uri
+from trajdiff.infra.tracking import EXPERIMENT, tracking_uri
 
 
 def finite(obj, path=""):

@@ -21,7 +21,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
-from trajdiff.config import render_profile  # noqa: E402
+from trajdiff.infra.config import render_profile  # noqa: E402
 
 PY = sys.executable
 MODEL = "models/tabletop/vanilla-0.pt"

@@ -27,18 +27,19 @@ import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.arms import get_arm
-from trajdiff.config import X0TermParams
+from trajdiff.dataset.generate import params_from_table
+from trajdiff.dataset.splits import SplitRoleError, check_split_use, evaluation_problems
 from trajdiff.diffusion.diagnostics import bucket_labels
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData
-from trajdiff.evaluate import violation_stats
-from trajdiff.generate import params_from_table
-from trajdiff.models import load_normaliser, split_tensors
-from trajdiff.report_diagnostics import tail_means
-from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.sampler import model_samples, samples_table
-from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
-from trajdiff.training import build_trainer, train_precision
+from trajdiff.diffusion.trainer import TrainData
+from trajdiff.evaluation.paper_tables import violation_stats
+from trajdiff.infra.config import X0TermParams
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.models import load_normaliser, split_tensors
+from trajdiff.modeling.sampler import model_samples, samples_table
+from trajdiff.modeling.training import build_trainer, train_precision
+from trajdiff.problems import problem_from
+from trajdiff.report.term_diagnostics import tail_means
 
 
 def main() -> None:

@@ -3,7 +3,8 @@
 For each trained model of the DVC workspace (`models/<problem>/<arm>-<seed>.pt`) it samples the first n val
 problems once unguided and once per guidance setting (last_steps, scale, max_move), all with the same generator
 seed, so guided and unguided samples share their noise and are paired; then projects each set with 0 and the given
-Adam steps (trajdiff.projection). One JSON line per (model, guidance, projection steps): feasible per mille, V mean,
+Adam steps (trajdiff.online.projection).
+One JSON line per (model, guidance, projection steps): feasible per mille, V mean,
 q25 and median, the median t_f of the feasible samples (the objective before any NLP solve), how far the guided
 samples moved from the unguided ones, and the wall times per sample of sampling (guided and unguided, measured in
 one run), guidance's extra cost as a ratio, and projection. A probe decides, so it reads val only (spec §6).
@@ -26,9 +27,9 @@ from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmark
     workspace_model,
 )
 
+from trajdiff.modeling.sampler import model_samples
+from trajdiff.online.projection import project
 from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.projection import project
-from trajdiff.sampler import model_samples
 
 
 def stats(x: np.ndarray, v: np.ndarray) -> dict:

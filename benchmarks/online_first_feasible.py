@@ -1,6 +1,6 @@
 """Time to the first feasible candidate before any solve of `trajdiff solve` with a projection or a guidance (#11).
 
-Calls trajdiff.online.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
+Calls trajdiff.online.instance.solve_online on the README's tabletop instance, one warm-up call and then --repeats timed
 ones, and prints one JSON line of medians: model loading (0 with --preload), sampling (loading included),
 projection, their sum, the candidates feasible straight after the projection, the time to the first feasible
 solve, and per call the lowest t_f of a feasible candidate (before any solve) and of the optima (after the solves).
@@ -18,7 +18,7 @@ import statistics
 
 import torch
 
-from trajdiff.online import LoadedModel, make_params, solve_online
+from trajdiff.online.instance import LoadedModel, make_params, solve_online
 from trajdiff.problems import FEASIBLE_TOL, get_problem
 
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]

@@ -15,9 +15,9 @@ import time
 import numpy as np
 import torch
 
-from trajdiff.diffusion.train import Trainer
-from trajdiff.runtime import load_params, set_threads
-from trajdiff.training import stage_trainer
+from trajdiff.diffusion.trainer import Trainer
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.training import stage_trainer
 
 IMPLEMENTATIONS = {"loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
 

@@ -18,11 +18,11 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from trajdiff.config import ModelParams, render_profile
 from trajdiff.diffusion.losses import hybrid_loss
 from trajdiff.diffusion.sampling import guided_output
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.models import build_model
+from trajdiff.infra.config import ModelParams, render_profile
+from trajdiff.modeling.models import build_model
 from trajdiff.problems import get_problem
 
 PAPER_SOLUTIONS = {"tabletop": 237_000, "twocar": 114_000}  # locally optimal solutions in the paper's data sets

@@ -25,8 +25,8 @@ from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmark
     workspace_model,
 )
 
+from trajdiff.modeling.sampler import model_sample_pair, noise_stream
 from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.sampler import model_sample_pair, noise_stream
 
 
 def main() -> None:

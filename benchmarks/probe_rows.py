@@ -21,7 +21,7 @@ def val_problems(params, problem, n: int, *, user: str):
     """
     import pandas as pd
 
-    from trajdiff.splits import evaluation_problems
+    from trajdiff.dataset.splits import evaluation_problems
 
     problems = pd.read_parquet(Path("data") / problem.name / "problems.parquet")
     return evaluation_problems(problem, problems, "val", n, data_seed=params.generate[problem.name].seed, user=user)
@@ -37,7 +37,8 @@ def add_model_probe_args(ap, *, problem: str, threads: int) -> None:
 
 def probe_workspace(args):
     """(params, problem) of the DVC workspace's params.yaml, with torch on args.threads threads."""
-    from trajdiff.runtime import load_params, problem_from, set_threads
+    from trajdiff.infra.runtime import load_params, set_threads
+    from trajdiff.problems import problem_from
 
     params = load_params()
     set_threads(args.threads)
@@ -46,6 +47,6 @@ def probe_workspace(args):
 
 def workspace_model(problem, name: str, *, use_ema: bool):
     """models.load_trained of models/<problem>/<name>.pt: (model, schedule, normaliser, config)."""
-    from trajdiff.models import load_trained
+    from trajdiff.modeling.models import load_trained
 
     return load_trained(Path("models") / problem.name / f"{name}.pt", problem, use_ema=use_ema)

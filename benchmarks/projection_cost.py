@@ -15,12 +15,12 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from trajdiff.models import load_trained
-from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from
-from trajdiff.sampler import model_samples
-from trajdiff.splits import evaluation_problems
+from trajdiff.dataset.splits import evaluation_problems
+from trajdiff.infra.runtime import load_params
+from trajdiff.modeling.models import load_trained
+from trajdiff.modeling.sampler import model_samples
+from trajdiff.online.projection import project
+from trajdiff.problems import FEASIBLE_TOL, problem_from
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Probe of terminal projection (trajdiff.projection) on the val samples of the DVC workspace.
+"""Probe of terminal projection (trajdiff.online.projection) on the val samples of the DVC workspace.
 
 For each arm's val samples (`samples/val/<problem>/<arm>.parquet`) and each (steps, lr), projects every sample
 with batched Adam on V and prints one JSON line: feasible per mille before and after, mean V, how far the
@@ -22,11 +22,11 @@ import pandas as pd
 import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
-from trajdiff.models import load_normaliser
-from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from
-from trajdiff.splits import evaluation_problems
+from trajdiff.dataset.splits import evaluation_problems
+from trajdiff.infra.runtime import load_params
+from trajdiff.modeling.models import load_normaliser
+from trajdiff.online.projection import project
+from trajdiff.problems import FEASIBLE_TOL, problem_from
 
 
 def main() -> None:

@@ -32,15 +32,15 @@ import torch
 from probe_rows import emit, val_problems  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
 from trajdiff.arms import get_arm, root
-from trajdiff.generate import load_split
-from trajdiff.machine import cpu_info, isa_level
-from trajdiff.models import load_normaliser
-from trajdiff.online import candidate_violation, draw_candidates, refine
-from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.sampler import retrieval_index
-from trajdiff.time_to_solution import draw_seed, prepare_arms
-from trajdiff.warmstart import arm_solvers, best_known
+from trajdiff.dataset.generate import load_split
+from trajdiff.evaluation.time_to_solution import draw_seed, prepare_arms
+from trajdiff.evaluation.warmstart import arm_solvers, best_known
+from trajdiff.infra.machine import cpu_info, isa_level
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.models import load_normaliser
+from trajdiff.modeling.sampler import retrieval_index
+from trajdiff.online.instance import candidate_violation, draw_candidates, refine
+from trajdiff.problems import FEASIBLE_TOL, problem_from
 
 NEAR = 0.01
 

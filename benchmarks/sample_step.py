@@ -11,10 +11,10 @@ import time
 import numpy as np
 import torch
 
-from trajdiff.config import ModelParams, render_profile
 from trajdiff.diffusion.precision import AutocastModel, resolve_precision
-from trajdiff.machine import cpu_info, isa_level
-from trajdiff.models import build_model
+from trajdiff.infra.config import ModelParams, render_profile
+from trajdiff.infra.machine import cpu_info, isa_level
+from trajdiff.modeling.models import build_model
 from trajdiff.problems import get_problem
 
 

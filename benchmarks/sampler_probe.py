@@ -24,8 +24,8 @@ from probe_rows import (  # benchmarks/probe_rows.py (scripts run from benchmark
     workspace_model,
 )
 
+from trajdiff.modeling.sampler import model_samples, noise_stream
 from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.sampler import model_samples, noise_stream
 
 
 def parse_setting(text: str) -> dict:

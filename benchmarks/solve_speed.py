@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec, solve_many
+from trajdiff.solving.parallel import SolverSpec, solve_many
 
 
 def run(name: str, n_solves: int, workers: int, cluster: str | None = None) -> dict:

@@ -25,14 +25,14 @@ import pandas as pd
 import torch
 from probe_rows import emit  # benchmarks/probe_rows.py (scripts run from benchmarks/ on sys.path)
 
-from trajdiff.machine import cpu_info, isa_level
-from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.projection import project
-from trajdiff.runtime import load_params, problem_from, set_threads
-from trajdiff.sampler import noise_stream, uniform_samples
-from trajdiff.solve import solve_many
-from trajdiff.splits import evaluation_problems
-from trajdiff.warmstart import menu_specs
+from trajdiff.dataset.splits import evaluation_problems
+from trajdiff.evaluation.warmstart import menu_specs
+from trajdiff.infra.machine import cpu_info, isa_level
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.sampler import noise_stream, uniform_samples
+from trajdiff.online.projection import project
+from trajdiff.problems import FEASIBLE_TOL, problem_from
+from trajdiff.solving.parallel import solve_many
 
 NEAR = 0.01  # relative gap of a near-best solve
 MARGIN = 0.10  # a setting replaces IPOPT defaults only when its s_per_near_best is this much lower (timing noise)
@@ -62,7 +62,7 @@ def generator_best(problem, ids: np.ndarray) -> dict[int, float]:
     path = Path("data") / problem.name / "attempts.parquet"
     if not path.exists():
         return {}
-    from trajdiff.warmstart import best_known
+    from trajdiff.evaluation.warmstart import best_known
 
     best = best_known(pd.read_parquet(path))
     return {int(i): float(best[i]) for i in ids if i in best.index}
@@ -72,7 +72,7 @@ def normaliser_of(problem):
     """The data's normaliser when the workspace has data/<problem>, else the problem's default box (said so)."""
     data = Path("data") / problem.name
     if data.exists():
-        from trajdiff.generate import normalisation_from
+        from trajdiff.dataset.generate import normalisation_from
 
         return normalisation_from(problem, data)
     print(f"# no {data}: the uniform draws use the problem's default box (t_f from tf_guess)", flush=True)

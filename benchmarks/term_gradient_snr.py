@@ -23,8 +23,9 @@ import torch
 
 from trajdiff.diffusion.losses import ViolationTermOptions, mu_per_sample, one_step_violation
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.models import load_normaliser, split_tensors
-from trajdiff.runtime import load_params, problem_from, set_threads
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.models import load_normaliser, split_tensors
+from trajdiff.problems import problem_from
 
 STEPS = (1, 2, 5, 10, 20, 50, 100, 200, 350, 499)
 

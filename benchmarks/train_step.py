@@ -8,12 +8,12 @@ import time
 import numpy as np
 import torch
 
-from trajdiff.config import ModelParams, render_profile
 from trajdiff.diffusion.losses import hybrid_loss
 from trajdiff.diffusion.precision import AutocastModel, resolve_precision
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.machine import isa_level
-from trajdiff.models import build_model
+from trajdiff.infra.config import ModelParams, render_profile
+from trajdiff.infra.machine import isa_level
+from trajdiff.modeling.models import build_model
 from trajdiff.problems import get_problem
 
 

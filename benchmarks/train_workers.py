@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from trajdiff.runtime import load_params, set_threads
-from trajdiff.training import stage_trainer
+from trajdiff.infra.runtime import load_params, set_threads
+from trajdiff.modeling.training import stage_trainer
 
 
 def median_step(problem_name: str, variant: str, threads: int, steps: int, barrier) -> float:

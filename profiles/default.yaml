@@ -98,7 +98,7 @@ sampling:                     # guidance = the CFG weight w, per problem (a swee
   precision: auto             # bf16 autocast where native and measured faster, else fp32 (docs/decisions.md#
                               # precision-auto); bf16 passed val: docs/decisions.md#bf16-sampling
 
-projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.projection)
+projection:                   # the *_proj arms: terminal projection of every sample (trajdiff.online.projection)
   steps: 300                  # Adam steps on V at most, per sample: docs/decisions.md#projection-steps
   per_problem:                # overrides for one problem
     twocar: {steps: 200}       # docs/decisions.md#two-car-projection-steps

@@ -4,8 +4,10 @@ import argparse
 from pathlib import Path
 
 from trajdiff.arms import present
-from trajdiff.bootstrap import paired_bootstrap, seed_pair_wins
-from trajdiff.evaluate import (
+from trajdiff.dataset.splits import EVAL_SPLITS, check_split_use
+from trajdiff.evaluation.bootstrap import paired_bootstrap, seed_pair_wins
+from trajdiff.evaluation.figures import violation_cdf_figure, violation_hist_figure
+from trajdiff.evaluation.paper_tables import (
     headline,
     load_samples,
     log_violation_quantiles,
@@ -16,12 +18,10 @@ from trajdiff.evaluate import (
     trained_comparisons,
     with_rel_objective,
 )
-from trajdiff.figures import violation_cdf_figure, violation_hist_figure
-from trajdiff.io import read_parquet, write_bytes_atomic, write_json
-from trajdiff.runtime import load_params, run_stage, setup_logging
-from trajdiff.splits import EVAL_SPLITS, check_split_use
-from trajdiff.tracking import stage_run
-from trajdiff.warmstart import best_known
+from trajdiff.evaluation.warmstart import best_known
+from trajdiff.infra.io import read_parquet, write_bytes_atomic, write_json
+from trajdiff.infra.runtime import load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
 
 STATS = ("q25", "feasible_permille")
 

@@ -3,10 +3,12 @@
 import argparse
 from pathlib import Path
 
-from trajdiff.generate import generate, normalisation_from
-from trajdiff.io import write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging, solver_spec
-from trajdiff.tracking import stage_run
+from trajdiff.dataset.generate import generate, normalisation_from
+from trajdiff.infra.io import write_json, write_parquet
+from trajdiff.infra.runtime import cluster_address, load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.problems import problem_from
+from trajdiff.solving.parallel import solver_spec
 
 
 def main() -> None:

@@ -6,13 +6,14 @@ from pathlib import Path
 import pyarrow as pa
 import torch
 
+from trajdiff.dataset.generate import load_split
+from trajdiff.dataset.gt_violation import pick_points, plot_corruption, plot_curve, violation_curve
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.generate import load_split
-from trajdiff.gt_violation import pick_points, plot_corruption, plot_curve, violation_curve
-from trajdiff.io import new_figure, save_figure, write_bytes_atomic, write_json, write_parquet
-from trajdiff.models import load_normaliser
-from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
-from trajdiff.tracking import stage_run
+from trajdiff.infra.io import new_figure, save_figure, write_bytes_atomic, write_json, write_parquet
+from trajdiff.infra.runtime import load_params, run_stage, set_up, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.modeling.models import load_normaliser
+from trajdiff.problems import problem_from
 
 
 def main() -> None:

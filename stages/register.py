@@ -6,11 +6,12 @@ Each registered as trajdiff-<problem>-<variant>, alias seed-<seed>, with its own
 import argparse
 from pathlib import Path
 
-from trajdiff.generate import SPLIT_OFFSETS
-from trajdiff.io import check_archive, write_json
-from trajdiff.models import load_trained
-from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
-from trajdiff.tracking import register_model, stage_run
+from trajdiff.dataset.generate import SPLIT_OFFSETS
+from trajdiff.infra.io import check_archive, write_json
+from trajdiff.infra.runtime import load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import register_model, stage_run
+from trajdiff.modeling.models import load_trained
+from trajdiff.problems import problem_from
 
 
 def main() -> None:

@@ -4,19 +4,20 @@ import logging
 from pathlib import Path
 
 from trajdiff.arms import ARMS, PRIMARY, REFINED_PRIMARY, guided, ordered, present, sample_files
-from trajdiff.evaluate import candidate_batches, load_samples, table2, time_bootstraps
-from trajdiff.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
-from trajdiff.generate import params_from_table
-from trajdiff.headline import with_headline
-from trajdiff.io import read_json, read_parquet, write_bytes_atomic, write_json
-from trajdiff.machine import machine_tags
-from trajdiff.report import render_markdown
-from trajdiff.report_claims import claims, markdown_trained
-from trajdiff.report_diagnostics import diagnostics_section
-from trajdiff.report_sampling import markdown_sampling, sampling_claims
-from trajdiff.report_table3 import load_table3
-from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
-from trajdiff.tracking import stage_run
+from trajdiff.dataset.generate import params_from_table
+from trajdiff.evaluation.figures import gt_curves_figure, samples_figure, solve_time_cdf_figure, violation_cdf_figure
+from trajdiff.evaluation.paper_tables import candidate_batches, load_samples, table2, time_bootstraps
+from trajdiff.infra.io import read_json, read_parquet, write_bytes_atomic, write_json
+from trajdiff.infra.machine import machine_tags
+from trajdiff.infra.runtime import load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.problems import problem_from
+from trajdiff.report.beyond_paper import markdown_sampling, sampling_claims
+from trajdiff.report.claims import claims, markdown_trained
+from trajdiff.report.document import render_markdown
+from trajdiff.report.headline import with_headline
+from trajdiff.report.table3 import load_table3
+from trajdiff.report.term_diagnostics import diagnostics_section
 
 logger = logging.getLogger(__name__)
 
@@ -216,7 +217,7 @@ def main() -> None:
                 "## Beyond the paper: constraint handling at sampling time",
                 "",
                 f"Each raw sample moved by terminal projection (Adam on V in the normalised box, "
-                f"{projection_text(params, problems)}; `trajdiff.projection`), before "
+                f"{projection_text(params, problems)}; `trajdiff.online.projection`), before "
                 "any NLP solve: the arms *+ proj.* (a 2 × 2 design of training-time term × projection, plus "
                 "projection of uniform guesses, the optimiser alone). The arms *+ guid.* instead move the mean of "
                 "the last reverse steps against ∇V of the predicted clean sample (`diffusion.guidance`; "

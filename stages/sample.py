@@ -2,7 +2,8 @@
 
 One process per model (or per baseline arm: uniform guesses, nearest-neighbour retrieval) and split
 (sample@<problem>-<variant>-<seed>-<split>, sample_<baseline>@<problem>-<split>): the raw arm, its guided arm (a
-model's, from the same pass) and the projection of each (<arm>_proj, the sampling-time arms of trajdiff.projection).
+model's, from the same pass) and the projection of each (<arm>_proj, the sampling-time arms of
+trajdiff.online.projection).
 """
 
 import argparse
@@ -13,13 +14,13 @@ import numpy as np
 import pyarrow as pa
 
 from trajdiff.arms import ARMS, guided, refined
-from trajdiff.generate import load_split
-from trajdiff.io import DataError, check_archive, read_parquet, write_json, write_parquet
-from trajdiff.models import load_normaliser, load_trained
-from trajdiff.problems import FEASIBLE_TOL
-from trajdiff.projection import project_table
-from trajdiff.runtime import load_params, problem_from, run_stage, set_up, setup_logging
-from trajdiff.sampler import (
+from trajdiff.dataset.generate import load_split
+from trajdiff.dataset.splits import EVAL_SPLITS, evaluation_problems
+from trajdiff.infra.io import DataError, check_archive, read_parquet, write_json, write_parquet
+from trajdiff.infra.runtime import load_params, run_stage, set_up, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.modeling.models import load_normaliser, load_trained
+from trajdiff.modeling.sampler import (
     check_retrieval,
     model_sample_pair,
     nearest_samples,
@@ -29,8 +30,8 @@ from trajdiff.sampler import (
     sampling_precision,
     uniform_samples,
 )
-from trajdiff.splits import EVAL_SPLITS, evaluation_problems
-from trajdiff.tracking import stage_run
+from trajdiff.online.projection import project_table
+from trajdiff.problems import FEASIBLE_TOL, problem_from
 
 logger = logging.getLogger("trajdiff.sample")
 

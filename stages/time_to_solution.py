@@ -7,17 +7,18 @@ import pyarrow as pa
 import torch
 
 from trajdiff.arms import get_arm, present, root
-from trajdiff.generate import load_split
-from trajdiff.io import problem_columns, read_parquet, write_json, write_parquet
-from trajdiff.machine import machine_tags
-from trajdiff.models import load_normaliser
-from trajdiff.runtime import load_params, problem_from, run_stage, setup_logging
-from trajdiff.sampler import retrieval_index
-from trajdiff.solver_pool import SolverPool
-from trajdiff.splits import evaluation_problems
-from trajdiff.time_to_solution import plot_curves, prepare_arms, run_table, summarise, with_gaps
-from trajdiff.tracking import stage_run
-from trajdiff.warmstart import arm_solvers, best_known
+from trajdiff.dataset.generate import load_split
+from trajdiff.dataset.splits import evaluation_problems
+from trajdiff.evaluation.time_to_solution import plot_curves, prepare_arms, run_table, summarise, with_gaps
+from trajdiff.evaluation.warmstart import arm_solvers, best_known
+from trajdiff.infra.io import problem_columns, read_parquet, write_json, write_parquet
+from trajdiff.infra.machine import machine_tags
+from trajdiff.infra.runtime import load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.modeling.models import load_normaliser
+from trajdiff.modeling.sampler import retrieval_index
+from trajdiff.problems import problem_from
+from trajdiff.solving.pool import SolverPool
 
 SPLIT = "test"  # Table 3 is a reported result: test problems only
 

@@ -4,10 +4,11 @@ import argparse
 import logging
 from pathlib import Path
 
-from trajdiff.models import load_mu_curve
-from trajdiff.runtime import device, load_params, problem_from, run_stage, setup_logging
-from trajdiff.tracking import stage_run
-from trajdiff.training import TrainJob, load_training_data, train_models, train_precision, train_workers
+from trajdiff.infra.runtime import device, load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.modeling.models import load_mu_curve
+from trajdiff.modeling.training import TrainJob, load_training_data, train_models, train_precision, train_workers
+from trajdiff.problems import problem_from
 
 logger = logging.getLogger("trajdiff.train")
 

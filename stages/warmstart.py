@@ -6,10 +6,11 @@ from pathlib import Path
 import pandas as pd
 
 from trajdiff.arms import present, sample_files
-from trajdiff.io import problem_columns, read_json, read_parquet, write_json, write_parquet
-from trajdiff.runtime import cluster_address, load_params, problem_from, run_stage, setup_logging
-from trajdiff.tracking import stage_run
-from trajdiff.warmstart import arm_solvers, best_known, pick_starts, warm_start
+from trajdiff.evaluation.warmstart import arm_solvers, best_known, pick_starts, warm_start
+from trajdiff.infra.io import problem_columns, read_json, read_parquet, write_json, write_parquet
+from trajdiff.infra.runtime import cluster_address, load_params, run_stage, setup_logging
+from trajdiff.infra.tracking import stage_run
+from trajdiff.problems import problem_from
 
 SPLIT = "test"  # Table 2 is a reported result: test problems only
 

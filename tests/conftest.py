@@ -14,10 +14,10 @@ import pytest
 import torch
 import yaml
 
-from trajdiff.config import render_profile
-from trajdiff.generate import generate
+from trajdiff.dataset.generate import generate
+from trajdiff.infra.config import render_profile
 from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec
+from trajdiff.solving.parallel import SolverSpec
 
 torch.set_num_threads(1)  # tiny test models: intra-op threads only add contention on 2 cores
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,7 +128,7 @@ def project(tmp_path_factory):
 
 def train_params(**over):
     """config.TrainParams with small-test defaults (epochs 1, batch 16, lr 1e-3, checkpoints every epoch)."""
-    from trajdiff.config import TrainParams
+    from trajdiff.infra.config import TrainParams
 
     base = dict(
         epochs=1,
@@ -169,7 +169,7 @@ def fit(
 ):
     """Train with the Trainer as the train stage does; returns fit()'s summary plus the trainer."""
     from trajdiff.diffusion.losses import HybridLoss
-    from trajdiff.diffusion.train import TrainData, Trainer
+    from trajdiff.diffusion.trainer import TrainData, Trainer
 
     kw = dict(loss_kwargs or {})
     loss = HybridLoss(

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from trajdiff.cli import check_request, main
-from trajdiff.io import DataError, InputError, check_archive, producer, read_parquet
+from trajdiff.infra.io import DataError, InputError, check_archive, producer, read_parquet
 
 
 @pytest.mark.parametrize(

@@ -19,7 +19,7 @@ def _log_one(tracking, root, text: str) -> str:
 def test_a_moved_or_copied_project_keeps_its_store(tmp_path, monkeypatch, how):
     from mlflow.tracking import MlflowClient
 
-    from trajdiff import tracking
+    from trajdiff.infra import tracking
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
     monkeypatch.setenv("TRAJDIFF_PIPELINE_ID", "relocate-test")
@@ -50,7 +50,7 @@ def test_a_moved_or_copied_project_keeps_its_store(tmp_path, monkeypatch, how):
 def test_a_store_whose_artifacts_live_elsewhere_is_still_refused(tmp_path, monkeypatch):
     from mlflow.tracking import MlflowClient
 
-    from trajdiff import tracking
+    from trajdiff.infra import tracking
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
     monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path)

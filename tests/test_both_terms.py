@@ -5,10 +5,10 @@ import torch
 from test_x0_term import CURVE, SEED, Fixed, K, P, _params, data, hand, linear_v
 
 from trajdiff import arms
-from trajdiff.config import ParamsError, ViolationTermParams, render_profile, validate
 from trajdiff.diffusion.losses import HybridLoss, ViolationTermOptions, hybrid_loss
 from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.diffusion.x0_term import X0TermOptions
+from trajdiff.infra.config import ParamsError, ViolationTermParams, render_profile, validate
 
 PAPER = dict(lam=0.1, mu_mode="curve")
 CONSTRAINED = dict(

@@ -6,9 +6,9 @@ import hashlib
 
 import pytest
 
-from trajdiff.generate import generate
+from trajdiff.dataset.generate import generate
 from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec
+from trajdiff.solving.parallel import SolverSpec
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from trajdiff.config import PROFILES, ParamsError, load_params, render_profile, validate
+from trajdiff.infra.config import PROFILES, ParamsError, load_params, render_profile, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -267,7 +267,7 @@ def test_projection_per_problem_overrides_one_problem_and_is_checked():
 def test_keyword_group_takes_its_old_keywords_and_leaves_the_rest():
     import dataclasses
 
-    from trajdiff.config import keyword_group, no_other_keywords
+    from trajdiff.infra.config import keyword_group, no_other_keywords
 
     @dataclasses.dataclass(frozen=True)
     class Opts:

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from trajdiff.config import SamplingParams
 from trajdiff.diffusion.sampling import sample
 from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.infra.config import SamplingParams
 
 K, D = 50, 3
 NO_BOX = (torch.full((D,), -1e9), torch.full((D,), 1e9))

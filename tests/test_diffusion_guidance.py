@@ -82,9 +82,9 @@ def test_guidance_lowers_a_problems_violation():
     """On the tabletop's V, through the sampler's API: an oracle whose data point is infeasible, guided in its last
     steps with a large step, ends with a lower V than unguided (the same generator, so the runs are paired); the
     one-pass pair gives both bit for bit."""
-    from trajdiff.config import SamplingParams
+    from trajdiff.infra.config import SamplingParams
+    from trajdiff.modeling.sampler import model_sample_pair, model_samples
     from trajdiff.problems import get_problem
-    from trajdiff.sampler import model_sample_pair, model_samples
 
     problem = get_problem("tabletop")
     rng = np.random.default_rng(0)

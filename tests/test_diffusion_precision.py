@@ -6,13 +6,13 @@ import pytest
 import torch
 from conftest import fit, train_params
 
-from trajdiff.config import TrainParams
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.losses import hybrid_loss
 from trajdiff.diffusion.precision import AutocastModel, check_precision
 from trajdiff.diffusion.sampling import sample
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import lr_at
+from trajdiff.diffusion.trainer import lr_at
+from trajdiff.infra.config import TrainParams
 
 D, DY, K = 9, 3, 50
 

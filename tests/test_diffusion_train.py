@@ -10,7 +10,7 @@ from trajdiff.diffusion.checkpoint import load_checkpoint
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import validation_losses
+from trajdiff.diffusion.trainer import validation_losses
 
 D, DY, K = 9, 3, 50
 

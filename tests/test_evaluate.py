@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from trajdiff.bootstrap import _stat_fn, _weighted_q, ci_excludes_zero, paired_bootstrap, seed_pair_wins
-from trajdiff.evaluate import (
+from trajdiff.evaluation.bootstrap import _stat_fn, _weighted_q, ci_excludes_zero, paired_bootstrap, seed_pair_wins
+from trajdiff.evaluation.paper_tables import (
     candidate_batches,
     table1,
     table1_frame,
@@ -355,8 +355,8 @@ def test_candidate_batches_by_hand():
 
 
 def test_missing_sample_files_are_named(tmp_path):
-    from trajdiff.evaluate import load_samples
-    from trajdiff.io import DataError
+    from trajdiff.evaluation.paper_tables import load_samples
+    from trajdiff.infra.io import DataError
 
     with pytest.raises(DataError, match=r"missing sample files: \[.*constrained-0.parquet.*uniform.parquet"):
         load_samples(tmp_path, [0])
@@ -366,8 +366,8 @@ def test_a_corrupt_sample_file_is_named_and_the_x_column_is_left_out(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from trajdiff.evaluate import load_samples
-    from trajdiff.io import DataError
+    from trajdiff.evaluation.paper_tables import load_samples
+    from trajdiff.infra.io import DataError
 
     row = {"problem_id": [0], "method": ["uniform"], "model_seed": [0], "sample_idx": [0], "x": [[1.0, 2.0]]}
     pq.write_table(pa.table({**row, "violation": [0.5]}), tmp_path / "uniform.parquet")

@@ -18,10 +18,10 @@ import pytest
 import torch
 import yaml
 
-from trajdiff.config import render_profile
-from trajdiff.generate import generate, load_split, normalisation_from
+from trajdiff.dataset.generate import generate, load_split, normalisation_from
+from trajdiff.infra.config import render_profile
 from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec
+from trajdiff.solving.parallel import SolverSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -145,7 +145,7 @@ def test_a_corrupt_input_file_stops_a_stage_with_the_file_named(tmp_path):
 
 
 def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
-    from trajdiff.generate import DataError, load_split
+    from trajdiff.dataset.generate import DataError, load_split
 
     src = small_data["tabletop"]
     problem = get_problem("tabletop")
@@ -172,7 +172,7 @@ def test_bad_data_files_are_refused_naming_what_is_wrong(small_data, tmp_path):
 
 
 def test_sizes_group_is_the_old_keywords(tmp_path):
-    from trajdiff.generate import GenerateSizes
+    from trajdiff.dataset.generate import GenerateSizes
 
     problem = get_problem("tabletop")
     kw = dict(n_train=2, n_val=0, n_test=1, starts=1, test_starts=1, seed=3, dedupe_tol=1e-3)
@@ -189,7 +189,7 @@ def test_sizes_group_is_the_old_keywords(tmp_path):
 
 
 def test_near_best_keeps_the_solutions_within_the_gap_of_their_instance_best():
-    from trajdiff.generate import DataError, near_best_solutions
+    from trajdiff.dataset.generate import DataError, near_best_solutions
 
     sols = pd.DataFrame({"problem_id": [1, 1, 1, 2, 2], "objective": [10.0, 10.08, 12.0, 5.0, 5.06]})
     # instance 1: best 10, keeps <= 10.1 (10, 10.08); instance 2: best 5, keeps <= 5.05 (5 only)

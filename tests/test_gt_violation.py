@@ -3,10 +3,10 @@
 import pytest
 import torch
 
+from trajdiff.dataset.generate import load_split, normalisation_from
+from trajdiff.dataset.gt_violation import CORRUPTION_STEPS, plot_corruption
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.generate import load_split, normalisation_from
-from trajdiff.gt_violation import CORRUPTION_STEPS, plot_corruption
-from trajdiff.io import new_figure
+from trajdiff.infra.io import new_figure
 from trajdiff.problems import get_problem
 
 

@@ -11,7 +11,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "trajdiff"
 def test_setup_logging_sends_records_and_warnings_to_stderr_once():
     code = (
         "import logging, warnings\n"
-        "from trajdiff.logs import setup_logging\n"
+        "from trajdiff.infra.logs import setup_logging\n"
         "setup_logging(); setup_logging()\n"
         "logging.getLogger('trajdiff.x').info('hello %s', 'there')\n"
         "logging.getLogger('trajdiff.x').debug('not shown')\n"

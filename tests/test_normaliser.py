@@ -8,17 +8,17 @@ import pandas as pd
 import pytest
 import torch
 
-from trajdiff.config import GenerateParams
+from trajdiff.dataset.generate import STD_FLOOR, load_split, normalisation_from
+from trajdiff.dataset.gt_violation import violation_curve
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.sampling import sample
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.generate import STD_FLOOR, load_split, normalisation_from
-from trajdiff.gt_violation import violation_curve
-from trajdiff.models import split_tensors
+from trajdiff.infra.config import GenerateParams
+from trajdiff.modeling.models import split_tensors
+from trajdiff.modeling.sampler import uniform_samples
+from trajdiff.online.projection import project
 from trajdiff.problems import Normaliser, get_problem
-from trajdiff.projection import project
-from trajdiff.sampler import uniform_samples
 
 OLD_KEYS = ["x_lo", "x_hi", "y_lo", "y_hi"]
 
@@ -263,8 +263,8 @@ def test_gt_violation_curve_evaluates_v_inside_the_physical_box(kind, small_data
 
 
 def test_a_bad_normalisation_file_is_refused_naming_it(small_data, tmp_path):
-    from trajdiff.io import DataError
-    from trajdiff.models import load_normaliser
+    from trajdiff.infra.io import DataError
+    from trajdiff.modeling.models import load_normaliser
 
     problem = get_problem("tabletop")
     good = normalisation_from(problem, small_data["tabletop"]).to_dict()
@@ -288,7 +288,7 @@ def test_a_bad_normalisation_file_is_refused_naming_it(small_data, tmp_path):
 
 def test_train_solutions_outside_the_box_or_none_at_all_are_refused(small_data, tmp_path):
     """split_tensors no longer clips train solutions silently: one far outside the box is named by problem_id."""
-    from trajdiff.io import DataError
+    from trajdiff.infra.io import DataError
 
     problem, src, bad = get_problem("tabletop"), small_data["tabletop"], tmp_path / "bad"
     shutil.copytree(src, bad)

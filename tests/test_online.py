@@ -10,10 +10,10 @@ import pytest
 import torch
 from conftest import BIN
 
-from trajdiff import online
-from trajdiff.online import make_params, solve_online
+from trajdiff.modeling.sampler import uniform_samples
+from trajdiff.online import instance as online
+from trajdiff.online.instance import make_params, solve_online
 from trajdiff.problems import FEASIBLE_TOL, get_problem
-from trajdiff.sampler import uniform_samples
 
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
 
@@ -316,7 +316,7 @@ def test_option_groups_are_the_old_keywords():
 def test_the_cli_defaults_are_table3s_recipe():
     """recipe_for: Table 3's arm for the request, from the default profile (values of profiles/default.yaml)."""
     from trajdiff.cli import recipe_for
-    from trajdiff.config import render_profile, validate
+    from trajdiff.infra.config import render_profile, validate
 
     params = validate(render_profile("default"))
     tabletop, twocar = get_problem("tabletop"), get_problem("twocar")

@@ -67,7 +67,7 @@ def test_dvc_repro_runs_every_stage(project):
 def test_mlflow_holds_one_parent_and_a_run_per_stage(project):
     from mlflow.tracking import MlflowClient
 
-    from trajdiff.tracking import EXPERIMENT
+    from trajdiff.infra.tracking import EXPERIMENT
 
     client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)
@@ -123,7 +123,7 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     assert "metrics/headline/val/tabletop.json:delta.q25.lo" in leaves
     from mlflow.tracking import MlflowClient
 
-    from trajdiff.tracking import EXPERIMENT
+    from trajdiff.infra.tracking import EXPERIMENT
 
     client = MlflowClient(tracking_uri=project["uri"])
     exp = client.get_experiment_by_name(EXPERIMENT)

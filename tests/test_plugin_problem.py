@@ -17,7 +17,7 @@ import torch
 import yaml
 from conftest import BIN, ROOT, run_cmd
 
-from trajdiff.config import render_profile, validate
+from trajdiff.infra.config import render_profile, validate
 from trajdiff.problems import PROBLEMS, get_problem
 
 PLUGINS = ROOT / "tests" / "plugins"

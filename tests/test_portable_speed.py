@@ -5,11 +5,11 @@ import json
 import pytest
 import torch
 
-from trajdiff.config import load_params, render_profile
 from trajdiff.diffusion.precision import AutocastModel, resolve_precision, time_precisions
 from trajdiff.estimate import Calibration, stage_estimates
-from trajdiff.machine import cpu_info, isa_level, machine_tags
-from trajdiff.training import train_workers
+from trajdiff.infra.config import load_params, render_profile
+from trajdiff.infra.machine import cpu_info, isa_level, machine_tags
+from trajdiff.modeling.training import train_workers
 
 
 @pytest.fixture()

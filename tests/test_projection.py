@@ -5,10 +5,10 @@ import pyarrow as pa
 import pytest
 import torch
 
-from trajdiff.generate import load_split, normalisation_from
+from trajdiff.dataset.generate import load_split, normalisation_from
+from trajdiff.modeling.sampler import samples_table
+from trajdiff.online.projection import AdamConstants, project, project_table
 from trajdiff.problems import get_problem
-from trajdiff.projection import AdamConstants, project, project_table
-from trajdiff.sampler import samples_table
 
 
 @pytest.mark.parametrize("name", ["tabletop", "twocar"])
@@ -220,7 +220,7 @@ def test_a_stalled_sample_stops_at_a_multiple_of_the_window_and_a_long_window_ch
 def test_the_params_options_are_project_keywords_and_reach_it_through_project_table(small_data):
     import inspect
 
-    from trajdiff.config import ProjectionParams
+    from trajdiff.infra.config import ProjectionParams
 
     cfg = ProjectionParams(steps=20, lr=0.03, batch_size=64, precision="fp32", per_problem={})
     assert set(cfg.options()) <= set(inspect.signature(project).parameters)

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from trajdiff import headline
-from trajdiff.headline import END, START, render_headline, replace_block, with_headline
-from trajdiff.report_table3 import load_table3
+from trajdiff.report import headline
+from trajdiff.report.headline import END, START, render_headline, replace_block, with_headline
+from trajdiff.report.table3 import load_table3
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = json.loads((ROOT / "reports" / "summary.json").read_text(encoding="utf-8"))

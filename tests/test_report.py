@@ -13,13 +13,13 @@ import pyarrow as pa
 import pytest
 import yaml
 
-from trajdiff.config import render_profile
-from trajdiff.generate import instances_table, params_from_table, split_instances
-from trajdiff.io import write_json, write_parquet
+from trajdiff.dataset.generate import instances_table, params_from_table, split_instances
+from trajdiff.infra.config import render_profile
+from trajdiff.infra.io import write_json, write_parquet
+from trajdiff.modeling.sampler import samples_table
 from trajdiff.problems import get_problem
-from trajdiff.report import markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
-from trajdiff.report_claims import claims, markdown_trained
-from trajdiff.sampler import samples_table
+from trajdiff.report.claims import claims, markdown_trained
+from trajdiff.report.document import markdown_seeds_terms, markdown_table1, markdown_table2, paper_table
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
 T1_KEYS = {"n", "mean", "std", "q25", "median", "feasible_permille"}

@@ -3,7 +3,7 @@
 import math
 
 from trajdiff.diffusion.diagnostics import bucket_labels, diag_columns
-from trajdiff.report_diagnostics import diagnostics_section, read_diag, tail_means, term_arms
+from trajdiff.report.term_diagnostics import diagnostics_section, read_diag, tail_means, term_arms
 
 
 def _write(path, rows):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from trajdiff import arms
-from trajdiff.generate import load_split, normalisation_from
+from trajdiff.dataset.generate import load_split, normalisation_from
+from trajdiff.modeling.sampler import nearest_samples, retrieval_index, samples_table
 from trajdiff.problems import Normaliser, get_problem
-from trajdiff.sampler import nearest_samples, retrieval_index, samples_table
 
 
 class Toy:

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from trajdiff.diffusion.checkpoint import UnsafeModelFileError, load_checkpoint, save_checkpoint
-from trajdiff.models import load_trained
+from trajdiff.modeling.models import load_trained
 from trajdiff.problems import get_problem
 
 
@@ -68,7 +68,7 @@ def test_corrupt_or_stale_checkpoint_is_discarded_not_blocking(tmp_path):
 
 
 def test_a_model_of_another_problem_or_size_is_refused_by_name(tmp_path):
-    from trajdiff.models import IncompatibleModelError, check_model_file
+    from trajdiff.modeling.models import IncompatibleModelError, check_model_file
 
     tabletop = get_problem("tabletop")
     lo = [0.0] * tabletop.x_dim

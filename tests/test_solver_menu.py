@@ -4,10 +4,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from trajdiff.config import ParamsError, render_profile, validate
+from trajdiff.evaluation.warmstart import arm_solvers, warm_start
+from trajdiff.infra.config import ParamsError, render_profile, validate
 from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec, check_spec, solve_many
-from trajdiff.warmstart import arm_solvers, warm_start
+from trajdiff.solving.parallel import SolverSpec, check_spec, solve_many
 
 
 @pytest.fixture(scope="module")

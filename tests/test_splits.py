@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 import torch
 
-from trajdiff.generate import instances_table, split_instances
+from trajdiff.dataset.generate import instances_table, split_instances
+from trajdiff.dataset.splits import SplitRoleError, check_split_use, evaluation_problems
+from trajdiff.evaluation.warmstart import pick_starts
 from trajdiff.problems import get_problem
-from trajdiff.splits import SplitRoleError, check_split_use, evaluation_problems
-from trajdiff.warmstart import pick_starts
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,7 +75,7 @@ def test_warm_start_order_interleaves_every_method_over_the_whole_order():
 
 
 def test_noise_streams_are_apart_per_split_and_seed_and_follow_the_documented_seed():
-    from trajdiff.sampler import noise_stream
+    from trajdiff.modeling.sampler import noise_stream
 
     draw = lambda g: torch.rand(4, generator=g)  # noqa: E731
     # the sample stage's seed: sampling.seed * 1_000_003 + model seed + 7_919 * (0 for test, 1 for val)

@@ -8,10 +8,10 @@ import pandas as pd
 import pytest
 import torch
 
-from trajdiff.generate import generate
+from trajdiff.dataset.generate import generate
 from trajdiff.problems import get_problem
 from trajdiff.problems.nlp import tie_break_objective
-from trajdiff.solve import SolverSpec
+from trajdiff.solving.parallel import SolverSpec
 
 
 def _objective_value(kind, u):

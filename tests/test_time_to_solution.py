@@ -6,11 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from trajdiff.online import OnlineProjection, OnlineSampling, UniformGuesses, make_params, solve_online
-from trajdiff.problems import get_problem
-from trajdiff.solve import SolverSpec, solve_many
-from trajdiff.solver_pool import SolverPool
-from trajdiff.time_to_solution import (
+from trajdiff.evaluation.time_to_solution import (
     ArmRun,
     boot_medians,
     per_run,
@@ -20,6 +16,10 @@ from trajdiff.time_to_solution import (
     summarise,
     with_gaps,
 )
+from trajdiff.online.instance import OnlineProjection, OnlineSampling, UniformGuesses, make_params, solve_online
+from trajdiff.problems import get_problem
+from trajdiff.solving.parallel import SolverSpec, solve_many
+from trajdiff.solving.pool import SolverPool
 
 INF = np.inf
 OBSTACLES = [[6.5, 6.5, 0.6], [7.5, 5.2, 0.5], [5.3, 7.6, 0.4], [8.0, 8.0, 0.3]]
@@ -164,8 +164,8 @@ def test_a_tiny_real_table(tabletop20, tmp_path):
 
 
 def test_the_report_shows_table3_only_where_the_stage_ran(tmp_path):
-    from trajdiff.io import write_json
-    from trajdiff.report_table3 import table3_section
+    from trajdiff.infra.io import write_json
+    from trajdiff.report.table3 import table3_section
 
     assert table3_section(["tabletop"], root=tmp_path) == []
     arm = {"t_first_feasible_s": 0.012, "t_within_1pct_s": 0.0305, "gap_at_20ms": None, "gap_at_50ms": 0.004}
@@ -223,7 +223,7 @@ def _uniform_parts(problem, *, steps: int):
 
 def test_trajdiff_solve_and_table3_run_one_path(tabletop20):
     """solve_online (trajdiff solve) and run_table (Table 3) on the same instance, draw and solver: the same solves."""
-    from trajdiff.time_to_solution import draw_seed
+    from trajdiff.evaluation.time_to_solution import draw_seed
 
     problem, ids, p = tabletop20
     spec, uniform, proj = _uniform_parts(problem, steps=50)
@@ -239,7 +239,7 @@ def test_trajdiff_solve_and_table3_run_one_path(tabletop20):
 
 def test_a_rank_rule_solves_the_best_scored_of_more_candidates(tabletop20):
     """rank: draw 6, refine, solve the 2 lowest t_f + penalty * V (by hand from the same draw and refinement)."""
-    from trajdiff.online import OnlineRanking, draw_candidates, rank_candidates, refine, run_instance
+    from trajdiff.online.instance import OnlineRanking, draw_candidates, rank_candidates, refine, run_instance
 
     problem, _, p = tabletop20
     spec, uniform, proj = _uniform_parts(problem, steps=5)
@@ -258,8 +258,8 @@ def test_a_rank_rule_solves_the_best_scored_of_more_candidates(tabletop20):
 
 
 def test_rank_rules_are_checked_and_reach_the_arm(tabletop20):
-    from trajdiff.config import ParamsError, render_profile, validate
-    from trajdiff.time_to_solution import prepare_arms
+    from trajdiff.evaluation.time_to_solution import prepare_arms
+    from trajdiff.infra.config import ParamsError, render_profile, validate
 
     raw = render_profile("default")
     raw["time_to_solution"]["tabletop"]["rank"] = {"uniform": {"draw": 3, "solve": 2, "penalty": 1.0}}
@@ -279,8 +279,8 @@ def test_rank_rules_are_checked_and_reach_the_arm(tabletop20):
 
 
 def test_table3_samples_with_its_own_sampler_and_refuses_guided_arms_without_ddpm(tabletop20):
-    from trajdiff.config import ParamsError, render_profile, validate
-    from trajdiff.time_to_solution import prepare_arms
+    from trajdiff.evaluation.time_to_solution import prepare_arms
+    from trajdiff.infra.config import ParamsError, render_profile, validate
 
     raw = render_profile("default")
     raw["time_to_solution"]["tabletop"].update(sampler="dpmpp2m", steps=7, arms=["uniform", "uniform_proj"])

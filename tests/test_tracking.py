@@ -9,8 +9,8 @@ import warnings
 import pytest
 from mlflow.tracking import MlflowClient
 
-from trajdiff import tracking
-from trajdiff.tracking import EXPERIMENT, HTTP_DEFAULTS, TrackingError, stage_run
+from trajdiff.infra import tracking
+from trajdiff.infra.tracking import EXPERIMENT, HTTP_DEFAULTS, TrackingError, stage_run
 
 
 def test_unreachable_server_fails_within_30_s_naming_the_uri(monkeypatch):
@@ -82,11 +82,11 @@ def test_registry_round_trip_gives_the_samples_of_the_pt_file(project, tmp_path)
     import pandas as pd
     import torch
 
-    from trajdiff.config import SamplingParams
-    from trajdiff.models import load_trained
+    from trajdiff.infra.config import SamplingParams
+    from trajdiff.infra.tracking import download_registered_weights, register_model
+    from trajdiff.modeling.models import load_trained
+    from trajdiff.modeling.sampler import model_samples
     from trajdiff.problems import get_problem
-    from trajdiff.sampler import model_samples
-    from trajdiff.tracking import download_registered_weights, register_model
 
     model_file = project["dir"] / "models/tabletop/constrained-0.pt"
     problem = get_problem("tabletop")

@@ -13,7 +13,7 @@ from trajdiff.diffusion.checkpoint import (
 )
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.digests import sources_sha256, tree_sha256
+from trajdiff.infra.digests import sources_sha256, tree_sha256
 
 D, DY, K = 6, 2, 20
 

@@ -7,11 +7,11 @@ import pytest
 import torch
 import yaml
 
-from trajdiff.config import load_params, render_profile
-from trajdiff.generate import normalisation_from
-from trajdiff.io import write_json
+from trajdiff.dataset.generate import normalisation_from
+from trajdiff.infra.config import load_params, render_profile
+from trajdiff.infra.io import write_json
+from trajdiff.modeling.training import TrainJob, train_models
 from trajdiff.problems import get_problem
-from trajdiff.training import TrainJob, train_models
 
 
 def _workspace(root, small_data):
@@ -57,7 +57,7 @@ def test_a_finished_model_is_written_again_from_its_checkpoint_without_training(
     model = root / "models/tabletop/vanilla-0.pt"
     before = model.read_bytes()
     model.unlink()  # what DVC does to a stage's outputs before it reruns the stage
-    with caplog.at_level(logging.INFO, logger="trajdiff.training"):
+    with caplog.at_level(logging.INFO, logger="trajdiff.modeling.training"):
         again = _train(root, 1, monkeypatch)
     assert "tabletop/vanilla-0: its finished checkpoint matches params, data and code: reused" in caplog.text
     after = model.read_bytes()
@@ -86,9 +86,9 @@ def test_the_model_file_holds_what_sampling_needs_and_loads_into_the_network_it_
     small_data, tmp_path, monkeypatch
 ):
     """No optimizer state (it stays in the checkpoint); load_trained (meta device + assign) = the plain load."""
-    from trajdiff.config import ModelParams
-    from trajdiff.io import write_torch
-    from trajdiff.models import IncompatibleModelError, build_model, load_trained
+    from trajdiff.infra.config import ModelParams
+    from trajdiff.infra.io import write_torch
+    from trajdiff.modeling.models import IncompatibleModelError, build_model, load_trained
 
     root = _workspace(tmp_path / "ws", small_data)
     _train(root, 1, monkeypatch)
@@ -119,8 +119,8 @@ def test_a_constrained_model_writes_its_diagnostics_and_the_same_weights_without
     import numpy as np
     import pandas as pd
 
-    from trajdiff import training
     from trajdiff.diffusion.diagnostics import diag_columns
+    from trajdiff.modeling import training
 
     out = {}
     for every in (2, 0):

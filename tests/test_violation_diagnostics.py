@@ -20,8 +20,8 @@ from trajdiff.diffusion.diagnostics import (
 )
 from trajdiff.diffusion.losses import HybridLoss
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData, Trainer
-from trajdiff.training import write_diagnostics
+from trajdiff.diffusion.trainer import TrainData, Trainer
+from trajdiff.modeling.training import write_diagnostics
 
 
 def test_buckets_by_hand():

@@ -8,13 +8,13 @@ from conftest import train_params
 
 from trajdiff import arms
 from trajdiff.arms import Arm, register_arm
-from trajdiff.config import ParamsError, X0TermParams, render_profile, validate
 from trajdiff.diffusion.denoiser import ResMLP
 from trajdiff.diffusion.diagnostics import gradient_norms
 from trajdiff.diffusion.losses import HybridLoss, ViolationTermOptions, hybrid_loss
 from trajdiff.diffusion.schedule import DDPMSchedule
-from trajdiff.diffusion.train import TrainData, Trainer
+from trajdiff.diffusion.trainer import TrainData, Trainer
 from trajdiff.diffusion.x0_term import X0TermOptions, x0_weight
+from trajdiff.infra.config import ParamsError, X0TermParams, render_profile, validate
 
 K, B, D, DY = 3, 12, 2, 1
 SEED, P = 5, 0.25

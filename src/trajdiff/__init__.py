@@ -14,3 +14,24 @@ import gc
 if gc.get_threshold()[0] < 50_000:
     gc.set_threshold(50_000, *gc.get_threshold()[1:])
 atexit.register(gc.freeze)
+
+
+def lazy_api(package: str, api: dict[str, str]):
+    """A package's module-level __getattr__ (PEP 562) that imports a public name's module on first use.
+
+    A subpackage's __init__ names its public API this way without importing every module up front, so that a stage
+    importing one module pays for that module's dependencies only (torch, CasADi, MLflow are imported where used).
+
+    Args:
+        package: the package's __name__.  api: public name -> the submodule (relative to the package) defining it.
+    Returns:
+        __getattr__(name) for the package's namespace.
+    """
+    import importlib
+
+    def __getattr__(name: str):
+        if name not in api:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        return getattr(importlib.import_module(f"{package}.{api[name]}"), name)
+
+    return __getattr__

@@ -214,7 +214,7 @@ register_arm(
         near_best=0.01,
     )
 )
-# Sampling-time constraint handling (terminal projection, trajdiff.projection) on each of the three: a 2 x 2
+# Sampling-time constraint handling (terminal projection, trajdiff.online.projection) on each of the three: a 2 x 2
 # design (training-time term x sampling-time method) plus the "optimiser alone" baseline uniform_proj.
 register_arm(
     Arm(

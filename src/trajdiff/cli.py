@@ -11,7 +11,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import PROFILES, PROJECTION_PRECISIONS, SAMPLERS, ParamsError, write_profile
+from trajdiff.infra.config import PROFILES, PROJECTION_PRECISIONS, SAMPLERS, ParamsError, write_profile
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def _model_width(path: Path) -> int:
     """The denoiser width of a train-stage model file (its config), 0 when it cannot be read here (the load that
     follows names the problem)."""
     try:
-        from .diffusion.checkpoint import load_checkpoint
+        from trajdiff.diffusion.checkpoint import load_checkpoint
 
         return int(load_checkpoint(path, mmap=True)["config"]["model"]["mlp_width"])
     except Exception:
@@ -110,7 +110,7 @@ class Recipe:
 
 def _params_for(path: str | None):
     """The params whose val-chosen recipe is the default: --params, else ./params.yaml, else the default profile."""
-    from .config import load_params, render_profile, validate
+    from trajdiff.infra.config import load_params, render_profile, validate
 
     if path:
         return load_params(path)
@@ -124,8 +124,8 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
     A problem params do not configure gets the command's plain defaults (16 candidates, 1 process, DDPM, w = 4,
     no projection, IPOPT's defaults).
     """
-    from .arms import ARMS
-    from .time_to_solution import arm_recipe
+    from trajdiff.arms import ARMS
+    from trajdiff.evaluation.time_to_solution import arm_recipe
 
     name = problem.name
     if name not in params.problems:
@@ -154,7 +154,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
 def _model_variant(path: Path) -> str:
     """The arm a train-stage model file was trained as (its config's variant; "constrained" when unreadable)."""
     try:
-        from .diffusion.checkpoint import load_checkpoint
+        from trajdiff.diffusion.checkpoint import load_checkpoint
 
         return str(load_checkpoint(path, mmap=True)["config"].get("variant") or "constrained")
     except Exception:
@@ -163,7 +163,7 @@ def _model_variant(path: Path) -> str:
 
 def _resolve_model(args) -> Path | None:
     """--model as a local file (downloaded for an MLflow URI), None for uniform guesses; raises FileNotFoundError."""
-    from .tracking import download_model, download_registered_weights
+    from trajdiff.infra.tracking import download_model, download_registered_weights
 
     if not args.model or args.model == UNIFORM:
         return None
@@ -186,10 +186,10 @@ def _fill(args, recipe: Recipe) -> None:
 
 
 def _solve(args) -> int:
-    from .online import make_params, plot_result
+    from trajdiff.online.instance import make_params, plot_result
 
     try:
-        from .problems import get_problem
+        from trajdiff.problems import get_problem
 
         problem = get_problem(args.problem, implementation=args.implementation)
         p = make_params(problem, goal=args.goal, obstacles=args.obstacle or [])
@@ -197,7 +197,7 @@ def _solve(args) -> int:
     except (ValueError, ParamsError) as err:
         logger.error("%s", err)
         return 2
-    from .tracking import TrackingError
+    from trajdiff.infra.tracking import TrackingError
 
     try:
         model = _resolve_model(args)
@@ -236,9 +236,9 @@ def _run(args, problem, p, params, model: Path | None, recipe: Recipe):
     """Load the model and start the solver processes (before the clock), then solve_online: Table 3's path."""
     import time
 
-    from .online import LoadedModel, solve_online
-    from .solver_pool import SolverPool
-    from .warmstart import menu_specs
+    from trajdiff.evaluation.warmstart import menu_specs
+    from trajdiff.online.instance import LoadedModel, solve_online
+    from trajdiff.solving.pool import SolverPool
 
     t0 = time.perf_counter()
     loaded = LoadedModel.load(model, problem) if model is not None else None
@@ -343,7 +343,7 @@ def main(argv=None) -> int:
     pr = sub.add_parser("profile", help="render a profile into params.yaml")
     pr.add_argument("name", choices=PROFILES)
     args = ap.parse_args(argv)
-    from .logs import setup_logging
+    from trajdiff.infra.logs import setup_logging
 
     setup_logging()
     if args.cmd == "profile":

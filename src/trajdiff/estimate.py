@@ -19,19 +19,19 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .arms import get_arm, present, root
-from .config import Params, load_params
-from .diffusion.losses import HybridLoss
-from .diffusion.precision import AutocastModel, resolve_precision
-from .diffusion.schedule import DDPMSchedule
-from .generate import random_starts, split_instances
-from .machine import cpu_info, isa_level
-from .models import build_model
-from .problems import get_problem
-from .sampler import sampling_precision
-from .solve import SolverSpec
-from .time_to_solution import arm_recipe
-from .training import train_workers
+from trajdiff.arms import get_arm, present, root
+from trajdiff.dataset.generate import random_starts, split_instances
+from trajdiff.diffusion.losses import HybridLoss
+from trajdiff.diffusion.precision import AutocastModel, resolve_precision
+from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.evaluation.time_to_solution import arm_recipe
+from trajdiff.infra.config import Params, load_params
+from trajdiff.infra.machine import cpu_info, isa_level
+from trajdiff.modeling.models import build_model
+from trajdiff.modeling.sampler import sampling_precision
+from trajdiff.modeling.training import train_workers
+from trajdiff.problems import get_problem
+from trajdiff.solving.parallel import SolverSpec
 
 # A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and opens its first MLflow
 # run (the store's schema check, the experiment and parent look-ups): about half its start-up again.
@@ -157,12 +157,12 @@ def startup_s() -> float:
         with open("/proc/uptime") as f:
             age = float(f.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
-        code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.tracking, trajdiff.runtime"
+        code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.infra.tracking, trajdiff.infra.runtime"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
         return time.perf_counter() - t0
     t0 = time.perf_counter()
-    import mlflow  # noqa: F401 - every stage imports it (trajdiff.tracking)
+    import mlflow  # noqa: F401 - every stage imports it (trajdiff.infra.tracking)
 
     return age + time.perf_counter() - t0
 

@@ -1,11 +1,11 @@
 """Diffusion-model core: cosine DDPM schedule, denoisers, the constraint-aligned hybrid loss, sampling, training."""
 
-from .checkpoint import load_checkpoint, save_checkpoint
-from .denoiser import EMA, ResMLP, UNet1D, build_denoiser, count_parameters
-from .losses import HybridLoss, cfg_combine, hybrid_loss
-from .sampling import guided_output, sample
-from .schedule import DDPMSchedule, cosine_beta_schedule
-from .train import TrainData, Trainer, validation_losses
+from trajdiff.diffusion.checkpoint import load_checkpoint, save_checkpoint
+from trajdiff.diffusion.denoiser import EMA, ResMLP, UNet1D, build_denoiser, count_parameters
+from trajdiff.diffusion.losses import HybridLoss, cfg_combine, hybrid_loss
+from trajdiff.diffusion.sampling import guided_output, sample
+from trajdiff.diffusion.schedule import DDPMSchedule, cosine_beta_schedule
+from trajdiff.diffusion.trainer import TrainData, Trainer, validation_losses
 
 __all__ = [
     "DDPMSchedule",

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import torch
 
-from ..digests import file_sha256, sources_sha256, tensors_sha256
-from ..io import InputError, write_torch
+from trajdiff.infra.digests import file_sha256, sources_sha256, tensors_sha256
+from trajdiff.infra.io import InputError, write_torch
 
 PACKAGE = Path(__file__).resolve().parents[1]  # src/trajdiff
 # the sources a trained model depends on (package-relative)
-TRAINING_CODE = ("diffusion", "models.py", "problems", "training.py")
+TRAINING_CODE = ("diffusion", "modeling/models.py", "problems", "modeling/training.py")
 KEY_PARTS = ("params", "data", "curve", "code")  # the parts of a resume key, in the order a warning names them
 
 

@@ -5,13 +5,15 @@ from dataclasses import dataclass, fields
 import torch
 import torch.nn.functional as F
 
-from .schedule import _check_prediction, clip_box
-from .x0_term import X0TermOptions, x0_term_rows
+from trajdiff.diffusion.schedule import check_prediction, clip_box
+from trajdiff.diffusion.x0_term import X0TermOptions, x0_term_rows
 
 MU_MODES = ("curve", "per_sample")
 
 
-def _randn(shape, generator, device):
+def randn(shape, generator, device):
+    """Standard normal draws from `generator` (on its device, so a CPU generator gives the same draws anywhere),
+    moved to `device`."""
     return torch.randn(shape, generator=generator, device=generator.device).to(device)
 
 
@@ -164,7 +166,7 @@ def diffusion_pass(model, schedule, x0, y, *, generator, prediction, p_uncond) -
     """
     (B, D), dev = x0.shape, x0.device
     t = torch.randint(0, schedule.n_steps, (B,), generator=generator, device=generator.device).to(dev)
-    noise = _randn((B, D), generator, dev)
+    noise = randn((B, D), generator, dev)
     drop = (torch.rand(B, generator=generator, device=generator.device) < p_uncond).to(dev)
     x_t = schedule.q_sample(x0, t, noise)
     out = model(x_t, t, y, drop)
@@ -205,8 +207,8 @@ def _loss_rows(fp: ForwardPass, lam: float) -> dict:
 def _term_draws(x0, generator, opts):
     """The violation term's draws, after diffusion_pass's: z [B, D], then mu-draws [B, M, D] (per_sample) or None."""
     (B, D), dev = x0.shape, x0.device
-    z = _randn((B, D), generator, dev)
-    return z, (_randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None)
+    z = randn((B, D), generator, dev)
+    return z, (randn((B, opts.mu_draws, D), generator, dev) if opts.mu_mode == "per_sample" else None)
 
 
 def _violation_term_rows(model, schedule, fp: ForwardPass, generator, **term_fns) -> dict | None:
@@ -288,7 +290,7 @@ def hybrid_loss(
         floor_frac (fraction of kept rows where the floor binds), zeros when vanilla; x0_ratio_mean, the x0 term's
         mean w V(x^0) / s when it is beside the paper's (its lam times it is in loss, not in rows), else zero.
     """
-    _check_prediction(prediction)
+    check_prediction(prediction)
     opts = _term_options(options, term)
     if violation_fn is not None and opts.needs_curve:
         mu_curve = _checked_curve(mu_curve, schedule.n_steps, x0)
@@ -337,7 +339,7 @@ class HybridLoss:
         options=None,
         **term,
     ):
-        _check_prediction(prediction)
+        check_prediction(prediction)
         if (term or options is not None) and violation_fn is None:
             raise ValueError(f"violation-term options {sorted(term) or options} given without a violation_fn")
         opts = _term_options(options, term)

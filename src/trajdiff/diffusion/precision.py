@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from ..machine import cpu_info, isa_level, machine_key
+from trajdiff.infra.machine import cpu_info, isa_level, machine_key
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 REQUESTABLE = ("auto", *PRECISIONS)  # what params may say: auto is resolved by resolve_precision

@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..config import SAMPLERS, keyword_group, no_other_keywords
-from .guidance import ViolationGuidance
-from .losses import _randn, cfg_combine
-from .precision import AutocastModel
-from .schedule import _check_prediction, clip_box
+from trajdiff.diffusion.guidance import ViolationGuidance
+from trajdiff.diffusion.losses import cfg_combine, randn
+from trajdiff.diffusion.precision import AutocastModel
+from trajdiff.diffusion.schedule import check_prediction, clip_box
+from trajdiff.infra.config import SAMPLERS, keyword_group, no_other_keywords
 
 
 def guided_output(model, x, t, y, *, guidance, rescale=0.0):
@@ -120,7 +120,7 @@ def sample(
     no_other_keywords(keywords, "sample")
     _check_options(opts, schedule.n_steps, guide, branch)
     chain = _Chain(AutocastModel(model, opts.precision, y.device), schedule, y, opts, clip, guide)
-    x = _randn((y.shape[0], x_dim), generator, y.device)
+    x = randn((y.shape[0], x_dim), generator, y.device)
     if opts.sampler == "ddim":
         return chain.ddim(x, progress)
     if opts.sampler == "dpmpp2m":
@@ -130,7 +130,7 @@ def sample(
 
 
 def _check_options(opts: SampleOptions, K: int, guide, branch) -> None:
-    _check_prediction(opts.prediction)
+    check_prediction(opts.prediction)
     if opts.sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {opts.sampler!r}; expected one of {SAMPLERS}")
     if guide is not None and guide.active and opts.sampler != "ddpm":
@@ -180,7 +180,7 @@ class _Chain:
         B, dev, K = self.y.shape[0], self.y.device, self.schedule.n_steps
         x_guided, branch_s, tail_s = None, 0.0, 0.0
         for step in _progress(reversed(range(K)), progress, K):
-            noise = _randn((B, x.shape[1]), generator, dev) if step > 0 else None
+            noise = randn((B, x.shape[1]), generator, dev) if step > 0 else None
             guided = self.guide is not None and self.guide.applies(step)
             if branch and guided:
                 t0 = time.perf_counter()

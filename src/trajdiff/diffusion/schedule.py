@@ -32,7 +32,8 @@ def clip_box(x, clip=None):
     return torch.clamp(x, lo, hi)
 
 
-def _check_prediction(prediction):
+def check_prediction(prediction):
+    """Raise ValueError unless `prediction` is one of PREDICTIONS."""
     if prediction not in PREDICTIONS:
         raise ValueError(f"unknown prediction {prediction!r}; expected one of {PREDICTIONS}")
 
@@ -103,7 +104,7 @@ class DDPMSchedule:
         Returns:
             [B, D] target.
         """
-        _check_prediction(prediction)
+        check_prediction(prediction)
         if prediction == "eps":
             return noise
         return self._at(self.sqrt_alpha_bars, t, x0) * noise - self._at(self.sqrt_one_minus_alpha_bars, t, x0) * x0
@@ -116,7 +117,7 @@ class DDPMSchedule:
         Returns:
             [B, D] x0_hat (not clipped).
         """
-        _check_prediction(prediction)
+        check_prediction(prediction)
         if prediction == "eps":
             return (
                 self._at(self.sqrt_recip_alpha_bars, t, x_t) * x_t
@@ -132,7 +133,7 @@ class DDPMSchedule:
         Returns:
             [B, D] eps_hat.
         """
-        _check_prediction(prediction)
+        check_prediction(prediction)
         if prediction == "eps":
             return model_out
         return (

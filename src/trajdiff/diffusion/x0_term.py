@@ -4,7 +4,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from .schedule import clip_box
+from trajdiff.diffusion.schedule import clip_box
 
 X0_WEIGHTS = ("alpha_bar", "snr", "none")
 X0_SCALES = ("mu_gt0", "one")

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING
 
-from .base import FEASIBLE_TOL, Normaliser, Problem, SolveResult
+from trajdiff.problems.base import FEASIBLE_TOL, Normaliser, Problem
+from trajdiff.problems.nlp import SolveResult
+
+if TYPE_CHECKING:
+    from trajdiff.infra.config import Params
 
 PROBLEMS: dict[str, type[Problem]] = {}
 
@@ -58,8 +63,18 @@ def get_problem(name: str, *, implementation: str | None = None, **kwargs) -> Pr
     return problem_class(name, implementation)(**kwargs)
 
 
+def problem_from(params: Params, name: str) -> Problem:
+    """The named problem with the options of params.problem.<name> (its implementation imported if named there)."""
+    if name not in params.problems:
+        raise SystemExit(f"problem {name!r} is not in params.problems {list(params.problems)}")
+    try:
+        return get_problem(name, **params.problem[name].model_dump())
+    except ValueError as err:
+        raise SystemExit(f"problem {name!r}: {err}") from None
+
+
 # The built-in benchmarks register themselves on import.
-from . import tabletop, twocar  # noqa: E402,F401
+from trajdiff.problems import tabletop, twocar  # noqa: E402,F401
 
 __all__ = [
     "FEASIBLE_TOL",
@@ -70,5 +85,6 @@ __all__ = [
     "get_problem",
     "import_problem",
     "problem_class",
+    "problem_from",
     "register_problem",
 ]

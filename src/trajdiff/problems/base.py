@@ -109,21 +109,6 @@ class Normaliser:
         return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in keys})
 
 
-@dataclass
-class SolveResult:
-    """What one NLP solve returns: x in the stored order, and how the solve went."""
-
-    x: np.ndarray
-    objective: float
-    status: str
-    success: bool
-    iterations: int
-    cpu_s: float
-    wall_s: float
-    tie_break: str = ""  # the data-only second phase's IPOPT status, "failed: <status>" if it kept phase 1; "" if none
-    fallback: bool = False  # the menu's solver failed and IPOPT defaults solved from the same guess (FallbackSolver)
-
-
 class Problem(abc.ABC):
     """A parametric trajectory optimisation problem P_y (paper Eq. 1).
 
@@ -269,7 +254,7 @@ class Problem(abc.ABC):
 
     def build_solver(self, *, method: str = "ipopt", options: dict | None = None, tie_break: str = "none"):
         """A parametric solver (nlp.ParametricSolver) with .solve(p, x0) -> SolveResult."""
-        from .nlp import ParametricSolver
+        from trajdiff.problems.nlp import ParametricSolver
 
         return ParametricSolver(
             self.lifted_nlp(), method=method, options=options, tie_break=tie_break, n_channels=self.n_channels

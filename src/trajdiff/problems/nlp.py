@@ -9,8 +9,6 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 
-from .base import SolveResult
-
 IPOPT_DEFAULTS = {
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
@@ -33,6 +31,21 @@ SQP_DEFAULTS = {
 METHODS = ("ipopt", "sqpmethod")
 # Second, data-only phase that picks one optimum per homotopy class (issue #10): t_f fixed at the phase-1 optimum.
 TIE_BREAKS = ("none", "effort", "smooth")
+
+
+@dataclass
+class SolveResult:
+    """What one NLP solve returns: x in the stored order, and how the solve went."""
+
+    x: np.ndarray
+    objective: float
+    status: str
+    success: bool
+    iterations: int
+    cpu_s: float
+    wall_s: float
+    tie_break: str = ""  # the data-only second phase's IPOPT status, "failed: <status>" if it kept phase 1; "" if none
+    fallback: bool = False  # the menu's solver failed and IPOPT defaults solved from the same guess (FallbackSolver)
 
 
 def tie_break_objective(w: ca.SX, *, x_dim: int, n_channels: int, kind: str) -> ca.SX:

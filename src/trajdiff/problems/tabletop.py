@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import torch
 
-from . import register_problem
-from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
-from .nlp import LiftedNLP, hinge
+from trajdiff.problems import register_problem
+from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from trajdiff.problems.nlp import LiftedNLP, hinge
 
 START = np.array([5.0, 5.0])
 CORNERS = np.array([[1.0, 1.0], [1.0, 9.0], [9.0, 1.0], [9.0, 9.0]])

@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import torch
 
-from . import register_problem
-from .base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
-from .nlp import LiftedNLP, hinge
+from trajdiff.problems import register_problem
+from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from trajdiff.problems.nlp import LiftedNLP, hinge
 
 # Car c starts at rest with heading 0 at STARTS[c] and must reach GOALS[c] [C].
 STARTS = np.array([[0.0, 10.0], [10.0, 10.0]])

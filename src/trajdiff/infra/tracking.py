@@ -1,0 +1,461 @@
+"""MLflow tracking: the only module that imports mlflow. One parent run per pipeline, one child per stage."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import socket
+import threading
+import time
+import warnings
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from trajdiff.infra.config import PROJECT_ROOT
+from trajdiff.infra.digests import input_digest
+from trajdiff.infra.machine import machine_tags
+from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, pipeline_id
+
+logger = logging.getLogger(__name__)
+
+EXPERIMENT = os.environ.get("TRAJDIFF_MLFLOW_EXPERIMENT", "trajdiff")
+_BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch call
+
+
+def tracking_uri(root: Path | None = None) -> str:
+    """MLFLOW_TRACKING_URI if set, else an absolute sqlite store at the project root."""
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(root or PROJECT_ROOT).resolve() / 'mlflow.db'}"
+
+
+# An unreachable tracking server must fail a stage in seconds, not after MLflow's default ~4 minutes of
+# retries: few retries, short back-off and timeout (the user's own settings win).
+HTTP_DEFAULTS = {
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_JITTER": "0",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "6",
+}
+
+
+class TrackingError(RuntimeError):
+    """The MLflow store cannot be used; the message names the URI and what to do."""
+
+
+class StageRun:
+    """Handle on one stage's MLflow run: metrics, series, artifacts."""
+
+    def __init__(self, client, run_id: str):
+        self.client, self.run_id = client, run_id
+
+    def log_metrics(self, metrics: dict, step: int | None = None) -> None:
+        """Log every finite number of a (nested) metrics dict."""
+        from mlflow.entities import Metric
+
+        ts = int(time.time() * 1000)
+        items = [
+            Metric(k, float(v), ts, step or 0)
+            for k, v in flatten(metrics).items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ]
+        for i in range(0, len(items), _BATCH):
+            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
+
+    def log_series(self, rows: list[dict], step_key: str = "step") -> None:
+        """Log a list of {'step': s, name: value, ...} rows as metric histories, in batches."""
+        from mlflow.entities import Metric
+
+        ts = int(time.time() * 1000)
+        items = [
+            Metric(k, float(v), ts, int(r[step_key]))
+            for r in rows
+            for k, v in r.items()
+            if k != step_key and isinstance(v, (int, float)) and math.isfinite(v)
+        ]
+        for i in range(0, len(items), _BATCH):
+            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        path = Path(path)
+        if path.is_dir():
+            self.client.log_artifacts(self.run_id, str(path), artifact_path)
+        elif path.exists():
+            self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def set_tags(self, tags: dict) -> None:
+        for k, v in tags.items():
+            self.client.set_tag(self.run_id, k, str(v))
+
+    def log_inputs(self, paths: Iterable, *, context: str) -> list[dict]:
+        """Record input files or directories as MLflow dataset inputs (metadata only: path and digest).
+
+        The digest is the DVC md5 of the path from dvc.lock when current, else its sha256 (first 32 hex
+        characters; MLflow allows 36, the full hash is the input tag `sha256`). Missing paths are skipped.
+        Args:
+            paths: paths relative to the project root.  context: the mlflow.data.context tag (the stage).
+        Returns:
+            digests.input_digest() of each path logged.
+        """
+        from mlflow.data.dataset_source_registry import resolve_dataset_source
+        from mlflow.data.meta_dataset import MetaDataset
+        from mlflow.entities import DatasetInput, InputTag
+        from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+        found, inputs = [], []
+        for path in map(Path, paths):
+            if not path.exists():
+                continue
+            d = input_digest(path)
+            with warnings.catch_warnings():  # local paths match two equivalent source kinds: MLflow warns
+                warnings.simplefilter("ignore")
+                source = resolve_dataset_source(str(path.resolve()))
+            dataset = MetaDataset(source, name=d["path"], digest=d["digest"])._to_mlflow_entity()
+            extra = {k: str(d[k]) for k in ("kind", "sha256", "size", "nfiles") if k in d}
+            tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)] + [InputTag(f"digest_{k}", v) for k, v in extra.items()]
+            inputs.append(DatasetInput(dataset, tags=tags))
+            found.append(d)
+        if inputs:
+            self.client.log_inputs(self.run_id, datasets=inputs)
+        return found
+
+
+def _client():
+    for key, value in HTTP_DEFAULTS.items():
+        os.environ.setdefault(key, value)
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=tracking_uri())
+
+
+def _local_path(uri: str) -> Path | None:
+    """The directory of a file: URI or plain path; None for remote stores (s3:, http:, ...)."""
+    if uri.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        return Path(unquote(urlparse(uri).path))
+    return None if "://" in uri else Path(uri)
+
+
+def artifact_root() -> str:
+    """Where the project's own store keeps artifacts: <project>/mlruns."""
+    return (PROJECT_ROOT.resolve() / "mlruns").as_uri()
+
+
+def _relocate_store(old_root: Path) -> bool:
+    """Point the project's own mlflow.db, moved or copied with the project, at this project's mlruns.
+
+    The store keeps absolute artifact locations (experiment, runs, model versions): every text value that starts
+    with the old <project>/mlruns (as a path or a file: URI) is rewritten to start with this project's, so the
+    artifacts that moved with the project are found and new ones land here, not in the old (or the original)
+    project. Returns False (nothing changed) when the store is not the project's own sqlite file.
+    """
+    import sqlite3
+
+    db = PROJECT_ROOT.resolve() / "mlflow.db"
+    if tracking_uri() != f"sqlite:///{db}" or not db.exists():
+        return False
+    new_root = PROJECT_ROOT.resolve() / "mlruns"
+    pairs = [(old_root.as_uri(), new_root.as_uri()), (str(old_root), str(new_root))]
+    with contextlib.closing(sqlite3.connect(db, timeout=30)) as con, con:
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        for table in tables:
+            cols = [r[1] for r in con.execute(f'PRAGMA table_info("{table}")') if "CHAR" in r[2] or "TEXT" in r[2]]
+            for col, (old, new) in ((c, pair) for c in cols for pair in pairs):
+                con.execute(
+                    f'UPDATE "{table}" SET "{col}" = ? || substr("{col}", ?) WHERE substr("{col}", 1, ?) = ? '
+                    f'AND (length("{col}") = ? OR substr("{col}", ?, 1) = "/")',
+                    (new, len(old) + 1, len(old), old, len(old), len(old) + 1),
+                )
+    logger.warning("mlflow.db came from %s: its artifact locations now point to %s", old_root.parent, new_root)
+    return True
+
+
+def _experiment_id(client) -> str:
+    uri = tracking_uri()
+    try:
+        exp = client.get_experiment_by_name(EXPERIMENT)
+    except Exception as err:
+        raise TrackingError(
+            f"MLflow tracking store {uri} is unreachable ({type(err).__name__}); check "
+            f"MLFLOW_TRACKING_URI (unset it to use the project's sqlite store)"
+        ) from None
+    own_store = not os.environ.get("MLFLOW_TRACKING_URI")
+    if exp is None:
+        try:
+            return client.create_experiment(EXPERIMENT, artifact_location=artifact_root() if own_store else None)
+        except Exception:  # created concurrently by another stage
+            return client.get_experiment_by_name(EXPERIMENT).experiment_id
+    where = _local_path(exp.artifact_location)
+    if own_store and where is not None and not where.resolve().is_relative_to(PROJECT_ROOT.resolve()):
+        if where.name == "mlruns" and _relocate_store(where):  # the project's own store, moved or copied with it
+            return client.get_experiment_by_name(EXPERIMENT).experiment_id
+        raise TrackingError(
+            f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
+            f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
+            f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside"
+        )
+    return exp.experiment_id
+
+
+def _start_system_metrics(run_id: str):
+    """MLflow's system-metrics sampler on the run (what start_run(log_system_metrics=True) starts), or None.
+
+    Off without psutil, with MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING=false, or on any error: it never fails a stage.
+    """
+    if os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "").strip().lower() in ("false", "0", "no"):
+        return None
+    try:
+        import psutil  # noqa: F401  (MLflow's sampler needs it)
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+        logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)  # no start/stop chatter per stage
+        monitor = SystemMetricsMonitor(run_id, tracking_uri=tracking_uri())
+        monitor.start()
+        return monitor
+    except Exception as err:
+        logger.debug("system metrics logging off: %s", err)
+        return None
+
+
+def _stop_system_metrics(monitor, timeout_s: float = 10.0) -> None:
+    """Stop the sampler and flush its metrics, waiting at most timeout_s (a stuck store cannot hang a stage)."""
+    if monitor is None:
+        return
+
+    def finish():
+        try:
+            monitor.finish()
+        except Exception as err:
+            logger.debug("system metrics: %s", err)
+
+    stopper = threading.Thread(target=finish, daemon=True, name="stop-system-metrics")
+    stopper.start()
+    stopper.join(timeout_s)
+    if stopper.is_alive():
+        logger.warning("system metrics: the sampler did not stop within %.0f s; left behind", timeout_s)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def fail_stale_runs(client, exp_id: str, tags: dict, new_run: str) -> list[str]:
+    """Mark FAILED the RUNNING runs of the same stage (stage, problem, variant, seed) whose process is gone.
+
+    A SIGKILLed stage cannot end its run; the next execution of that stage finds it. Only runs started on
+    this host by a process that no longer exists are touched, so a concurrent run elsewhere is left alone.
+    Returns:
+        the run ids marked FAILED.
+    """
+    keys = ("stage", "problem", "variant", "seed")
+    filt = " and ".join([f"tags.{k} = '{tags[k]}'" for k in keys] + ["attributes.status = 'RUNNING'"])
+    stale = []
+    for r in client.search_runs([exp_id], filter_string=filt, max_results=100):
+        t = r.data.tags
+        if r.info.run_id == new_run or t.get("host") != socket.gethostname() or not t.get("pid", "").isdigit():
+            continue
+        if not _pid_alive(int(t["pid"])):
+            client.set_tag(r.info.run_id, "stale_marked_by", new_run)
+            client.set_terminated(r.info.run_id, "FAILED")
+            stale.append(r.info.run_id)
+    return stale
+
+
+def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
+    found = client.search_runs(
+        [exp_id], filter_string=f"tags.pipeline_id = '{pid}' and tags.kind = 'pipeline'", max_results=1
+    )
+    if found:
+        return found[0].info.run_id
+    tags = {
+        "pipeline_id": pid,
+        "kind": "pipeline",
+        "profile": profile,
+        "git_commit": git_commit(),
+        "mlflow.source.git.commit": git_commit(),
+        "mlflow.runName": f"pipeline {pid}",
+    }
+    if os.environ.get("DVC_EXP_NAME"):
+        tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
+    return client.create_run(exp_id, tags=tags).info.run_id
+
+
+def _stage_tags(stage: str, *, problem: str, variant: str, seed, profile: str, pipeline: str) -> dict[str, str]:
+    """A stage run's own tags: what ran, from which commit, where (host, pid, the machine), in which pipeline."""
+    commit = git_commit()
+    tags = {
+        "stage": stage,
+        "problem": problem,
+        "variant": variant,
+        "seed": str(seed),
+        "git_commit": commit,
+        "mlflow.source.git.commit": commit,
+        "git_dirty": git_dirty(),
+        "profile": profile,
+        "pipeline_id": pipeline,
+        "kind": "stage",
+        "host": socket.gethostname(),
+        "pid": str(os.getpid()),
+        **machine_tags(),  # CPU model, ISA level, torch / MKL / oneDNN versions: timings and low bits depend on them
+    }
+    if os.environ.get("DVC_EXP_NAME"):
+        tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
+    return tags
+
+
+def _log_params(client, run_id: str, params: dict) -> None:
+    """The stage's params, flattened (a.b.c), in batches of 90 (values cut at MLflow's 6,000 characters)."""
+    from mlflow.entities import Param
+
+    flat = [Param(k, str(v)[:6000]) for k, v in flatten(params).items()]
+    for i in range(0, len(flat), 90):
+        client.log_batch(run_id, params=flat[i : i + 90])
+
+
+@contextlib.contextmanager
+def stage_run(
+    stage: str,
+    *,
+    profile: str,
+    params: dict,
+    problem: str = "",
+    variant: str = "",
+    seed: int | str = "",
+    name: str | None = None,
+    inputs: Iterable = (),
+) -> Iterator[StageRun]:
+    """A child run for one stage execution under the pipeline's parent run.
+
+    Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
+    pipeline id, host and pid, the machine (machine.machine_tags) and the DVC experiment name when DVC sets one.
+    The run ends FAILED if the body raises; earlier runs of the same stage left RUNNING by a killed process are
+    marked FAILED. `inputs` (the stage's data deps, paths relative to the project root) are logged as dataset
+    inputs (StageRun.log_inputs); system metrics (system/...) are sampled while the run is open when psutil is
+    installed.
+    Raises:
+        TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
+    """
+    client = _client()
+    try:
+        exp_id = _experiment_id(client)
+    except TrackingError as err:
+        raise SystemExit(f"mlflow: {err}") from None
+    pid = pipeline_id()
+    parent = _parent_run(client, exp_id, pid, profile)
+    run_name = name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")
+    tags = _stage_tags(stage, problem=problem, variant=variant, seed=seed, profile=profile, pipeline=pid)
+    tags.update({"mlflow.parentRunId": parent, "mlflow.runName": run_name})
+    run_id = client.create_run(exp_id, tags=tags).info.run_id
+    fail_stale_runs(client, exp_id, tags, run_id)
+    _log_params(client, run_id, params)
+    run, monitor = StageRun(client, run_id), _start_system_metrics(run_id)
+    try:
+        try:
+            run.log_inputs(inputs, context=stage)
+            yield run
+        finally:
+            _stop_system_metrics(monitor)
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        client.set_terminated(parent, "FAILED")
+        raise
+    client.set_terminated(run_id, "FINISHED")
+    # The parent ends with its latest stage (and reopens in effect when the next one logs under it).
+    client.set_terminated(parent, "FINISHED")
+
+
+def download_model(uri: str, dst: Path) -> Path:
+    """A model file from an MLflow artifact URI (runs:/<run_id>/model/<file>.pt) into dst.
+
+    Raises:
+        TrackingError: the URI cannot be downloaded (no such run or file, or the store is unreachable).
+    """
+    return _download(uri, dst)
+
+
+def _download(uri: str, dst: Path) -> Path:
+    """mlflow.artifacts.download_artifacts of `uri` into dst; TrackingError naming the URI and store if it fails."""
+    import mlflow.artifacts
+
+    try:
+        return Path(
+            mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(dst), tracking_uri=tracking_uri())
+        )
+    except Exception as err:  # MlflowException (no such run, model or alias) or the store's own errors
+        why = (str(err).splitlines() or [type(err).__name__])[0]
+        raise TrackingError(f"cannot download {uri} from {tracking_uri()}: {why}") from None
+
+
+# ---- models in the MLflow Model Registry ------------------------------------------------------
+PYFUNC_ARTIFACT = "weights"  # the train stage's .pt file inside the logged MLflow model
+# the wrapper MLflow logs as "models from code" (a file path: this module never imports the modeling step)
+PYFUNC_CODE = Path(__file__).resolve().parents[1] / "modeling" / "pyfunc_sampler.py"
+
+
+def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, example_p, tags: dict) -> dict:
+    """Log a train-stage model file as an MLflow pyfunc model in `run` and register it as `name`@`alias`.
+
+    The .pt file stays the source of truth (DVC versions it); the registered model wraps a copy with the
+    network, schedule, normaliser and sampler, so mlflow.pyfunc.load_model("models:/<name>@<alias>").predict(p)
+    returns candidate solutions. Loading a pyfunc model unpickles its wrapper (code): use it for models you
+    trust; `trajdiff solve --model models:/...` only takes the weights-only .pt file out of it.
+
+    Args:
+        example_p: [k, P] physical parameters of a few instances (the input example and signature).
+    Returns:
+        {"name", "version", "alias", "model_uri", "run_id"}.
+    """
+    import mlflow
+    import numpy as np
+    import pandas as pd
+    from mlflow.models import ModelSignature
+    from mlflow.types import ColSpec, ParamSchema, ParamSpec, Schema
+
+    example = pd.DataFrame(np.asarray(example_p, float), columns=[f"p{i}" for i in range(np.shape(example_p)[1])])
+    mlflow.set_tracking_uri(tracking_uri())
+    with mlflow.start_run(run_id=run.run_id):
+        signature = ModelSignature(  # declared, not inferred: inference warns about the int columns on every call
+            inputs=Schema([ColSpec("double", c) for c in example.columns]),
+            outputs=Schema([ColSpec("long", "row"), ColSpec("long", "sample_idx"), ColSpec("double", "x0")]),
+            params=ParamSchema(
+                [ParamSpec("n_samples", "long", 10), ParamSpec("seed", "long", 0), ParamSpec("guidance", "double", 4.0)]
+            ),
+        )
+        info = mlflow.pyfunc.log_model(
+            name="pyfunc",
+            python_model=str(PYFUNC_CODE),  # models from code: no pickle
+            artifacts={PYFUNC_ARTIFACT: str(model_file)},
+            signature=signature,
+            input_example=example,
+            pip_requirements=["trajdiff"],
+            registered_model_name=name,
+            await_registration_for=0,
+        )
+    client = run.client
+    version = info.registered_model_version
+    client.set_registered_model_alias(name, alias, version)
+    for k, v in tags.items():
+        client.set_model_version_tag(name, version, k, str(v))
+    return {
+        "name": name,
+        "version": int(version),
+        "alias": alias,
+        "model_uri": f"models:/{name}@{alias}",
+        "run_id": run.run_id,
+    }
+
+
+def download_registered_weights(uri: str, dst: Path) -> Path:
+    """The weights-only .pt file of a registered model (models:/<name>@<alias> or models:/<name>/<version>)."""
+    local = _download(uri, dst)
+    found = sorted((local / "artifacts").glob("*.pt"))
+    if not found:
+        raise TrackingError(f"{uri} holds no .pt weights under artifacts/ (not a trajdiff model)")
+    return found[0]
