@@ -206,7 +206,7 @@ def variant_term(params, variant: str, args):
 
 
 def diag_summary(rows: list[dict]) -> dict:
-    """Per bucket, the means over the last quarter of the diagnostic rows (report_diagnostics.tail_means): V/mu_GT,
+    """Per bucket, the means over the last quarter of the diagnostic rows (report.term_diagnostics.tail_means): V/mu_GT,
     mu_GT, g_vio / g_diff."""
     keys = ["g_ratio"] + [f"{s}_{b}" for b in bucket_labels() for s in ("ratio", "mu", "g_ratio")]
     m = {k: (None if v != v else round(v, 4)) for k, v in tail_means(rows, keys).items()}

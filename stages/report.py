@@ -63,7 +63,7 @@ def problem_report(params, name: str, figdir: Path) -> dict:
     figs[f"{label}: trajectory samples (seed {seed}, 3 test set-ups)"] = samples_figure(
         problem, shown, p_by_id, figdir / f"{name}_samples.png", seed=seed
     )
-    for arm, what in ((REFINED_PRIMARY[0], "projected"), (guided("constrained").name, "guided")):
+    for arm, what in ((REFINED_PRIMARY[0], "projected"), (guided(PRIMARY[0]).name, "guided")):
         both = [a for a in (ARMS[arm].base, arm) if a in present(params.variants)]
         if len(both) == 2:
             figs[f"{label}: raw vs {what} samples of the constrained model (seed {seed})"] = samples_figure(

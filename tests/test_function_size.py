@@ -1,4 +1,4 @@
-"""Functions a reader can hold in their head: at most a few in src/ over 60 lines or 12 parameters."""
+"""Functions a reader can hold in their head: none in src/ over 60 lines or 12 parameters."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src"
 MAX_LINES = 60  # the def line to the last line, docstring included
 MAX_PARAMS = 12  # positional and keyword parameters, self / cls not counted (*args, **kwargs not counted)
-MAX_LONG = 5  # functions allowed over either limit (each one reads better whole, or is on its way out)
+MAX_LONG = 0  # functions allowed over either limit
 
 
 def long_functions(root: Path = SRC) -> list[tuple[str, str, int, int]]:
@@ -26,7 +26,7 @@ def long_functions(root: Path = SRC) -> list[tuple[str, str, int, int]]:
     return out
 
 
-def test_at_most_five_functions_over_60_lines_or_12_parameters():
+def test_no_function_over_60_lines_or_12_parameters():
     long = long_functions()
     listing = "\n".join(f"  {f} {name}: {n} lines, {k} parameters" for f, name, n, k in long)
     assert len(long) <= MAX_LONG, f"{len(long)} functions over {MAX_LINES} lines or {MAX_PARAMS} parameters:\n{listing}"

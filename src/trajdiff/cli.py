@@ -124,7 +124,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
     A problem params do not configure gets the command's plain defaults (16 candidates, 1 process, DDPM, w = 4,
     no projection, IPOPT's defaults).
     """
-    from trajdiff.arms import ARMS
+    from trajdiff.arms import ARMS, PRIMARY, refined
     from trajdiff.evaluation.time_to_solution import arm_recipe
 
     name = problem.name
@@ -133,7 +133,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
     tts = params.time_to_solution.get(name)
     project = (tts.project if tts else True) if project is None else project
     arm = f"{variant}_proj" if project and f"{variant}_proj" in ARMS else variant
-    arm = arm if arm in ARMS else ("constrained_proj" if project else "constrained")
+    arm = arm if arm in ARMS else (refined(PRIMARY[0]).name if project else PRIMARY[0])  # the paper's method
     sampling, projection = arm_recipe(params, name, arm)  # a raw arm's projection has steps 0, the params' lr
     wp = params.warmstart.get(name)
     return Recipe(
@@ -152,13 +152,16 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
 
 
 def _model_variant(path: Path) -> str:
-    """The arm a train-stage model file was trained as (its config's variant; "constrained" when unreadable)."""
+    """The arm a train-stage model file was trained as (its config's variant; the paper's method, arms.PRIMARY[0],
+    when unreadable)."""
+    from trajdiff.arms import PRIMARY
+
     try:
         from trajdiff.diffusion.checkpoint import load_checkpoint
 
-        return str(load_checkpoint(path, mmap=True)["config"].get("variant") or "constrained")
+        return str(load_checkpoint(path, mmap=True)["config"].get("variant") or PRIMARY[0])
     except Exception:
-        return "constrained"
+        return PRIMARY[0]
 
 
 def _resolve_model(args) -> Path | None:
@@ -276,10 +279,8 @@ def _run(args, problem, p, params, model: Path | None, recipe: Recipe):
         )
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="trajdiff", description=__doc__)
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("solve", help="sample candidates from a model and warm-start the solver from them")
+def _instance_options(s: argparse.ArgumentParser) -> None:
+    """`trajdiff solve`'s instance and model: the problem, its parameters, the model, the params of the recipe."""
     s.add_argument("--problem", required=True, help="a registered problem (built in: tabletop, twocar)")
     s.add_argument("--implementation", metavar="MODULE:CLASS", help="the Problem class of a problem of your own")
     s.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), help="tabletop goal corner")
@@ -303,6 +304,10 @@ def main(argv=None) -> int:
         "default profile); the recipe is Table 3's arm: the model's variant (or uniform), + _proj where "
         "time_to_solution.<problem>.project",
     )
+
+
+def _recipe_options(s: argparse.ArgumentParser) -> None:
+    """`trajdiff solve`'s recipe: candidates, sampler, solver, projection and guidance (unset: the params' own)."""
     s.add_argument("--samples", type=_positive_int, help="candidates to sample and solve (>= 1; recipe: its k)")
     s.add_argument(
         "--workers", type=_positive_int, help="solver processes (1 = in this process; recipe: solver.workers)"
@@ -339,10 +344,23 @@ def main(argv=None) -> int:
     s.add_argument(
         "--guide-max-move", type=_positive_float, default=0.05, help="guidance move bound per component and step"
     )
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line: `trajdiff solve ...` and `trajdiff profile <name>`."""
+    ap = argparse.ArgumentParser(prog="trajdiff", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("solve", help="sample candidates from a model and warm-start the solver from them")
+    _instance_options(s)
+    _recipe_options(s)
     s.add_argument("--png", default="solve.png", help="where to draw the solutions ('' for none)")
     pr = sub.add_parser("profile", help="render a profile into params.yaml")
     pr.add_argument("name", choices=PROFILES)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     from trajdiff.infra.logs import setup_logging
 
     setup_logging()

@@ -36,8 +36,6 @@ from trajdiff.solving.parallel import SolverSpec
 # A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and opens its first MLflow
 # run (the store's schema check, the experiment and parent look-ups): about half its start-up again.
 STAGE_START_FACTOR = 1.5
-# Kept solutions per start (dedupe and the t_f filter), a prior until generate has run (metrics/generate/*.json).
-KEPT_PER_START = {"tabletop": 0.64, "twocar": 0.93}
 WARM_SOLVE_FRACTION = 0.35  # a solve from a model's or a projected start against one from a uniform guess
 
 
@@ -56,20 +54,21 @@ class Calibration:
     """Measured unit costs of one problem, in seconds."""
 
     solve_s: float
-    train_step_s: dict[str, float] = field(default_factory=dict)  # vanilla / constrained, at the train precision
+    train_step_s: dict[str, float] = field(default_factory=dict)  # per trained arm, at the train precision
     forward_per_row_s: float = 0.0  # one denoiser pass, per row, at the sampling batch and precision
     forward_call_s: float = 0.0  # one denoiser pass of one row: the per-step cost a small batch still pays
     v_grad_per_row_s: float = 0.0  # V and its gradient, per row (projection, guidance)
     v_grad_call_s: float = 0.0  # the same for one row (with the projection's Adam step, per step)
     v_per_row_s: float = 0.0  # V alone, per row (gt_violation)
     precision: dict[str, str] = field(default_factory=dict)
+    kept_per_start: float = 0.75  # the problem's prior (Problem.kept_per_start)
 
 
 def calibrate(params: Params, name: str, *, threads: int) -> Calibration:
     """Unit costs of problem `name` on this machine (about 2-5 s); the train step on `threads` torch threads (one
     model's), the rest on runtime.threads."""
     problem = get_problem(name, **params.problem[name].model_dump())
-    out = Calibration(solve_s=_solve_s(params, problem))
+    out = Calibration(solve_s=_solve_s(params, problem), kept_per_start=problem.kept_per_start)
     model = build_model(problem, params.model)
     norm = problem.normaliser(problem.tf_filter / 2)
     torch.set_num_threads(threads)
@@ -90,7 +89,7 @@ def _solve_s(params: Params, problem) -> float:
 
 
 def _time_train_steps(params: Params, problem, model, norm, out: Calibration, *, threads: int) -> None:
-    """out.train_step_s[vanilla / constrained]: an Adam step at the train batch and (resolved) precision."""
+    """out.train_step_s[variant]: an Adam step of each variant's loss at the train batch and (resolved) precision."""
     name, schedule = problem.name, DDPMSchedule(n_steps=params.model.diffusion_steps)
     tp, bs = params.train.for_problem(name), params.train.batch_size
     gen = torch.Generator().manual_seed(0)
@@ -115,10 +114,10 @@ def _time_train_steps(params: Params, problem, model, norm, out: Calibration, *,
             loss(net, x, y, generator=gen)["loss"].backward()
             opt.step()
 
-        arm = "constrained" if term is not None else "vanilla"
-        choice = resolve_precision(tp.precision, "cpu", step=step, key=f"estimate|train|{name}|{arm}|b{bs}|t{threads}")
+        key = f"estimate|train|{name}|{variant}|b{bs}|t{threads}"
+        choice = resolve_precision(tp.precision, "cpu", step=step, key=key)
         net.precision = out.precision["train"] = choice.precision
-        out.train_step_s[arm] = _median_time(step, repeats=2)
+        out.train_step_s[variant] = _median_time(step, repeats=2)
 
 
 def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> None:
@@ -189,7 +188,7 @@ def stage_estimates(
             est[stage] = fixed + 2 * start_s  # the report (matplotlib and its figures), stages of other problems
             continue
         n_solves = (g.n_train + g.n_val) * g.starts + g.n_test * g.test_starts
-        n_sol = g.n_train * g.starts * KEPT_PER_START.get(name, 0.75)
+        n_sol = g.n_train * g.starts * c.kept_per_start
         workers = params.solver.workers
         if kind == "generate":
             secs = start_s + n_solves * c.solve_s / workers
@@ -199,7 +198,7 @@ def stage_estimates(
         elif kind == "train":
             tp = params.train.for_problem(name)
             steps = tp.epochs * max(1, int(n_sol // tp.batch_size))
-            per_model = [c.train_step_s["constrained" if params.loss_term(v) else "vanilla"] for v in params.variants]
+            per_model = [c.train_step_s[v] for v in params.variants]
             rt = params.runtime
             at_once = train_workers(rt.train_workers, max(1, rt.threads // rt.train_workers), cpu_info()["cores"])
             secs = 1.1 * steps * sum(per_model) * len(params.seeds) / at_once + (start_s if at_once > 1 else 0.0)
@@ -208,7 +207,7 @@ def stage_estimates(
             secs = _sample_s(params, name, c, uniform=kind == "sample_uniform", stage=stage)
         elif kind == "warmstart":
             w = params.warmstart[name]
-            arms = w.arms or ["constrained", "vanilla", "uniform", "constrained_proj", "vanilla_proj", "uniform_proj"]
+            arms = [a for a in present(params.variants) if w.arms is None or a in w.arms]  # the stage's arms
             per = sum(1.0 if a == "uniform" else WARM_SOLVE_FRACTION for a in arms)
             secs = start_s + w.n_problems * w.n_samples * len(params.seeds) * per * c.solve_s / workers
         elif kind == "time_to_solution":

@@ -302,15 +302,22 @@ def hybrid_loss(
         result["rows"] = _loss_rows(fp, opts.lam if violation_fn is not None else 0.0)
     if violation_fn is not None:
         term_fns = dict(violation_fn=violation_fn, mu_curve=mu_curve, opts=opts, prediction=prediction, clip=clip)
-        term_rows = x0_term_rows if isinstance(opts, X0TermOptions) else _violation_term_rows
-        kept = term_rows(model, schedule, fp, generator, **term_fns)
-        if kept is not None:  # no kept (selected) row: the term is zero, result unchanged
-            _record_term(result, kept, opts, rows=rows, dtype=fp.x0.dtype)
-        if isinstance(opts, ViolationTermOptions) and opts.x0 is not None:  # both terms: the x0 one draws nothing
-            x0_kept = x0_term_rows(model, schedule, fp, generator, **{**term_fns, "opts": opts.x0})
-            result["x0_ratio_mean"] = zero if x0_kept is None else x0_kept["ratio"].mean()
-            result["loss"] = result["loss"] + opts.x0.lam * result["x0_ratio_mean"]
+        _add_terms(result, model, schedule, fp, generator, rows=rows, **term_fns)
     return result
+
+
+def _add_terms(result: dict, model, schedule, fp: ForwardPass, generator, *, rows: bool, **term_fns) -> None:
+    """hybrid_loss's constraint terms added into `result`: the paper's term (or the x0 term alone), then the x0
+    term beside the paper's when opts.x0 is set (it draws nothing, so the paper's draws come first either way)."""
+    opts = term_fns["opts"]
+    term_rows = x0_term_rows if isinstance(opts, X0TermOptions) else _violation_term_rows
+    kept = term_rows(model, schedule, fp, generator, **term_fns)
+    if kept is not None:  # no kept (selected) row: the term is zero, result unchanged
+        _record_term(result, kept, opts, rows=rows, dtype=fp.x0.dtype)
+    if isinstance(opts, ViolationTermOptions) and opts.x0 is not None:  # both terms: the x0 one draws nothing
+        x0_kept = x0_term_rows(model, schedule, fp, generator, **{**term_fns, "opts": opts.x0})
+        result["x0_ratio_mean"] = result["l_diff"].new_zeros(()) if x0_kept is None else x0_kept["ratio"].mean()
+        result["loss"] = result["loss"] + opts.x0.lam * result["x0_ratio_mean"]
 
 
 class HybridLoss:

@@ -122,17 +122,7 @@ def paired_bootstrap(
     base.update(n_seeds_a=int(len(sa)), n_seeds_b=int(len(sb)))
     ones = np.ones((1, len(problems)), dtype=np.int64)
     estimate = float((fa(np.ones((1, len(sa))), ones) - fb(np.ones((1, len(sb))), ones))[0])
-    rng = np.random.default_rng(seed)
-    idx_p = rng.integers(0, len(problems), size=(n_boot, len(problems)))
-    idx_a = rng.integers(0, len(sa), size=(n_boot, len(sa)))
-    idx_b = rng.integers(0, len(sb), size=(n_boot, len(sb)))
-    diffs = []
-    for i in range(0, n_boot, chunk):
-        cp = _counts(idx_p[i : i + chunk], len(problems))
-        ca = _counts(idx_a[i : i + chunk], len(sa)) if resample_seeds else np.ones((len(cp), len(sa)), np.int64)
-        cb = _counts(idx_b[i : i + chunk], len(sb)) if resample_seeds else np.ones((len(cp), len(sb)), np.int64)
-        diffs.append(fa(ca, cp) - fb(cb, cp))
-    d = np.concatenate(diffs)
+    d = _replicate_diffs(fa, fb, (len(problems), len(sa), len(sb)), n_boot, seed, resample_seeds, chunk)
     d = d[np.isfinite(d)]
     lo, hi = np.quantile(d, [0.025, 0.975]) if len(d) else (None, None)
     better = d > 0 if stat == "feasible_permille" else d < 0
@@ -143,6 +133,23 @@ def paired_bootstrap(
         "hi": json_float(hi),
         "p_a_better": json_float(better.mean()) if len(d) else None,
     }
+
+
+def _replicate_diffs(fa, fb, sizes: tuple[int, int, int], n_boot: int, seed: int, resample_seeds: bool, chunk: int):
+    """[n_boot] replicates of stat(a) - stat(b): the problem and seed draws, all made up front from one Generator
+    (problems, then a's seeds, then b's), evaluated `chunk` replicates at a time. sizes: (problems, seeds a, b)."""
+    n_p, n_a, n_b = sizes
+    rng = np.random.default_rng(seed)
+    idx_p = rng.integers(0, n_p, size=(n_boot, n_p))
+    idx_a = rng.integers(0, n_a, size=(n_boot, n_a))
+    idx_b = rng.integers(0, n_b, size=(n_boot, n_b))
+    diffs = []
+    for i in range(0, n_boot, chunk):
+        cp = _counts(idx_p[i : i + chunk], n_p)
+        ca = _counts(idx_a[i : i + chunk], n_a) if resample_seeds else np.ones((len(cp), n_a), np.int64)
+        cb = _counts(idx_b[i : i + chunk], n_b) if resample_seeds else np.ones((len(cp), n_b), np.int64)
+        diffs.append(fa(ca, cp) - fb(cb, cp))
+    return np.concatenate(diffs)
 
 
 def seed_pair_wins(

@@ -42,7 +42,7 @@ from trajdiff.infra.schema import (
     X0TermParams,
 )
 
-__all__ = [  # this module's API and the sections (config_sections), importable from here
+__all__ = [  # this module's API and the sections (schema), importable from here
     "PROFILES",
     "PROJECT_ROOT",
     "ParamsError",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -42,7 +43,7 @@ def model_samples(
         x [n_problems * n_samples, D] physical (problem-major order) and the sampling
         wall time per sample (batch time / batch size, summed over batches).
     """
-    args = (problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress)
+    args = (problem, _Net(model, schedule, norm, prediction), p, n_samples, cfg, generator, device, progress)
     (x,), wall, _ = _batches(*args, guide=guide, branch=False)
     return x, wall / max(len(x), 1)
 
@@ -71,17 +72,25 @@ def model_sample_pair(
         guidance's extra time per sample: the guided chain's last guide["last_steps"] steps (network passes and V
         gradients) less the unguided chain's same steps, both timed in this pass.
     """
-    args = (problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress)
+    args = (problem, _Net(model, schedule, norm, prediction), p, n_samples, cfg, generator, device, progress)
     (x, x_guided), wall, (branch_s, tail_s) = _batches(*args, guide=guide, branch=True)
     n = max(len(x), 1)
     return x, x_guided, (wall - branch_s) / n, (branch_s - tail_s) / n
 
 
-def _batches(
-    problem, model, schedule, norm, p, n_samples, prediction, cfg, generator, device, progress, *, guide, branch
-):
+class _Net(NamedTuple):
+    """A trained denoiser with what sampling it needs: its schedule, normaliser and prediction target."""
+
+    model: torch.nn.Module
+    schedule: object
+    norm: Normaliser
+    prediction: str
+
+
+def _batches(problem, net: _Net, p, n_samples, cfg, generator, device, progress, *, guide, branch):
     """model_samples and model_sample_pair: (the outputs, physical [M, D] each), total wall s, and the s of the
     guided chain's steps and of the unguided chain's over the same steps."""
+    model, schedule, norm, prediction = net
     y = torch.as_tensor(norm.y_to_unit(problem.condition_features(p)), dtype=torch.float32)
     y = y.repeat_interleave(n_samples, 0).to(device)
     clip = norm.unit_bounds(y)  # the physical box in normalised space ([-1, 1] for the box normaliser)

@@ -176,6 +176,13 @@ def solve_online(
     finally:
         if own:
             pool.close()
+    return _online_result(problem, p, run, t0=t0, dedupe_tol=dedupe_tol, projection=projection,
+                          guide=_model_guide(model_path, sampling.guide))  # fmt: skip
+
+
+def _online_result(problem: Problem, p, run: InstanceRun, *, t0: float, dedupe_tol: float, projection, guide):
+    """solve_online's OnlineResult of one run_instance: its distinct optima, times from t0 (now: the total),
+    the projection's settings and cost when it ran, and the candidates' feasibility before any solve."""
     found = [(when, r) for when, _, r in run.found]
     optima, first = distinct_optima(problem, p, found, dedupe_tol)
     n_conv = sum(1 for _, r in found if r.success)
@@ -185,7 +192,7 @@ def solve_online(
     if run.projection is not None:
         result.project_steps, result.project_lr = projection.steps, projection.lr
         result.project_s = run.ready_s - run.sample_s
-    _before_solve(result, problem, p, run.projection, _model_guide(model_path, sampling.guide))
+    _before_solve(result, problem, p, run.projection, guide)
     return result
 
 

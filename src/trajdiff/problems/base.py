@@ -129,6 +129,9 @@ class Problem(abc.ABC):
     tf_guess: tuple[float, float]
     has_goal: bool = False  # p carries a goal the user gives (`trajdiff solve --goal X Y`)
     draws_candidates: bool = True  # plot() can draw many trajectories legibly on one instance
+    # Solutions kept per random start (dedupe and the t_f filter): python -m trajdiff.estimate's prior of the
+    # training set's size (generate's metrics measure it: metrics/generate/<problem>.json).
+    kept_per_start: float = 0.75
     # The paper's reported numbers (Tables 1 and 2), {method: {stat: value}}, printed beside ours; {} if none.
     paper_table1: dict = {}
     paper_table2: dict = {}

@@ -32,6 +32,7 @@ class Tabletop(Problem):
     tf_nlp_bounds = (1.0, 10.0)
     tf_filter = 5.4
     tf_guess = (4.0, 5.4)
+    kept_per_start = 0.64
     # The paper's Table 1 (raw-sample violation V; feasible ratio in per mille) and Table 2 (seconds to a local
     # optimum, SNOPT warm start; success rate not reported), spec §7.
     paper_table1 = {

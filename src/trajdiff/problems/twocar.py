@@ -35,6 +35,7 @@ class TwoCar(Problem):
     tf_nlp_bounds = (1.0, 20.0)
     tf_filter = 12.0
     tf_guess = (7.0, 12.0)
+    kept_per_start = 0.93
     # The paper's Tables 1 and 2 (see Tabletop), spec §7.
     paper_table1 = {
         "constrained": {"mean": 2.72, "std": 20.30, "q25": 0.54, "feasible_permille": 0.4},

@@ -1,4 +1,4 @@
-"""The report's text: paper-vs-ours Tables 1-2, the claims section (report_claims), val numbers."""
+"""The report's text: paper-vs-ours Tables 1-2, the claims section (claims), val numbers."""
 
 from __future__ import annotations
 

@@ -115,7 +115,7 @@ def _projection(summary: dict, problems: list[str]) -> list[str]:
 def _table3(table3: dict, problems: list[str]) -> list[str]:
     """Table 3 (time to solution) in one row per arm and a column pair per problem whose stage ran; [] if none.
 
-    table3: {problem: the time_to_solution stage's headline} (report_table3.load_table3)."""
+    table3: {problem: the time_to_solution stage's headline} (report.table3.load_table3)."""
     t3 = {p: table3[p] for p in problems if p in table3}
     if not t3:
         return []
