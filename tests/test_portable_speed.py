@@ -10,6 +10,7 @@ from trajdiff.estimate import Calibration, stage_estimates
 from trajdiff.infra.config import load_params, render_profile
 from trajdiff.infra.machine import cpu_info, isa_level, machine_tags
 from trajdiff.modeling.training import train_workers
+from trajdiff.problems import get_problem
 
 
 @pytest.fixture()
@@ -104,7 +105,8 @@ def test_stage_estimates_by_hand(tmp_path, monkeypatch):
     raw["train"].update(epochs=5, batch_size=4)
     (tmp_path / "params.yaml").write_text(json.dumps(raw))
     params = load_params(tmp_path / "params.yaml")
-    cal = Calibration(solve_s=0.1, train_step_s={"vanilla": 0.01, "constrained": 0.03})
+    kept = get_problem("tabletop").kept_per_start  # the problem's prior of kept solutions per start: 0.64
+    cal = Calibration(solve_s=0.1, train_step_s={"vanilla": 0.01, "constrained": 0.03}, kept_per_start=kept)
     monkeypatch.setattr("trajdiff.estimate.cpu_info", lambda: {"cores": 2})
     stages = ["generate@tabletop", "train@tabletop", "report"]
     est = stage_estimates(params, {"tabletop": cal}, 2.0, stages, dvc_s=3.0)
@@ -113,6 +115,7 @@ def test_stage_estimates_by_hand(tmp_path, monkeypatch):
     assert est["generate@tabletop"] == pytest.approx(fixed + 2.0 + 60 * 0.1 / 2)
     # train: 5 epochs * floor(10 * 3 * 0.64 / 4) = 4 batches; (0.01 + 0.03) s per seed pair, 2 seeds, 2 at once, +10 %;
     # the two workers' start-up; 2 s of MLflow logging per model (4 models)
+    assert kept == 0.64
     assert est["train@tabletop"] == pytest.approx(fixed + 1.1 * 5 * 4 * 0.04 * 2 / 2 + 2.0 + 4 * 2.0)
     assert est["report"] == pytest.approx(fixed + 2 * 2.0)
 
