@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import argparse
 import ast
+import logging
 from collections import Counter
 from pathlib import Path
 
+from trajdiff.infra.logs import setup_logging
+
+logger = logging.getLogger(__name__)
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # src/trajdiff
 # Floors, bottom first. A module may import its own package and any package on a lower floor, nothing else: the data
 # flows problems -> data -> models -> samples -> tables -> report, and no step reaches back up. Packages on one floor
@@ -142,11 +146,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--doc", type=Path, default=PACKAGE_DIR.parents[1] / "docs" / "architecture.md")
     args = parser.parse_args(argv)
+    setup_logging()
     graph = import_graph()
-    for line in rule_breaks(graph) + [" -> ".join(c) + " (circle)" for c in cycles(graph)]:
-        print(line)
-    print(f"{args.doc}: {'rewritten' if rewrite_doc(args.doc, graph) else 'up to date'}")
-    return 0
+    breaks = rule_breaks(graph) + [" -> ".join(c) + " (circle)" for c in cycles(graph)]
+    for line in breaks:
+        logger.error("against the rule: %s", line)
+    logger.info("%s: %s", args.doc, "rewritten" if rewrite_doc(args.doc, graph) else "up to date")
+    return 1 if breaks else 0
 
 
 if __name__ == "__main__":
