@@ -38,5 +38,6 @@ bench: setup
 	$(BIN)/python benchmarks/train_step.py
 
 .PHONY: readme
-readme: setup  ## rewrite the README's headline tables from reports/summary.json
+readme: setup  ## rewrite the README's headline tables from reports/summary.json, its record line from dvc.lock
 	$(BIN)/python -m trajdiff.report.headline --readme README.md
+	$(BIN)/python -m trajdiff.report.record --readme README.md
