@@ -62,13 +62,14 @@ def test_artifacts_of_the_projects_own_store_stay_in_the_project(tmp_path, monke
     project = tmp_path / "copy"
     project.mkdir()
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
-    monkeypatch.setattr(tracking, "PROJECT_ROOT", project)
+    (project / "dvc.yaml").touch()
+    monkeypatch.chdir(project)  # the project a stage works in: its working directory (config.project_root)
     with stage_run("report", profile="smoke", params={}) as run:
         pass
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
     assert client.get_run(run.run_id).info.artifact_uri.startswith((project.resolve() / "mlruns").as_uri())
     shutil.copytree(project, tmp_path / "new")  # a copied project, its store included: it points to its own mlruns
-    monkeypatch.setattr(tracking, "PROJECT_ROOT", tmp_path / "new")
+    monkeypatch.chdir(tmp_path / "new")
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
     tracking._experiment_id(client)
     new_root = ((tmp_path / "new").resolve() / "mlruns").as_uri()

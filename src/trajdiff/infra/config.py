@@ -44,7 +44,8 @@ from trajdiff.infra.schema import (
 
 __all__ = [  # this module's API and the sections (schema), importable from here
     "PROFILES",
-    "PROJECT_ROOT",
+    "PACKAGE_ROOT",
+    "project_root",
     "ParamsError",
     "keyword_group",
     "no_other_keywords",
@@ -80,7 +81,16 @@ __all__ = [  # this module's API and the sections (schema), importable from here
 ]
 
 PROFILES = ("smoke", "default", "paper")
-PROJECT_ROOT = Path(__file__).resolve().parents[3]
+PACKAGE_ROOT = Path(__file__).resolve().parents[3]  # the checkout the library was installed from
+
+
+def project_root(start: Path | None = None) -> Path:
+    """The DVC project this process works in: the nearest directory from `start` (the working directory) up that
+    holds a dvc.yaml, else the library's own checkout. A stage runs in its project's root (DVC's working directory),
+    so a copy of the project uses its own params, profiles and MLflow store even where its interpreter imports the
+    library from the original (an editable install copied with the project's .venv)."""
+    here = Path(start or Path.cwd()).resolve()
+    return next((d for d in (here, *here.parents) if (d / "dvc.yaml").is_file()), PACKAGE_ROOT)
 
 
 class ParamsError(ValueError):
@@ -356,8 +366,9 @@ def _deep_merge(base: dict, override: dict, prefix: str = "") -> dict:
     return out
 
 
-def render_profile(name: str, profiles_dir: Path = PROJECT_ROOT / "profiles") -> dict:
-    """profiles/default.yaml, with profiles/<name>.yaml merged over it (validated)."""
+def render_profile(name: str, profiles_dir: Path | None = None) -> dict:
+    """profiles/default.yaml, with profiles/<name>.yaml merged over it (validated); profiles_dir: the project's."""
+    profiles_dir = profiles_dir or project_root() / "profiles"
     if name not in PROFILES:
         raise ParamsError(f"unknown profile {name!r}; allowed: {list(PROFILES)}")
     raw = yaml.safe_load((profiles_dir / "default.yaml").read_text())
@@ -368,8 +379,9 @@ def render_profile(name: str, profiles_dir: Path = PROJECT_ROOT / "profiles") ->
     return raw
 
 
-def write_profile(name: str, out: Path = PROJECT_ROOT / "params.yaml") -> Path:
-    """Write the rendered profile to params.yaml, which DVC tracks value by value."""
+def write_profile(name: str, out: Path | None = None) -> Path:
+    """Write the rendered profile to the project's params.yaml (or `out`), which DVC tracks value by value."""
+    out = out or project_root() / "params.yaml"
     raw = render_profile(name)
     header = (
         f"# Rendered from profiles/ by `python -m trajdiff.infra.config use {name}`;"

@@ -1,11 +1,29 @@
-"""Run identity without MLflow: the git commit and dirty flag, the pipeline id, flattened params."""
+"""Run identity without MLflow: the git commit and dirty flag, the pipeline id, flattened params, the process age."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 import subprocess
+import time
 from pathlib import Path
+
+_IMPORTED_AT = time.perf_counter()  # the fall-back origin of process_age_s where /proc is absent
+
+
+def process_age_s() -> float:
+    """Wall seconds since this process started (its start-up so far, when called before any work).
+
+    From /proc/self/stat's start time (Linux); elsewhere the seconds since this module was imported, an
+    underestimate by the interpreter's own start.
+    """
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            return max(0.0, float(f.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return time.perf_counter() - _IMPORTED_AT
 
 
 def git_commit(root: Path | None = None) -> str:

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import os
-
-import torch
+from typing import TYPE_CHECKING
 
 from trajdiff.infra.config import Params, ParamsError
 from trajdiff.infra.config import load_params as _load_params
 from trajdiff.infra.io import InputError
 from trajdiff.infra.logs import setup_logging
+
+if TYPE_CHECKING:
+    import torch
 
 
 def load_params(path: str = "params.yaml") -> Params:
@@ -23,10 +25,16 @@ def load_params(path: str = "params.yaml") -> Params:
 def run_stage(main) -> None:
     """Run a stage script's main(): a bad input file stops it with the message only (exit code 1), no traceback.
 
+    The project's MLflow store is checked first (store.check_store), so a copied project's store points at its
+    own artifacts, and one that keeps them elsewhere stops the stage before it writes anything.
+
     Args:
         main: the stage's main function; it raises io.InputError (e.g. DataError) or ParamsError naming the file.
     """
+    from trajdiff.infra.store import check_store
+
     try:
+        check_store()  # a store that is not this project's: one line, before the stage writes anything
         main()
     except (InputError, ParamsError) as err:
         raise SystemExit(str(err)) from None
@@ -40,6 +48,8 @@ def cluster_address() -> str | None:
 
 def set_threads(n: int) -> None:
     """Torch intra-op threads (and OpenMP for child libraries)."""
+    import torch
+
     os.environ.setdefault("OMP_NUM_THREADS", str(n))
     torch.set_num_threads(n)
 
@@ -50,6 +60,8 @@ def device(params: Params | None = None) -> torch.device:
     Raises:
         SystemExit: runtime.device is cuda and no CUDA device is present.
     """
+    import torch
+
     want = params.runtime.device if params is not None else "auto"
     if want == "cuda" and not torch.cuda.is_available():
         raise SystemExit("runtime.device is cuda, but torch sees no CUDA device (use auto or cpu)")

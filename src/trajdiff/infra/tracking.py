@@ -13,20 +13,16 @@ import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from trajdiff.infra.config import PROJECT_ROOT
+from trajdiff.infra.config import project_root
 from trajdiff.infra.digests import input_digest
 from trajdiff.infra.machine import machine_tags
-from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, pipeline_id
+from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, pipeline_id, process_age_s
+from trajdiff.infra.store import EXPERIMENT, artifact_root, local_path, outside_message, relocate_store, tracking_uri
 
 logger = logging.getLogger(__name__)
 
-EXPERIMENT = os.environ.get("TRAJDIFF_MLFLOW_EXPERIMENT", "trajdiff")
+_OPENED: list[str] = []  # the runs stage_run opened in this process: the first one's start-up is the process's
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch call
-
-
-def tracking_uri(root: Path | None = None) -> str:
-    """MLFLOW_TRACKING_URI if set, else an absolute sqlite store at the project root."""
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path(root or PROJECT_ROOT).resolve() / 'mlflow.db'}"
 
 
 # An unreachable tracking server must fail a stage in seconds, not after MLflow's default ~4 minutes of
@@ -128,49 +124,6 @@ def _client():
     return MlflowClient(tracking_uri=tracking_uri())
 
 
-def _local_path(uri: str) -> Path | None:
-    """The directory of a file: URI or plain path; None for remote stores (s3:, http:, ...)."""
-    if uri.startswith("file:"):
-        from urllib.parse import unquote, urlparse
-
-        return Path(unquote(urlparse(uri).path))
-    return None if "://" in uri else Path(uri)
-
-
-def artifact_root() -> str:
-    """Where the project's own store keeps artifacts: <project>/mlruns."""
-    return (PROJECT_ROOT.resolve() / "mlruns").as_uri()
-
-
-def _relocate_store(old_root: Path) -> bool:
-    """Point the project's own mlflow.db, moved or copied with the project, at this project's mlruns.
-
-    The store keeps absolute artifact locations (experiment, runs, model versions): every text value that starts
-    with the old <project>/mlruns (as a path or a file: URI) is rewritten to start with this project's, so the
-    artifacts that moved with the project are found and new ones land here, not in the old (or the original)
-    project. Returns False (nothing changed) when the store is not the project's own sqlite file.
-    """
-    import sqlite3
-
-    db = PROJECT_ROOT.resolve() / "mlflow.db"
-    if tracking_uri() != f"sqlite:///{db}" or not db.exists():
-        return False
-    new_root = PROJECT_ROOT.resolve() / "mlruns"
-    pairs = [(old_root.as_uri(), new_root.as_uri()), (str(old_root), str(new_root))]
-    with contextlib.closing(sqlite3.connect(db, timeout=30)) as con, con:
-        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
-        for table in tables:
-            cols = [r[1] for r in con.execute(f'PRAGMA table_info("{table}")') if "CHAR" in r[2] or "TEXT" in r[2]]
-            for col, (old, new) in ((c, pair) for c in cols for pair in pairs):
-                con.execute(
-                    f'UPDATE "{table}" SET "{col}" = ? || substr("{col}", ?) WHERE substr("{col}", 1, ?) = ? '
-                    f'AND (length("{col}") = ? OR substr("{col}", ?, 1) = "/")',
-                    (new, len(old) + 1, len(old), old, len(old), len(old) + 1),
-                )
-    logger.warning("mlflow.db came from %s: its artifact locations now point to %s", old_root.parent, new_root)
-    return True
-
-
 def _experiment_id(client) -> str:
     uri = tracking_uri()
     try:
@@ -186,15 +139,11 @@ def _experiment_id(client) -> str:
             return client.create_experiment(EXPERIMENT, artifact_location=artifact_root() if own_store else None)
         except Exception:  # created concurrently by another stage
             return client.get_experiment_by_name(EXPERIMENT).experiment_id
-    where = _local_path(exp.artifact_location)
-    if own_store and where is not None and not where.resolve().is_relative_to(PROJECT_ROOT.resolve()):
-        if where.name == "mlruns" and _relocate_store(where):  # the project's own store, moved or copied with it
+    where = local_path(exp.artifact_location)
+    if own_store and where is not None and not where.resolve().is_relative_to(project_root()):
+        if where.name == "mlruns" and relocate_store(where):  # the project's own store, moved or copied with it
             return client.get_experiment_by_name(EXPERIMENT).experiment_id
-        raise TrackingError(
-            f"experiment {EXPERIMENT!r} in {uri} keeps its artifacts at {exp.artifact_location}, "
-            f"outside this project ({PROJECT_ROOT}): was the project copied or moved? Use a new "
-            f"experiment (TRAJDIFF_MLFLOW_EXPERIMENT=<name>) or move mlflow.db aside"
-        )
+        raise TrackingError(outside_message(uri, exp.artifact_location))
     return exp.experiment_id
 
 
@@ -342,7 +291,8 @@ def stage_run(
     Raises:
         TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
     """
-    client = _client()
+    t_enter = time.perf_counter()
+    client = _client()  # the first MLflow import of the process
     try:
         exp_id = _experiment_id(client)
     except TrackingError as err:
@@ -359,7 +309,15 @@ def stage_run(
     try:
         try:
             run.log_inputs(inputs, context=stage)
+            # the process's first run: from process start (imports, params, MLflow); a later one: its own set-up
+            startup_s = process_age_s() if not _OPENED else time.perf_counter() - t_enter
+            _OPENED.append(run_id)
+            t_work = time.perf_counter()
+            logger.info("%s: start-up %.1f s (imports, params, MLflow run), work begins", run_name, startup_s)
             yield run
+            work_s = time.perf_counter() - t_work
+            run.log_metrics({"stage_startup_s": startup_s, "stage_work_s": work_s})
+            logger.info("%s: done: start-up %.1f s, work %.1f s", run_name, startup_s, work_s)
         finally:
             _stop_system_metrics(monitor)
     except BaseException:
