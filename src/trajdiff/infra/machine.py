@@ -7,8 +7,6 @@ import os
 import platform
 import re
 
-import torch
-
 
 def _cpu_model() -> str:
     """The CPU's model name from /proc/cpuinfo (Linux), else platform.processor()."""
@@ -24,6 +22,8 @@ def _cpu_model() -> str:
 
 def _flag(name: str) -> bool:
     """torch.cpu's ISA probe `_is_<name>_supported` (False where this torch has none)."""
+    import torch
+
     probe = getattr(torch.cpu, f"_is_{name}_supported", None)
     return bool(probe()) if probe is not None else False
 
@@ -36,6 +36,8 @@ def cpu_info() -> dict[str, object]:
         {"cpu": model name, "isa": torch's CPU capability (e.g. "AVX2", "AVX512"), "amx": AMX tiles,
         "avx512_bf16": the AVX512-BF16 instructions, "native_bf16": amx or avx512_bf16, "cores": os.cpu_count()}.
     """
+    import torch
+
     amx, avx512_bf16 = _flag("amx_tile"), _flag("avx512_bf16")
     return {
         "cpu": _cpu_model(),
@@ -56,11 +58,15 @@ def isa_level() -> str:
 
 
 def _onednn_version() -> str:
+    import torch
+
     match = re.search(r"MKL-DNN v([\d.]+)", torch.__config__.show())
     return match.group(1) if match else "none"
 
 
 def _mkl_version() -> str:
+    import torch
+
     match = re.search(r"Math Kernel Library Version ([\w.\-]+)", torch.__config__.show())
     return match.group(1) if match else "none"
 
@@ -68,6 +74,8 @@ def _mkl_version() -> str:
 @functools.cache
 def machine_tags() -> dict[str, str]:
     """The machine as string tags: machine.cpu, machine.isa, machine.cores, machine.cuda, torch, mkl, onednn."""
+    import torch
+
     cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
     return {
         "machine.cpu": str(cpu_info()["cpu"]),
