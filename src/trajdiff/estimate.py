@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -27,6 +26,7 @@ from trajdiff.diffusion.schedule import DDPMSchedule
 from trajdiff.evaluation.time_to_solution import arm_recipe
 from trajdiff.infra.config import Params, load_params
 from trajdiff.infra.machine import cpu_info, isa_level
+from trajdiff.infra.runinfo import process_age_s
 from trajdiff.modeling.models import build_model
 from trajdiff.modeling.sampler import sampling_precision
 from trajdiff.modeling.training import train_workers
@@ -151,11 +151,9 @@ def startup_s() -> float:
     """Seconds a stage process takes to start: this process's age (it has imported torch, casadi and the
     library), plus importing MLflow; a subprocess doing the imports where /proc is absent."""
     try:
-        with open("/proc/self/stat") as f:
-            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/uptime") as f:
-            age = float(f.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
+        with open("/proc/self/stat"):
+            age = process_age_s()
+    except OSError:
         code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.infra.tracking, trajdiff.infra.runtime"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
@@ -178,7 +176,7 @@ def stage_estimates(
         {stage: seconds}: dvc_s + STAGE_START_FACTOR x start_s per stage, plus its work, plus start_s more where
         the stage starts worker processes (the solver pools of generate and warmstart, parallel training).
     """
-    fixed = dvc_s + STAGE_START_FACTOR * start_s
+    fixed = stage_startup_s(start_s, dvc_s=dvc_s)
     est = {}
     for stage in stages:
         kind, _, rest = stage.partition("@")
@@ -269,20 +267,32 @@ def pipeline_stages() -> tuple[list[str], float]:
         return [s.addressing for s in repo.index.stages], time.perf_counter() - t0
 
 
-def render(profile: str, est: dict[str, float], precision: dict[str, dict], calibration_s: float) -> str:
-    """What `make run` prints first: the machine, the precision per problem, the estimate per stage kind."""
+def stage_startup_s(start_s: float, *, dvc_s: float = 3.0) -> float:
+    """A stage's start-up as its log splits it (trajdiff.infra.tracking.stage_run: process start to its work):
+    DVC's own per-stage cost and STAGE_START_FACTOR x one process's start-up; the rest of its estimate is work."""
+    return dvc_s + STAGE_START_FACTOR * start_s
+
+
+def render(profile: str, est: dict[str, float], precision: dict[str, dict], calibration_s: float, *, startup_s=0.0):
+    """What `make run` prints first: the machine, the precision per problem, the estimate per stage kind (its
+    start-up and work apart: startup_s per stage, stage_startup_s)."""
     info = cpu_info()
     lines = [f"machine: {info['cpu']}, {info['cores']} cores, {isa_level()} (native bf16: {info['native_bf16']})"]
     if torch.cuda.is_available():
         lines.append("  (a CUDA device is present: the estimate below is calibrated on the CPU)")
     chosen = "; ".join(f"{name}: train {p['train']}, sampling {p['sample']}" for name, p in precision.items())
     lines.append(f"precision {chosen} (auto: bf16 only where native and measured faster)")
-    kinds: dict[str, float] = {}
+    kinds: dict[str, list[float]] = {}
     for stage, secs in est.items():
-        kinds[stage.split("@")[0]] = kinds.get(stage.split("@")[0], 0.0) + secs
+        kind = kinds.setdefault(stage.split("@")[0], [0, 0.0])
+        kind[0], kind[1] = kind[0] + 1, kind[1] + secs
+    kinds["total"] = [len(est), sum(est.values())]
     lines.append(f"estimated wall time, profile {profile} (calibrated in {calibration_s:.0f} s):")
-    lines += [f"  {kind:<16s} {secs / 60:7.1f} min" for kind, secs in kinds.items()]
-    lines.append(f"  {'total':<16s} {sum(est.values()) / 60:7.1f} min")
+    lines.append(f"  {'stage':<16s} {'stages':>6s} {'total':>9s} {'start-up':>9s} {'work':>9s}")
+    for kind, (n, secs) in kinds.items():
+        up = min(secs, n * startup_s)
+        row = " ".join(f"{v / 60:5.1f} min" for v in (secs, up, secs - up))
+        lines.append(f"  {kind:<16s} {n:6d} {row}")
     return "\n".join(lines)
 
 
@@ -299,10 +309,12 @@ def main(argv=None) -> None:
     stages, dvc_s = pipeline_stages()
     est = stage_estimates(params, cal, start, stages, dvc_s=dvc_s)
     precision = {name: c.precision for name, c in cal.items()}
-    print(render(params.profile, est, precision, time.perf_counter() - t0))  # the command's result
+    up = stage_startup_s(start, dvc_s=dvc_s)
+    print(render(params.profile, est, precision, time.perf_counter() - t0, startup_s=up))  # the command's result
     if args.json:
+        record = {"stages": est, "precision": precision, "start_s": start, "dvc_s": dvc_s, "stage_startup_s": up}
         with open(args.json, "w") as f:
-            json.dump({"stages": est, "precision": precision, "start_s": start, "dvc_s": dvc_s}, f, indent=1)
+            json.dump(record, f, indent=1)
 
 
 if __name__ == "__main__":
