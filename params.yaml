@@ -3,7 +3,7 @@ profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]
 seeds: [0, 1, 2]
-runtime: {threads: 2, device: auto, train_workers: 2}
+runtime: {threads: 2, device: auto, train_workers: auto, model_threads: 1}
 problem:
   tabletop:
     n_steps: 80

@@ -4,9 +4,9 @@ profile: default
 problems: [tabletop, twocar]
 variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); baselines uniform, nearest always run
 seeds: [0, 1, 2]
-runtime: {threads: 2, device: auto, train_workers: 2}   # torch threads of every stage; device auto = CUDA when
-                              # present; train_workers: models the train stage trains at once, 1 thread each
-                              # (docs/decisions.md#train-workers)
+runtime: {threads: 2, device: auto, train_workers: auto, model_threads: 1}   # torch threads of every stage;
+                              # device auto = CUDA when present; train_workers: models the train stage trains at
+                              # once (auto: cores // model_threads), model_threads each (docs/decisions.md#train-workers)
 
 problem:                      # the problem definitions (spec §2, §3)
   tabletop: {n_steps: 80, radius_range: [0.3, 1.0]}

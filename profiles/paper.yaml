@@ -4,7 +4,7 @@ generate:
   tabletop: {n_train: 2700, n_val: 100, n_test: 200, starts: 100, test_starts: 20}
   twocar: {n_train: 3000, n_val: 100, n_test: 500, starts: 100, test_starts: 20}
 solver: {workers: 16}
-runtime: {train_workers: 1}      # one model at a time on the GPU
+runtime: {train_workers: 1, model_threads: 2}      # one model at a time on the GPU
 gt_violation: {n_points: 128, n_draws: 100}
 model: {denoiser: unet, prediction: eps, base_width: 128, mults: [4, 4, 8]}
 train: {epochs: 200, batch_size: 512, lr: 8.0e-5, lr_schedule: constant, precision: fp32, per_problem: {twocar: {epochs: 200, precision: fp32}}}   # the authors: constant lr, fp32

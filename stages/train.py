@@ -30,7 +30,7 @@ def main() -> None:
     problem_from(params, args.problem), device(params)  # a bad problem or device stops here, before any worker
     check_inputs(params, args.problem)  # so does a bad data or curve file: before any model is trained or written
     rt = params.runtime
-    threads = max(1, rt.threads // rt.train_workers)  # each model's torch threads: they set its numerics
+    threads = rt.model_threads  # each model's torch threads: they set its numerics
     choice = train_precision(params, args.problem, threads)  # auto: bf16 only where native and measured faster
     logger.info("train %s: precision %s (%s)", args.problem, choice.precision, choice.reason)
     jobs = [TrainJob(args.problem, v, s, threads, choice.precision) for v in params.variants for s in params.seeds]
@@ -62,7 +62,7 @@ def main() -> None:
                 run.log_artifact(paths["diag_plot"])
             run.log_artifact(paths["model"], "model")
 
-    train_models(params, jobs, workers=train_workers(rt.train_workers, threads), on_done=log)
+    train_models(params, jobs, workers=train_workers(rt.train_workers, threads, jobs=len(jobs)), on_done=log)
 
 
 if __name__ == "__main__":

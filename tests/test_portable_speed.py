@@ -87,6 +87,30 @@ def test_models_at_once_never_oversubscribe_the_cores():
     assert train_workers(2, 4, cores=2) == 1
 
 
+def test_auto_train_workers_follow_the_cores_and_the_jobs():
+    assert train_workers("auto", 1, cores=2, jobs=6) == 2  # the default profile on 2 cores
+    assert train_workers("auto", 1, cores=8, jobs=6) == 6  # every model at once on 8
+    assert train_workers("auto", 2, cores=8, jobs=6) == 4
+    assert train_workers("auto", 4, cores=2, jobs=6) == 1
+    assert train_workers(4, 1, cores=8, jobs=2) == 2  # never more than there are models
+
+
+def test_the_estimate_on_more_cores_trains_more_models_at_once(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    raw = render_profile("smoke")
+    raw["problems"], raw["variants"], raw["seeds"] = ["tabletop"], ["vanilla", "constrained"], [0, 1, 2]
+    raw["runtime"].update(train_workers="auto", model_threads=1)
+    (tmp_path / "params.yaml").write_text(json.dumps(raw))
+    params = load_params(tmp_path / "params.yaml")
+    cal = Calibration(solve_s=0.1, train_step_s={"vanilla": 0.01, "constrained": 0.03}, kept_per_start=0.64)
+    two, eight = (
+        stage_estimates(params, {"tabletop": cal}, 2.0, ["train@tabletop"], dvc_s=3.0, cores=n)["train@tabletop"]
+        for n in (2, 8)
+    )
+    fixed = 3.0 + 1.5 * 2.0 + 2.0 + 6 * 2.0  # start-up, the workers' start-up, each model's MLflow run
+    assert (two - fixed) / (eight - fixed) == pytest.approx(3.0)  # 2 models at once against all 6
+
+
 def test_machine_tags_name_the_cpu_and_its_isa():
     tags = machine_tags()
     assert set(tags) >= {"machine.cpu", "machine.isa", "machine.cores", "machine.torch", "machine.onednn"}

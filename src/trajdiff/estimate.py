@@ -165,13 +165,21 @@ def startup_s() -> float:
 
 
 def stage_estimates(
-    params: Params, cal: dict[str, Calibration], start_s: float, stages: list[str], *, dvc_s: float = 3.0
+    params: Params,
+    cal: dict[str, Calibration],
+    start_s: float,
+    stages: list[str],
+    *,
+    dvc_s: float = 3.0,
+    cores: int | None = None,
 ) -> dict:
     """Estimated seconds per stage of `stages` (dvc stage names), from the calibration.
 
     Args:
         start_s: one Python process's start-up with the stages' libraries (startup_s).  dvc_s: DVC's own cost per
-            stage (its start-up and the pipeline's index, as pipeline_stages measures it).
+            stage (its start-up and the pipeline's index, as pipeline_stages measures it).  cores: the machine's
+            (default: this one's), which sets the models trained at once (runtime.train_workers auto); the
+            calibration's unit costs are this machine's.
     Returns:
         {stage: seconds}: dvc_s + STAGE_START_FACTOR x start_s per stage, plus its work, plus start_s more where
         the stage starts worker processes (the solver pools of generate and warmstart, parallel training).
@@ -198,7 +206,8 @@ def stage_estimates(
             steps = tp.epochs * max(1, int(n_sol // tp.batch_size))
             per_model = [c.train_step_s[v] for v in params.variants]
             rt = params.runtime
-            at_once = train_workers(rt.train_workers, max(1, rt.threads // rt.train_workers), cpu_info()["cores"])
+            jobs = len(per_model) * len(params.seeds)
+            at_once = train_workers(rt.train_workers, rt.model_threads, cores or cpu_info()["cores"], jobs=jobs)
             secs = 1.1 * steps * sum(per_model) * len(params.seeds) / at_once + (start_s if at_once > 1 else 0.0)
             secs += len(per_model) * len(params.seeds) * 2.0  # each model's MLflow run, artifacts and plot
         elif kind in ("sample", "sample_uniform"):
@@ -300,14 +309,15 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", default="params.yaml")
     ap.add_argument("--json", help="also write {stage: seconds} here")
+    ap.add_argument("--cores", type=int, help="the run's time on a machine with this many cores (default: this one's)")
     args = ap.parse_args(argv)
     start = startup_s()  # first: the process's age is its start-up
     t0 = time.perf_counter()
     params = load_params(args.params)
-    threads = max(1, params.runtime.threads // params.runtime.train_workers)
+    threads = params.runtime.model_threads
     cal = {name: calibrate(params, name, threads=threads) for name in params.problems}
     stages, dvc_s = pipeline_stages()
-    est = stage_estimates(params, cal, start, stages, dvc_s=dvc_s)
+    est = stage_estimates(params, cal, start, stages, dvc_s=dvc_s, cores=args.cores)
     precision = {name: c.precision for name, c in cal.items()}
     up = stage_startup_s(start, dvc_s=dvc_s)
     print(render(params.profile, est, precision, time.perf_counter() - t0, startup_s=up))  # the command's result

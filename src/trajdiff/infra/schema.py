@@ -206,11 +206,22 @@ class TrainParams(_PerProblem):
 
 class RuntimeParams(StrictSection):
     """Where the work runs: torch threads of every stage, the torch device (auto: CUDA when present), and how many
-    models the train stage trains at once (each in its own process with threads // train_workers threads)."""
+    models the train stage trains at once, each in its own process with model_threads torch threads (they set the
+    model's numerics, so a model's bytes do not depend on how many train beside it, nor on the machine's cores)."""
 
     threads: int = Field(ge=1, le=256)
     device: Literal["auto", "cpu", "cuda"]
-    train_workers: int = Field(default=1, ge=1, le=64, description="models trained at once (processes)")
+    train_workers: int | Literal["auto"] = Field(
+        default="auto", description="models trained at once (processes); auto: the cores // model_threads"
+    )
+    model_threads: int = Field(default=1, ge=1, le=256, description="torch threads of each model of the train stage")
+
+    @field_validator("train_workers")
+    @classmethod
+    def _workers(cls, v):
+        if v != "auto" and not 1 <= v <= 64:
+            raise ValueError(f"train_workers must be auto or 1..64, got {v}")
+        return v
 
 
 class X0TermParams(_PerProblem):

@@ -318,14 +318,16 @@ def write_diagnostics(rows: list[dict], csv: Path, plot: Path, *, title: str, ed
     save_figure(fig, plot)
 
 
-def train_workers(requested: int, threads: int, cores: int | None = None) -> int:
-    """Models trained at once: runtime.train_workers, fewer where workers x threads would exceed the cores (the
-    thread count per model sets its numerics and stays; only how many run at once, which never does, shrinks)."""
+def train_workers(requested: int | str, threads: int, cores: int | None = None, jobs: int | None = None) -> int:
+    """Models trained at once: runtime.train_workers ("auto": as many as the cores hold at `threads` each), fewer
+    where workers x threads would exceed the cores or the `jobs` there are (the thread count per model sets its
+    numerics and stays; only how many run at once, which never does, follows the machine)."""
     cores = cores or os.cpu_count() or 1
-    workers = max(1, min(requested, cores // threads))
-    if workers < requested:
+    fit = max(1, cores // threads)
+    workers = min(fit if requested == "auto" else requested, fit, jobs or fit)
+    if requested != "auto" and workers < requested:
         logger.info("train: %d models at once, not %d: %d cores, %d threads each", workers, requested, cores, threads)
-    return workers
+    return max(1, workers)
 
 
 def _train_in_worker(params, job: TrainJob, queue) -> dict:
