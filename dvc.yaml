@@ -333,6 +333,7 @@ stages:
       - src/trajdiff/report/headline.py    # the headline block of reports/report.md
       - src/trajdiff/report/beyond_paper.py
       - src/trajdiff/report/term_diagnostics.py   # where the constraint term acts, from metrics/train/<problem>/*_diag.csv
+      - src/trajdiff/report/timing.py      # where the time went (the stages' start-up and work, from MLflow)
       - src/trajdiff/diffusion/diagnostics.py
       - src/trajdiff/evaluation/figures.py
       - src/trajdiff/evaluation/paper_tables.py

@@ -10,7 +10,7 @@ from trajdiff.evaluation.paper_tables import candidate_batches, load_samples, ta
 from trajdiff.infra.io import read_json, read_parquet, write_bytes_atomic, write_json
 from trajdiff.infra.machine import machine_tags
 from trajdiff.infra.runtime import load_params, run_stage, setup_logging
-from trajdiff.infra.tracking import stage_run
+from trajdiff.infra.tracking import pipeline_timing, stage_run
 from trajdiff.problems import problem_from
 from trajdiff.report.beyond_paper import markdown_sampling, sampling_claims
 from trajdiff.report.claims import claims, markdown_trained
@@ -18,6 +18,7 @@ from trajdiff.report.document import render_markdown
 from trajdiff.report.headline import with_headline
 from trajdiff.report.table3 import load_table3
 from trajdiff.report.term_diagnostics import diagnostics_section
+from trajdiff.report.timing import timing_section
 
 logger = logging.getLogger(__name__)
 
@@ -198,6 +199,7 @@ def main() -> None:
                 summary[k][name] = r[k]
             figures.update(r["figures"])
         summary["table3"] = load_table3(problems)  # the README's Table 3 (the time_to_solution stages' headlines)
+        summary["timing"] = pipeline_timing()  # this pipeline's stages before the report, beside summary["machine"]
         curves = {
             n: read_parquet(Path("gt") / n / "curve.parquet")
             for n in problems
@@ -231,6 +233,7 @@ def main() -> None:
                 "",
                 *markdown_trained(summary["trained"], problems),
                 *diagnostics,
+                *timing_section(summary["timing"], summary["machine"]),
             ]
         )
         md = render_markdown(

@@ -48,6 +48,10 @@ def test_dvc_repro_runs_every_stage(project):
     assert refined["table2"]["n"] > 0  # the sampling-time arms are warm-started too
     assert refined["table1"]["mean"] <= summary["tabletop"]["constrained"]["table1"]["mean"]  # projection lowers V
     assert set(summary["sampling"]["tabletop"]["claims"]) == set("efg")
+    timing = summary["timing"]  # the stages' start-up and work before the report (tracking.pipeline_timing)
+    assert timing["pipeline"] == "e2e-test" and timing["total_s"] >= timing["work_s"] > 0
+    assert {"generate-tabletop", "train-tabletop-vanilla-0", "evaluate-tabletop-val"} <= set(timing["stages"])
+    assert "## Where the time went" in (proj / "reports/report.md").read_text()
     guided = summary["tabletop"]["constrained_guided"]
     assert summary["sampling"]["tabletop"]["cost"]["constrained_guided"]
     table2 = pd.read_parquet(proj / "tables/test/tabletop/warmstart.parquet")

@@ -365,6 +365,7 @@ def test_evaluate_and_report_stages_end_to_end(tmp_path, monkeypatch):
             "claims",
             "sampling",
             "table3",
+            "timing",
             *problems,
         }
         and summary["profile"] == "smoke"

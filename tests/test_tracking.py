@@ -208,3 +208,41 @@ def test_system_metrics_are_sampled_and_never_block_or_fail_a_stage(monkeypatch)
     client = MlflowClient(tracking_uri=tracking.tracking_uri())
     assert client.get_run(run.run_id).info.status == "FINISHED"
     assert not [k for k in client.get_run(run.run_id).data.metrics if k.startswith("system/")]
+
+
+def test_pipeline_timing_gathers_each_finished_stage_runs_start_up_and_work(monkeypatch):
+    monkeypatch.setenv("TRAJDIFF_PIPELINE_ID", "timing-test")
+    with stage_run("generate", profile="smoke", params={}, problem="tabletop"):
+        time.sleep(0.2)
+    with stage_run("evaluate", profile="smoke", params={}, problem="tabletop") as run:
+        run.set_tags({"split": "val"})
+    with pytest.raises(RuntimeError), stage_run("train", profile="smoke", params={}, problem="tabletop"):
+        raise RuntimeError("a failed stage has no times")
+    timing = tracking.pipeline_timing()
+    assert timing["pipeline"] == "timing-test"
+    assert set(timing["stages"]) == {"generate-tabletop", "evaluate-tabletop-val"}
+    gen = timing["stages"]["generate-tabletop"]
+    assert 0.2 <= gen["work_s"] < 5 and gen["startup_s"] > 0
+    assert timing["work_s"] == pytest.approx(sum(s["work_s"] for s in timing["stages"].values()))
+    assert timing["total_s"] >= gen["work_s"]
+    assert tracking.pipeline_timing("another-pipeline")["stages"] == {}
+
+
+def test_the_report_says_where_the_time_went_per_stage_kind():
+    from trajdiff.report.timing import timing_section
+
+    timing = {
+        "pipeline": "p",
+        "total_s": 600.0,
+        "startup_s": 90.0,
+        "work_s": 480.0,
+        "stages": {
+            "sample-tabletop-vanilla-0-val": {"startup_s": 30.0, "work_s": 60.0},
+            "sample-tabletop-vanilla-0-test": {"startup_s": 30.0, "work_s": 120.0},
+            "train-tabletop": {"startup_s": 30.0, "work_s": 300.0},
+        },
+    }
+    lines = timing_section(timing, {"machine.cpu": "CPU", "machine.isa": "AVX2", "machine.cores": "2"})
+    assert "on CPU (AVX2, 2 cores): 10.0 min" in lines[3] and "start-up (process start" in lines[3]
+    assert lines[-2:] == ["| sample | 2 | 1.0 | 3.0 |", "| train | 1 | 0.5 | 5.0 |"]
+    assert timing_section({"stages": {}}, {}) == []

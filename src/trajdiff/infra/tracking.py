@@ -329,6 +329,31 @@ def stage_run(
     client.set_terminated(parent, "FINISHED")
 
 
+def pipeline_timing(pipeline: str | None = None) -> dict:
+    """The finished stage runs of one pipeline execution (pipeline_id: one `make run`), from the store: each
+    stage's start-up and work (stage_run's metrics) and the wall clock from the first run's start to the last's end.
+
+    Returns:
+        {"pipeline", "total_s", "startup_s", "work_s", "stages": {run name (+ its split): {"startup_s", "work_s"}}}:
+        total_s holds DVC's own time between the stages, which neither part does; {} of stages when none finished.
+    """
+    client = _client()
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    pid = pipeline or pipeline_id()
+    query = f"tags.pipeline_id = '{pid}' and tags.kind = 'stage' and attributes.status = 'FINISHED'"
+    runs = client.search_runs([exp.experiment_id], filter_string=query, max_results=10_000) if exp else []
+    stages = {}
+    for r in sorted(runs, key=lambda r: r.info.start_time):
+        m, tags = r.data.metrics, r.data.tags
+        if "stage_startup_s" in m and "stage_work_s" in m:
+            key = "-".join(filter(None, (tags.get("mlflow.runName", r.info.run_id), tags.get("split"))))
+            stages[key] = {"startup_s": m["stage_startup_s"], "work_s": m["stage_work_s"]}
+    span = [(r.info.start_time, r.info.end_time) for r in runs if r.info.end_time]
+    total = (max(e for _, e in span) - min(s for s, _ in span)) / 1000 if span else 0.0
+    parts = {k: sum(s[k] for s in stages.values()) for k in ("startup_s", "work_s")}
+    return {"pipeline": pid, "total_s": total, **parts, "stages": stages}
+
+
 def download_model(uri: str, dst: Path) -> Path:
     """A model file from an MLflow artifact URI (runs:/<run_id>/model/<file>.pt) into dst.
 
