@@ -211,7 +211,11 @@ def test_system_metrics_are_sampled_and_never_block_or_fail_a_stage(monkeypatch)
 
 
 def test_pipeline_timing_gathers_each_finished_stage_runs_start_up_and_work(monkeypatch):
+    from trajdiff.infra import runinfo
+
     monkeypatch.setenv("TRAJDIFF_PIPELINE_ID", "timing-test")
+    monkeypatch.setattr(tracking, "_LAST_END", [])  # a fresh stage process: no run closed before, no main marked
+    monkeypatch.setattr(runinfo, "_MAIN", [])
     with stage_run("generate", profile="smoke", params={}, problem="tabletop"):
         time.sleep(0.2)
     with stage_run("evaluate", profile="smoke", params={}, problem="tabletop") as run:
@@ -221,8 +225,9 @@ def test_pipeline_timing_gathers_each_finished_stage_runs_start_up_and_work(monk
     timing = tracking.pipeline_timing()
     assert timing["pipeline"] == "timing-test"
     assert set(timing["stages"]) == {"generate-tabletop", "evaluate-tabletop-val"}
-    gen = timing["stages"]["generate-tabletop"]
+    gen, ev = timing["stages"]["generate-tabletop"], timing["stages"]["evaluate-tabletop-val"]
     assert 0.2 <= gen["work_s"] < 5 and gen["startup_s"] > 0
+    assert ev["work_s"] < 0.2 <= gen["work_s"]  # a later run's work counts from the run before it closed
     assert timing["work_s"] == pytest.approx(sum(s["work_s"] for s in timing["stages"].values()))
     assert timing["total_s"] >= gen["work_s"]
     assert tracking.pipeline_timing("another-pipeline")["stages"] == {}

@@ -9,6 +9,17 @@ import time
 from pathlib import Path
 
 _IMPORTED_AT = time.perf_counter()  # the fall-back origin of process_age_s where /proc is absent
+_MAIN: list[tuple[float, float]] = []  # (process age, perf_counter) when the stage's main began: mark_main
+
+
+def mark_main() -> None:
+    """Note that this process's imports are done and its stage's main begins (runtime.run_stage calls it)."""
+    _MAIN[:] = [(process_age_s(), time.perf_counter())]
+
+
+def main_mark() -> tuple[float, float] | None:
+    """(the process's age, perf_counter) when mark_main ran, or None."""
+    return _MAIN[0] if _MAIN else None
 
 
 def process_age_s() -> float:

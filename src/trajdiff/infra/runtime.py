@@ -31,8 +31,10 @@ def run_stage(main) -> None:
     Args:
         main: the stage's main function; it raises io.InputError (e.g. DataError) or ParamsError naming the file.
     """
+    from trajdiff.infra.runinfo import mark_main
     from trajdiff.infra.store import check_store
 
+    mark_main()  # the stage's start-up so far: its imports
     try:
         check_store()  # a store that is not this project's: one line, before the stage writes anything
         main()

@@ -16,12 +16,12 @@ from pathlib import Path
 from trajdiff.infra.config import project_root
 from trajdiff.infra.digests import input_digest
 from trajdiff.infra.machine import machine_tags
-from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, pipeline_id, process_age_s
+from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, main_mark, pipeline_id, process_age_s
 from trajdiff.infra.store import EXPERIMENT, artifact_root, local_path, outside_message, relocate_store, tracking_uri
 
 logger = logging.getLogger(__name__)
 
-_OPENED: list[str] = []  # the runs stage_run opened in this process: the first one's start-up is the process's
+_LAST_END: list[float] = []  # perf_counter when this process's previous stage run closed: the next one's work starts
 _BATCH = 900  # MLflow accepts at most 1000 metrics per log_batch call
 
 
@@ -310,12 +310,13 @@ def stage_run(
         try:
             run.log_inputs(inputs, context=stage)
             # the process's first run: from process start (imports, params, MLflow); a later one: its own set-up
-            startup_s = process_age_s() if not _OPENED else time.perf_counter() - t_enter
-            _OPENED.append(run_id)
-            t_work = time.perf_counter()
+            setup_s = time.perf_counter() - t_enter
+            startup_s, origin = _timeline(t_enter, setup_s)
             logger.info("%s: start-up %.1f s (imports, params, MLflow run), work begins", run_name, startup_s)
             yield run
-            work_s = time.perf_counter() - t_work
+            t_end = time.perf_counter()
+            work_s = max(0.0, t_end - origin - setup_s)
+            _LAST_END[:] = [t_end]
             run.log_metrics({"stage_startup_s": startup_s, "stage_work_s": work_s})
             logger.info("%s: done: start-up %.1f s, work %.1f s", run_name, startup_s, work_s)
         finally:
@@ -327,6 +328,21 @@ def stage_run(
     client.set_terminated(run_id, "FINISHED")
     # The parent ends with its latest stage (and reopens in effect when the next one logs under it).
     client.set_terminated(parent, "FINISHED")
+
+
+def _timeline(t_enter: float, setup_s: float) -> tuple[float, float]:
+    """A run's start-up and where its work began counting: (start-up s, perf_counter origin of its work).
+
+    The process's first run: its imports (process start to runtime.run_stage, or to this run where no stage main
+    was marked) and this run's MLflow set-up; its work is all the time since the stage's main began but that
+    set-up, so a stage that works before it opens a run (the train stage: a run per model, once it is trained)
+    counts that as work. A later run: its set-up, and its work since the run before it closed.
+    """
+    if _LAST_END:
+        return setup_s, _LAST_END[0]
+    mark = main_mark()
+    imports_s, origin = mark if mark is not None else (process_age_s() - setup_s, t_enter)
+    return imports_s + setup_s, origin
 
 
 def pipeline_timing(pipeline: str | None = None) -> dict:
