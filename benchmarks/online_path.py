@@ -12,14 +12,13 @@ runs every step (no stop rule), so its time per step is the cost a feasible-at-o
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import casadi as ca
 import numpy as np
 import torch
 
 from trajdiff.diffusion.schedule import DDPMSchedule
+from trajdiff.estimate import median_time
 from trajdiff.infra.config import render_profile, validate
 from trajdiff.infra.machine import cpu_info, isa_level
 from trajdiff.modeling.models import build_model
@@ -29,13 +28,7 @@ from trajdiff.problems import get_problem
 
 
 def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return 1e3 * median_time(fn, repeats)
 
 
 def casadi_v_grad(problem, k: int):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -39,7 +40,8 @@ STAGE_START_FACTOR = 1.5
 WARM_SOLVE_FRACTION = 0.35  # a solve from a model's or a projected start against one from a uniform guess
 
 
-def _median_time(fn, repeats: int = 3) -> float:
+def median_time(fn, repeats: int = 3) -> float:
+    """Median wall seconds of `repeats` calls of fn(), after one warm-up call."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
@@ -117,7 +119,7 @@ def _time_train_steps(params: Params, problem, model, norm, out: Calibration, *,
         key = f"estimate|train|{name}|{variant}|b{bs}|t{threads}"
         choice = resolve_precision(tp.precision, "cpu", step=step, key=key)
         net.precision = out.precision["train"] = choice.precision
-        out.train_step_s[variant] = _median_time(step, repeats=2)
+        out.train_step_s[variant] = median_time(step, repeats=2)
 
 
 def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> None:
@@ -133,32 +135,29 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
     def forward(n=rows):
         net(xs[:n], t[:n], ys[:n], drop[:n])
 
-    out.forward_per_row_s = _median_time(forward) / rows
-    out.forward_call_s = _median_time(lambda: forward(n=1))
+    out.forward_per_row_s = median_time(forward) / rows
+    out.forward_call_s = median_time(lambda: forward(n=1))
     vfn = problem.model_violation(norm)
 
     def v_grad(n=rows):
         z = xs[:n].double().requires_grad_(True)
         torch.autograd.grad(vfn(z, ys[:n].double()).sum(), z)
 
-    out.v_grad_per_row_s = _median_time(v_grad) / rows
-    out.v_grad_call_s = 2 * _median_time(lambda: v_grad(1))  # x2: the Adam update and bookkeeping of each step
+    out.v_grad_per_row_s = median_time(v_grad) / rows
+    out.v_grad_call_s = 2 * median_time(lambda: v_grad(1))  # x2: the Adam update and bookkeeping of each step
     with torch.no_grad():
-        out.v_per_row_s = _median_time(lambda: vfn(xs.double(), ys.double())) / rows
+        out.v_per_row_s = median_time(lambda: vfn(xs.double(), ys.double())) / rows
 
 
 def startup_s() -> float:
     """Seconds a stage process takes to start: this process's age (it has imported torch, casadi and the
     library), plus importing MLflow; a subprocess doing the imports where /proc is absent."""
-    try:
-        with open("/proc/self/stat"):
-            age = process_age_s()
-    except OSError:
+    if not os.path.exists("/proc/self/stat"):
         code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.infra.tracking, trajdiff.infra.runtime"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
         return time.perf_counter() - t0
-    t0 = time.perf_counter()
+    age, t0 = process_age_s(), time.perf_counter()
     import mlflow  # noqa: F401 - every stage imports it (trajdiff.infra.tracking)
 
     return age + time.perf_counter() - t0

@@ -241,3 +241,28 @@ def new_figure(*args, **kwargs):
     import matplotlib.pyplot as plt
 
     return plt.figure(*args, **kwargs)
+
+
+def rewrite_generated(path: str | Path, edit, *, check: bool, stale: str) -> int:
+    """Rewrite a file's generated block(s) with edit(text) -> new text (the README's `make readme` commands).
+
+    Args:
+        edit: the whole text in, the text with its blocks regenerated out; ValueError names what is missing.
+        check: only compare, write nothing.  stale: what --check logs when the file differs, after its path.
+    Returns:
+        0 (written, or already up to date), 1 (check: it differs), 2 (edit raised ValueError: logged).
+    """
+    import logging
+
+    log, path = logging.getLogger(__name__), Path(path)
+    text = path.read_text(encoding="utf-8")
+    try:
+        new = edit(text)
+    except ValueError as err:
+        log.error("%s: %s", path, err)
+        return 2
+    if new != text and check:
+        log.error("%s: %s", path, stale)
+    elif new != text:
+        write_bytes_atomic(new.encode("utf-8"), path)
+    return int(new != text and check)

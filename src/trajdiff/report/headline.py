@@ -4,17 +4,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 from trajdiff import arms
 from trajdiff.arms import BASELINE, PRIMARY, REFINED_BASELINE, REFINED_PRIMARY
+from trajdiff.infra.io import rewrite_generated
 from trajdiff.infra.logs import setup_logging
 from trajdiff.report.document import paper_table
 from trajdiff.report.table3 import load_table3, ms, pct
-
-logger = logging.getLogger(__name__)
 
 START, END = "<!-- headline:start -->", "<!-- headline:end -->"
 # The rows: the paper's two models and every baseline (uniform guesses, retrieval), then the projection of each;
@@ -236,20 +234,15 @@ def main(argv=None) -> int:
     ap.add_argument("--tables-root", default=".", help="where tables/test/<problem>/time_to_solution.json are")
     args = ap.parse_args(argv)
     setup_logging()
-    path = Path(args.readme)
-    text = path.read_text(encoding="utf-8")
-    try:
+
+    def edit(text: str) -> str:
         summary = json.loads(Path(args.summary).read_text(encoding="utf-8"))
-        table3 = load_table3(list(summary["claims"]), Path(args.tables_root))
-        new = replace_block(text, render_headline(summary, table3))
-    except ValueError as err:
-        logger.error("%s: %s", path, err)
-        return 2
-    if new != text and args.check:
-        logger.error("%s: the headline block differs from %s; run `make readme`", path, args.summary)
-    elif new != text:
-        path.write_text(new, encoding="utf-8")
-    return int(new != text and args.check)
+        return replace_block(
+            text, render_headline(summary, load_table3(list(summary["claims"]), Path(args.tables_root)))
+        )
+
+    stale = f"the headline block differs from {args.summary}; run `make readme`"
+    return rewrite_generated(args.readme, edit, check=args.check, stale=stale)
 
 
 if __name__ == "__main__":

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections import Counter
-from pathlib import Path, PurePosixPath
+from pathlib import PurePosixPath
 
+from trajdiff.infra.io import rewrite_generated
 from trajdiff.infra.logs import setup_logging
-
-logger = logging.getLogger(__name__)
 
 START, END = "<!-- record:start -->", "<!-- record:end -->"
 NOT_RUN = "not run"  # the change list of a stage whose dvc.lock entry records no dependency
@@ -94,7 +92,9 @@ def render_record(changes: dict[str, list[str]]) -> str:
     if changed:
         text = (
             f"The record (dvc.lock) predates the code of {len(changed)} of {len(every)} stages: "
-            f"{_grouped(changed, every)} (their code or params changed since the record run; rerun them with dvc repro)"
+            f"{_grouped(changed, every)} (their code or params changed since the record run, so the committed "
+            "results predate this code: a record run is owed, dvc repro and then a commit of dvc.lock, metrics, "
+            "tables and reports)"
         )
     elif not_run:
         text = "The record (dvc.lock) is current for the code and params of every stage that has run"
@@ -131,18 +131,10 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="only check that the line is true")
     args = ap.parse_args(argv)
     setup_logging()
-    path = Path(args.readme)
-    text = path.read_text(encoding="utf-8")
-    try:
-        new = replace_record(text, record_block(args.root))
-    except ValueError as err:
-        logger.error("%s: %s", path, err)
-        return 2
-    if new != text and args.check:
-        logger.error("%s: the record line is not true of %s/dvc.lock; run `make readme`", path, args.root)
-    elif new != text:
-        path.write_text(new, encoding="utf-8")
-    return int(new != text and args.check)
+    stale = f"the record line is not true of {args.root}/dvc.lock; run `make readme`"
+    return rewrite_generated(
+        args.readme, lambda text: replace_record(text, record_block(args.root)), check=args.check, stale=stale
+    )
 
 
 if __name__ == "__main__":
