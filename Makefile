@@ -19,6 +19,7 @@ run: setup  ## render the profile into params.yaml and run the whole pipeline
 	$(BIN)/python -m trajdiff.infra.config use $(PROFILE)
 	$(BIN)/python -m trajdiff.estimate || echo "(no time estimate: the calibration failed; the pipeline runs anyway)"
 	TRAJDIFF_PIPELINE_ID=$(PROFILE)-$$(date +%Y%m%d-%H%M%S) $(BIN)/dvc repro
+	$(BIN)/python -m trajdiff.infra.tracking  # wait until every stage run is in MLflow (the stages log deferred)
 
 lint: setup  ## ruff: lint and format check (line length 120)
 	$(BIN)/ruff check src stages tests benchmarks .ci
@@ -31,6 +32,7 @@ test: setup  ## the whole test suite
 	$(BIN)/python -m pytest -q
 
 ui: setup  ## the MLflow UI over the project's store
+	$(BIN)/python -m trajdiff.infra.tracking
 	$(BIN)/mlflow ui --backend-store-uri sqlite:///$(abspath mlflow.db) --host 127.0.0.1 --port 5000
 
 bench: setup

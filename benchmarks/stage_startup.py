@@ -1,6 +1,7 @@
 """Benchmark: a stage process's start-up, taken apart: the interpreter, each stage script's imports, the heavy
-libraries alone (torch, MLflow, pandas, matplotlib), and the MLflow run set-up of `stage_run`, each in fresh
-processes, interleaved, min and median of --repeats. With --baseline <checkout> the same rows run on another
+libraries alone (torch, MLflow, pandas, matplotlib), and the run set-up of `stage_run` (deferred, as a stage logs
+with the project's sqlite store, and live: MLflow imported and the store opened), each in fresh processes,
+interleaved, min and median of --repeats. With --baseline <checkout> the same rows run on another
 checkout's stages/ and src/ in the same run (paired: this checkout, then the baseline, per repeat).
 
     .venv/bin/python benchmarks/stage_startup.py --repeats 5
@@ -56,14 +57,21 @@ RUN_SETUP = (
     "with stage_run('probe', profile='smoke', params={'a': 1}, problem='tabletop'):\n"
     "    t1 = time.perf_counter()\n"
     "print(t1 - t0)\n"
+    "try:  # a deferred run: wait for its flusher here, so that it does not slow the next probe\n"
+    "    from trajdiff.infra.tracking import flush_pending\n"
+    "    flush_pending()\n"
+    "except ImportError:  # a checkout from before deferred logging: its run is in the store already\n"
+    "    pass\n"
 )
+# The same, logged live (the register stage; every stage before deferred logging, or with a remote store).
+RUN_SETUP_LIVE = "import os\nos.environ['TRAJDIFF_MLFLOW_LOGGING'] = 'direct'\n" + RUN_SETUP
 
 
 def _probe(code: str, *, root: Path, store: Path) -> float:
     """Seconds a fresh process took: its age at the end of `code` (or what `code` prints, for RUN_SETUP)."""
     env = {**os.environ, "PYTHONPATH": str(root / "src"), "MLFLOW_TRACKING_URI": f"sqlite:///{store}/mlflow.db"}
     env.update(TRAJDIFF_PIPELINE_ID="startup-benchmark", MPLBACKEND="Agg", OMP_NUM_THREADS="1")
-    body = code if code is RUN_SETUP else f"{AGE}{code}\nprint(age())\n"
+    body = code if code in (RUN_SETUP, RUN_SETUP_LIVE) else f"{AGE}{code}\nprint(age())\n"
     out = subprocess.run([sys.executable, "-c", body], cwd=root, env=env, capture_output=True, text=True)
     if out.returncode:
         raise SystemExit(f"probe failed in {root}:\n{body}\n{out.stderr[-2000:]}")
@@ -76,7 +84,12 @@ def stage_import(stage: str) -> str:
 
 
 def rows(stages) -> dict[str, str]:
-    return {**LIBRARIES, **{f"stage {s}: imports": stage_import(s) for s in stages}, "stage_run set-up": RUN_SETUP}
+    return {
+        **LIBRARIES,
+        **{f"stage {s}: imports": stage_import(s) for s in stages},
+        "stage_run set-up": RUN_SETUP,
+        "stage_run set-up, live": RUN_SETUP_LIVE,
+    }
 
 
 def main() -> None:

@@ -38,6 +38,7 @@ def main() -> None:
                 variant=variant,
                 seed=seed,
                 inputs=[model_file],
+                live=True,  # the model is logged into the run: it opens in the store now
             ) as run:
                 info = register_model(
                     run,

@@ -26,8 +26,10 @@ BIN = Path(sys.executable).parent
 
 @pytest.fixture(autouse=True)
 def _isolated_mlflow(tmp_path_factory, monkeypatch):
-    """Every test logs to its own throw-away MLflow store, never the project's."""
+    """Every test logs to its own throw-away MLflow store, never the project's, live (a test reads its runs at
+    once); the e2e project (`project`) and tests/test_journal.py log as a pipeline does, deferred."""
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}")
+    monkeypatch.setenv("TRAJDIFF_MLFLOW_LOGGING", "direct")
 
 
 @pytest.fixture(scope="session")
@@ -69,6 +71,11 @@ def _tiny_params() -> dict:
     return raw
 
 
+def flush_journal(proj, env) -> str:
+    """`python -m trajdiff.infra.tracking`: wait for the stage runs still to be replayed into the store."""
+    return run_cmd([str(BIN / "python"), "-m", "trajdiff.infra.tracking"], proj, env)
+
+
 def run_cmd(cmd, cwd, env, timeout=900) -> str:
     out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert out.returncode == 0, f"{cmd} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
@@ -97,6 +104,7 @@ def project(tmp_path_factory):
         PYTHONPATH=str(ROOT / "tests" / "audit"),
         OMP_NUM_THREADS="1",
         MLFLOW_TRACKING_URI=uri,
+        TRAJDIFF_MLFLOW_LOGGING="deferred",  # as `make run` logs: each stage's run replayed by a detached flusher
         GIT_AUTHOR_NAME="t",
         GIT_AUTHOR_EMAIL="t@t",
         GIT_COMMITTER_NAME="t",
@@ -110,6 +118,7 @@ def project(tmp_path_factory):
     t0 = time.perf_counter()
     log = run_cmd([str(BIN / "dvc"), "repro"], proj, env)
     repro_s = time.perf_counter() - t0
+    flush_journal(proj, env)  # as `make run` does after `dvc repro`: every stage's run is in the store
     run_cmd(["git", "add", "-A"], proj, env)
     run_cmd(["git", "commit", "-qm", "tiny pipeline"], proj, env)
     audited = sorted(audit.glob("*.json"))

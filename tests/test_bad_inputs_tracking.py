@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
+from conftest import flush_journal
 
 
 def _in_project(monkeypatch, root) -> None:
@@ -95,9 +96,11 @@ def test_a_copied_smoke_project_logs_into_its_own_store(project, tmp_path):
     shutil.copytree(project["dir"], orig, symlinks=True)
     stage = ["python", "stages/sample.py", "--problem", "tabletop", "--method", "uniform", "--split", "val"]
     subprocess.run(stage, cwd=orig, env=env, check=True, capture_output=True)  # the original's own store
+    flush_journal(orig, env)  # its run replayed (the stages log deferred, as `make run` does)
     shutil.copytree(orig, copy, symlinks=True)
     done = subprocess.run(stage, cwd=copy, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
+    flush_journal(copy, env)
 
     def runs(root):
         with sqlite3.connect(root / "mlflow.db") as con:

@@ -8,7 +8,7 @@ import math
 import pandas as pd
 import pytest
 import yaml
-from conftest import BIN
+from conftest import BIN, flush_journal
 from conftest import run_cmd as _run
 
 STAGES = (
@@ -110,14 +110,16 @@ def _leaves(d: dict, prefix: str = ""):
 def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     proj, env = project["dir"], dict(project["env"])
     env.pop("TRAJDIFF_PIPELINE_ID")
-    log = _run([str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "loss.constrained.lam=1.0"], proj, env)
-    assert "Running stage 'train@tabletop'" in log and "Running stage 'generate@tabletop'" not in log
+    # a val-side sweep (the target evaluate@tabletop-val): only the stages the change reaches run, no test stage
+    cmd = [str(BIN / "dvc"), "exp", "run", "-n", "lam1", "-S", "loss.constrained.lam=1.0", "evaluate@tabletop-val"]
+    log = _run(cmd, proj, env)
+    ran = {line.split("'")[1] for line in log.splitlines() if line.startswith("Running stage '")}
+    assert ran == {"train@tabletop", "sample@tabletop-constrained-0-val", "evaluate@tabletop-val"}, ran
     # the vanilla model is written again from its finished checkpoint, bit for bit, so nothing downstream of it reruns
     assert "tabletop/vanilla-0: its finished checkpoint matches params, data and code: reused" in log
     assert "tabletop/constrained-0: its finished checkpoint" not in log
-    assert "Running stage 'sample@tabletop-vanilla-0-" not in log
-    assert "Running stage 'sample@tabletop-constrained-0-val'" in log
-    assert "Running stage 'sample@tabletop-constrained-0-test'" in log
+    assert "'sample@tabletop-vanilla-0-val' didn't change, skipping" in log
+    flush_journal(proj, env)
     show = _run([str(BIN / "dvc"), "exp", "show", "--no-pager", "--csv"], proj, env)
     assert "lam1" in show
     metrics = json.loads(_run([str(BIN / "dvc"), "metrics", "show", "--json"], proj, env))[""]["data"]
@@ -133,6 +135,8 @@ def test_sweep_with_dvc_exp_reruns_only_what_changed(project):
     exp = client.get_experiment_by_name(EXPERIMENT)
     runs = client.search_runs([exp.experiment_id], filter_string="tags.dvc_exp = 'lam1'")
     assert any(r.data.tags.get("stage") == "train" and r.data.params.get("loss.lam") == "1.0" for r in runs)
+    _run(["git", "checkout", "--", "."], proj, env)  # the project as committed again, for the tests after this one
+    _run([str(BIN / "dvc"), "checkout", "--force"], proj, env)
 
 
 @pytest.mark.slow

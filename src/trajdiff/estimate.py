@@ -2,7 +2,7 @@
 
 Calibration (per problem): three NLP solves from random starts, a vanilla and a constrained train step on random
 data at the train batch size and precision, a denoiser pass at the sampling batch, V and its gradient on a batch
-of rows, and one stage process's start-up (importing torch, casadi and MLflow). Each stage's estimate is its
+of rows, and one stage process's start-up (importing torch, casadi and the library). Each stage's estimate is its
 count of these units times their measured cost (docs/benchmarks.md, `make run` prints it before `dvc repro`).
 """
 
@@ -34,8 +34,8 @@ from trajdiff.modeling.training import train_workers
 from trajdiff.problems import get_problem
 from trajdiff.solving.parallel import SolverSpec
 
-# A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and opens its first MLflow
-# run (the store's schema check, the experiment and parent look-ups): about half its start-up again.
+# A stage process imports more than the estimator (pandas, pyarrow, its step's modules) and records its run for
+# MLflow (the import and the store's set-up are the detached flusher's: trajdiff.infra.journal): half again.
 STAGE_START_FACTOR = 1.5
 WARM_SOLVE_FRACTION = 0.35  # a solve from a model's or a projected start against one from a uniform guess
 
@@ -151,16 +151,14 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
 
 def startup_s() -> float:
     """Seconds a stage process takes to start: this process's age (it has imported torch, casadi and the
-    library), plus importing MLflow; a subprocess doing the imports where /proc is absent."""
+    library; a stage logs to MLflow deferred, without importing it); a subprocess doing the imports where /proc is
+    absent."""
     if not os.path.exists("/proc/self/stat"):
-        code = "import torch, casadi, mlflow, pyarrow, pandas, trajdiff.infra.tracking, trajdiff.infra.runtime"
+        code = "import torch, casadi, pyarrow, pandas, trajdiff.infra.tracking, trajdiff.infra.runtime"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
         return time.perf_counter() - t0
-    age, t0 = process_age_s(), time.perf_counter()
-    import mlflow  # noqa: F401 - every stage imports it (trajdiff.infra.tracking)
-
-    return age + time.perf_counter() - t0
+    return process_age_s()
 
 
 def stage_estimates(

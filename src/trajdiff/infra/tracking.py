@@ -1,10 +1,13 @@
-"""MLflow tracking: the only module that imports mlflow. One parent run per pipeline, one child per stage."""
+"""MLflow tracking: the only module that imports mlflow. One parent run per pipeline, one child per stage.
+
+A stage's run is logged live (TRAJDIFF_MLFLOW_LOGGING=direct, a remote store, the register stage) or, with a local
+sqlite store, recorded without MLflow and replayed by a flusher (trajdiff.infra.journal, `replay` here)."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
-import math
 import os
 import socket
 import threading
@@ -14,7 +17,15 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from trajdiff.infra.config import project_root
-from trajdiff.infra.digests import input_digest
+from trajdiff.infra.journal import (
+    JournalRun,
+    finite_metrics,
+    flush,
+    input_records,
+    logging_mode,
+    pending_dir,
+    series_metrics,
+)
 from trajdiff.infra.machine import machine_tags
 from trajdiff.infra.runinfo import flatten, git_commit, git_dirty, main_mark, pipeline_id, process_age_s
 from trajdiff.infra.store import EXPERIMENT, artifact_root, local_path, outside_message, relocate_store, tracking_uri
@@ -47,30 +58,11 @@ class StageRun:
 
     def log_metrics(self, metrics: dict, step: int | None = None) -> None:
         """Log every finite number of a (nested) metrics dict."""
-        from mlflow.entities import Metric
-
-        ts = int(time.time() * 1000)
-        items = [
-            Metric(k, float(v), ts, step or 0)
-            for k, v in flatten(metrics).items()
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        ]
-        for i in range(0, len(items), _BATCH):
-            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
+        _log_metric_items(self.client, self.run_id, finite_metrics(metrics, int(time.time() * 1000), step or 0))
 
     def log_series(self, rows: list[dict], step_key: str = "step") -> None:
         """Log a list of {'step': s, name: value, ...} rows as metric histories, in batches."""
-        from mlflow.entities import Metric
-
-        ts = int(time.time() * 1000)
-        items = [
-            Metric(k, float(v), ts, int(r[step_key]))
-            for r in rows
-            for k, v in r.items()
-            if k != step_key and isinstance(v, (int, float)) and math.isfinite(v)
-        ]
-        for i in range(0, len(items), _BATCH):
-            self.client.log_batch(self.run_id, metrics=items[i : i + _BATCH])
+        _log_metric_items(self.client, self.run_id, series_metrics(rows, int(time.time() * 1000), step_key))
 
     def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
         path = Path(path)
@@ -91,37 +83,48 @@ class StageRun:
         Args:
             paths: paths relative to the project root.  context: the mlflow.data.context tag (the stage).
         Returns:
-            digests.input_digest() of each path logged.
+            digests.input_digest() of each path logged, with its resolved path ("source").
         """
-        from mlflow.data.dataset_source_registry import resolve_dataset_source
-        from mlflow.data.meta_dataset import MetaDataset
-        from mlflow.entities import DatasetInput, InputTag
-        from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
-
-        found, inputs = [], []
-        for path in map(Path, paths):
-            if not path.exists():
-                continue
-            d = input_digest(path)
-            with warnings.catch_warnings():  # local paths match two equivalent source kinds: MLflow warns
-                warnings.simplefilter("ignore")
-                source = resolve_dataset_source(str(path.resolve()))
-            dataset = MetaDataset(source, name=d["path"], digest=d["digest"])._to_mlflow_entity()
-            extra = {k: str(d[k]) for k in ("kind", "sha256", "size", "nfiles") if k in d}
-            tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)] + [InputTag(f"digest_{k}", v) for k, v in extra.items()]
-            inputs.append(DatasetInput(dataset, tags=tags))
-            found.append(d)
-        if inputs:
-            self.client.log_inputs(self.run_id, datasets=inputs)
+        found = input_records(paths)
+        _log_dataset_inputs(self.client, self.run_id, found, context)
         return found
 
 
-def _client():
+def _log_metric_items(client, run_id: str, items: list[list]) -> None:
+    """[[key, value, timestamp ms, step], ...] (journal.finite_metrics) in batches."""
+    from mlflow.entities import Metric
+
+    metrics = [Metric(k, v, ts, step) for k, v, ts, step in items]
+    for i in range(0, len(metrics), _BATCH):
+        client.log_batch(run_id, metrics=metrics[i : i + _BATCH])
+
+
+def _log_dataset_inputs(client, run_id: str, records: list[dict], context: str) -> None:
+    """journal.input_records' digests as MLflow dataset inputs (metadata only: path and digest)."""
+    from mlflow.data.dataset_source_registry import resolve_dataset_source
+    from mlflow.data.meta_dataset import MetaDataset
+    from mlflow.entities import DatasetInput, InputTag
+    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+    inputs = []
+    for d in records:
+        with warnings.catch_warnings():  # local paths match two equivalent source kinds: MLflow warns
+            warnings.simplefilter("ignore")
+            source = resolve_dataset_source(d["source"])
+        dataset = MetaDataset(source, name=d["path"], digest=d["digest"])._to_mlflow_entity()
+        extra = {k: str(d[k]) for k in ("kind", "sha256", "size", "nfiles") if k in d}
+        tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)] + [InputTag(f"digest_{k}", v) for k, v in extra.items()]
+        inputs.append(DatasetInput(dataset, tags=tags))
+    if inputs:
+        client.log_inputs(run_id, datasets=inputs)
+
+
+def _client(uri: str | None = None):
     for key, value in HTTP_DEFAULTS.items():
         os.environ.setdefault(key, value)
     from mlflow.tracking import MlflowClient
 
-    return MlflowClient(tracking_uri=tracking_uri())
+    return MlflowClient(tracking_uri=uri or tracking_uri())
 
 
 def _experiment_id(client) -> str:
@@ -217,7 +220,7 @@ def fail_stale_runs(client, exp_id: str, tags: dict, new_run: str) -> list[str]:
     return stale
 
 
-def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
+def _parent_run(client, exp_id: str, pid: str, profile: str, *, commit: str, dvc_exp: str) -> str:
     found = client.search_runs(
         [exp_id], filter_string=f"tags.pipeline_id = '{pid}' and tags.kind = 'pipeline'", max_results=1
     )
@@ -227,12 +230,12 @@ def _parent_run(client, exp_id: str, pid: str, profile: str) -> str:
         "pipeline_id": pid,
         "kind": "pipeline",
         "profile": profile,
-        "git_commit": git_commit(),
-        "mlflow.source.git.commit": git_commit(),
+        "git_commit": commit,
+        "mlflow.source.git.commit": commit,
         "mlflow.runName": f"pipeline {pid}",
     }
-    if os.environ.get("DVC_EXP_NAME"):
-        tags["dvc_exp"] = os.environ["DVC_EXP_NAME"]
+    if dvc_exp:
+        tags["dvc_exp"] = dvc_exp
     return client.create_run(exp_id, tags=tags).info.run_id
 
 
@@ -279,46 +282,59 @@ def stage_run(
     seed: int | str = "",
     name: str | None = None,
     inputs: Iterable = (),
-) -> Iterator[StageRun]:
+    live: bool = False,
+) -> Iterator[StageRun | JournalRun]:
     """A child run for one stage execution under the pipeline's parent run.
 
     Tags: stage, problem, variant, seed, git commit (also as mlflow.source.git.commit) and dirty flag, profile,
     pipeline id, host and pid, the machine (machine.machine_tags) and the DVC experiment name when DVC sets one.
-    The run ends FAILED if the body raises; earlier runs of the same stage left RUNNING by a killed process are
-    marked FAILED. `inputs` (the stage's data deps, paths relative to the project root) are logged as dataset
-    inputs (StageRun.log_inputs); system metrics (system/...) are sampled while the run is open when psutil is
-    installed.
+    The run ends FAILED if the body raises. `inputs` (the stage's data deps, paths relative to the project root)
+    are logged as dataset inputs (StageRun.log_inputs). With a local sqlite store the run is a journal.JournalRun,
+    replayed into the store after the stage (no MLflow import in the stage); it is opened in the store at once
+    (a StageRun) with `live` (the register stage logs a model into it), TRAJDIFF_MLFLOW_LOGGING=direct or any other
+    store: then earlier runs of the same stage left RUNNING by a killed process are marked FAILED, and system
+    metrics (system/...) are sampled while it is open when psutil is installed.
     Raises:
         TrackingError: the store is unreachable, or its experiment keeps artifacts outside this project.
     """
     t_enter = time.perf_counter()
+    pid, uri = pipeline_id(), tracking_uri()
+    run_name = name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")
+    tags = _stage_tags(stage, problem=problem, variant=variant, seed=seed, profile=profile, pipeline=pid)
+    tags["mlflow.runName"] = run_name
+    opened = _live_run if live or logging_mode(uri) == "direct" else _journal_run
+    with opened(tags, flatten(params), profile=profile, pipeline=pid) as run:
+        run.log_inputs(inputs, context=stage)
+        # the process's first run: from process start (imports, params, MLflow); a later one: its own set-up
+        setup_s = time.perf_counter() - t_enter
+        startup_s, origin = _timeline(t_enter, setup_s)
+        logger.info("%s: start-up %.1f s (imports, params, MLflow run), work begins", run_name, startup_s)
+        yield run
+        t_end = time.perf_counter()
+        work_s = max(0.0, t_end - origin - setup_s)
+        _LAST_END[:] = [t_end]
+        run.log_metrics({"stage_startup_s": startup_s, "stage_work_s": work_s})
+        logger.info("%s: done: start-up %.1f s, work %.1f s", run_name, startup_s, work_s)
+
+
+@contextlib.contextmanager
+def _live_run(tags: dict, params: dict, *, profile: str, pipeline: str) -> Iterator[StageRun]:
+    """The run opened in the store now, under the pipeline's parent; FINISHED or FAILED as the body ends."""
     client = _client()  # the first MLflow import of the process
     try:
         exp_id = _experiment_id(client)
     except TrackingError as err:
         raise SystemExit(f"mlflow: {err}") from None
-    pid = pipeline_id()
-    parent = _parent_run(client, exp_id, pid, profile)
-    run_name = name or "-".join(str(s) for s in (stage, problem, variant, seed) if s != "")
-    tags = _stage_tags(stage, problem=problem, variant=variant, seed=seed, profile=profile, pipeline=pid)
-    tags.update({"mlflow.parentRunId": parent, "mlflow.runName": run_name})
+    dvc_exp = os.environ.get("DVC_EXP_NAME", "")
+    parent = _parent_run(client, exp_id, pipeline, profile, commit=tags["git_commit"], dvc_exp=dvc_exp)
+    tags = {**tags, "mlflow.parentRunId": parent}
     run_id = client.create_run(exp_id, tags=tags).info.run_id
     fail_stale_runs(client, exp_id, tags, run_id)
     _log_params(client, run_id, params)
     run, monitor = StageRun(client, run_id), _start_system_metrics(run_id)
     try:
         try:
-            run.log_inputs(inputs, context=stage)
-            # the process's first run: from process start (imports, params, MLflow); a later one: its own set-up
-            setup_s = time.perf_counter() - t_enter
-            startup_s, origin = _timeline(t_enter, setup_s)
-            logger.info("%s: start-up %.1f s (imports, params, MLflow run), work begins", run_name, startup_s)
             yield run
-            t_end = time.perf_counter()
-            work_s = max(0.0, t_end - origin - setup_s)
-            _LAST_END[:] = [t_end]
-            run.log_metrics({"stage_startup_s": startup_s, "stage_work_s": work_s})
-            logger.info("%s: done: start-up %.1f s, work %.1f s", run_name, startup_s, work_s)
         finally:
             _stop_system_metrics(monitor)
     except BaseException:
@@ -328,6 +344,58 @@ def stage_run(
     client.set_terminated(run_id, "FINISHED")
     # The parent ends with its latest stage (and reopens in effect when the next one logs under it).
     client.set_terminated(parent, "FINISHED")
+
+
+@contextlib.contextmanager
+def _journal_run(tags: dict, params: dict, *, profile: str, pipeline: str) -> Iterator[JournalRun]:
+    """The run recorded for a replay (journal.JournalRun), closed FINISHED or FAILED as the body ends."""
+    entry = {"tags": dict(tags), "params": {k: str(v)[:6000] for k, v in params.items()}, "pipeline": pipeline}
+    entry.update(profile=profile, commit=tags["git_commit"], dvc_exp=os.environ.get("DVC_EXP_NAME", ""))
+    run = JournalRun(tracking_uri(), entry)
+    try:
+        yield run
+    except BaseException:
+        run.close("FAILED")
+        raise
+    run.close("FINISHED")
+
+
+def replay(entry: dict, files: Path) -> str:
+    """One journal entry's run into its store, under its pipeline's parent, with its own start and end times.
+
+    A run an earlier, interrupted replay of the same entry left behind (tag journal_id) is deleted first.
+    Args:
+        entry: a JournalRun's entry; files: the folder of its kept artifacts.
+    Returns:
+        the run id.
+    """
+    client = _client(entry["uri"])
+    exp_id = _experiment_id(client)
+    for old in client.search_runs([exp_id], filter_string=f"tags.journal_id = '{entry['id']}'"):
+        client.delete_run(old.info.run_id)
+    pid, profile = entry["pipeline"], entry["profile"]
+    parent = _parent_run(client, exp_id, pid, profile, commit=entry["commit"], dvc_exp=entry["dvc_exp"])
+    tags = {**entry["tags"], "mlflow.parentRunId": parent, "journal_id": entry["id"]}
+    run_id = client.create_run(exp_id, start_time=entry["start_ms"], tags=tags).info.run_id
+    _log_params(client, run_id, entry["params"])
+    _log_dataset_inputs(client, run_id, entry["inputs"], entry.get("input_context", tags["stage"]))
+    _log_metric_items(client, run_id, entry["metrics"])
+    run = StageRun(client, run_id)
+    for rel, artifact_path in entry["artifacts"]:
+        run.log_artifact(files / rel, artifact_path)
+    client.set_terminated(run_id, entry["status"], end_time=entry["end_ms"])
+    client.set_terminated(parent, entry["status"], end_time=entry["end_ms"])
+    return run_id
+
+
+def flush_pending(*, wait: bool = True, pending: Path | None = None) -> int:
+    """Replay the runs waiting for the store (journal.flush); 0 when it is not a sqlite file.
+
+    Args:
+        pending: the store's pending folder (default: the current store's, journal.pending_dir).
+    """
+    pending = pending or pending_dir(tracking_uri())
+    return flush(pending, replay, wait=wait) if pending is not None else 0
 
 
 def _timeline(t_enter: float, setup_s: float) -> tuple[float, float]:
@@ -353,6 +421,7 @@ def pipeline_timing(pipeline: str | None = None) -> dict:
         {"pipeline", "total_s", "startup_s", "work_s", "stages": {run name (+ its split): {"startup_s", "work_s"}}}:
         total_s holds DVC's own time between the stages, which neither part does; {} of stages when none finished.
     """
+    flush_pending()  # the stage runs still waiting in the journal first
     client = _client()
     exp = client.get_experiment_by_name(EXPERIMENT)
     pid = pipeline or pipeline_id()
@@ -411,6 +480,8 @@ def register_model(run: StageRun, model_file: Path, *, name: str, alias: str, ex
     Returns:
         {"name", "version", "alias", "model_uri", "run_id"}.
     """
+    if run.run_id is None:
+        raise ValueError("register_model logs into an open run: stage_run(..., live=True)")
     import mlflow
     import numpy as np
     import pandas as pd
@@ -458,3 +529,21 @@ def download_registered_weights(uri: str, dst: Path) -> Path:
     if not found:
         raise TrackingError(f"{uri} holds no .pt weights under artifacts/ (not a trajdiff model)")
     return found[0]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`python -m trajdiff.infra.tracking`: replay the stage runs waiting in <store>.pending into MLflow."""
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--pending", type=Path, help="the pending folder (default: the project store's)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        n = flush_pending(pending=args.pending)
+    except (RuntimeError, TimeoutError) as err:
+        raise SystemExit(str(err)) from None
+    if n:
+        logger.info("%d stage runs replayed into MLflow", n)
+
+
+if __name__ == "__main__":
+    main()
