@@ -49,6 +49,7 @@ LIBRARIES = {
 }
 RUN_SETUP = (
     "import time\n"
+    "import torch  # noqa: F401 - as in a stage: its imports come first (the machine tags read torch's versions)\n"
     "try:\n"
     "    from trajdiff.infra.tracking import stage_run\n"
     "except ImportError:  # a checkout from before the library's subpackages\n"
