@@ -73,6 +73,7 @@ stages:
         - models/${item}            # <variant>-<seed>.pt
         - plots/train/${item}       # <variant>-<seed>.png: the loss curves; _diag.png: the term by step bucket
         - metrics/train/${item}:    # <variant>-<seed>.json (steps, wall time, final losses), .csv (loss curve),
+                                    # _val.csv (the validation losses, raw and EMA weights, per val_every epochs),
                                     # _diag.csv (the constraint term's diagnostics by diffusion-step bucket)
             cache: false
 
@@ -529,6 +530,22 @@ plots:
         metrics/train/twocar/constrained-0.csv: grad_norm
         metrics/train/twocar/constrained-1.csv: grad_norm
         metrics/train/twocar/constrained-2.csv: grad_norm
+  - train_val_loss:          # validation L_diff of the EMA weights every train.val_every epochs: what epochs are chosen on
+      template: linear
+      x: epoch
+      y:
+        metrics/train/tabletop/vanilla-0_val.csv: ema_l_diff
+        metrics/train/tabletop/vanilla-1_val.csv: ema_l_diff
+        metrics/train/tabletop/vanilla-2_val.csv: ema_l_diff
+        metrics/train/tabletop/constrained-0_val.csv: ema_l_diff
+        metrics/train/tabletop/constrained-1_val.csv: ema_l_diff
+        metrics/train/tabletop/constrained-2_val.csv: ema_l_diff
+        metrics/train/twocar/vanilla-0_val.csv: ema_l_diff
+        metrics/train/twocar/vanilla-1_val.csv: ema_l_diff
+        metrics/train/twocar/vanilla-2_val.csv: ema_l_diff
+        metrics/train/twocar/constrained-0_val.csv: ema_l_diff
+        metrics/train/twocar/constrained-1_val.csv: ema_l_diff
+        metrics/train/twocar/constrained-2_val.csv: ema_l_diff
 
 # The trained models in DVC's model registry (`dvc artifacts get . tabletop-constrained-seed0`). DVC has no foreach
 # or matrix for artifacts (a name may interpolate ${...}, but one entry is one artifact), so these are the models of

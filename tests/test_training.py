@@ -144,6 +144,13 @@ def test_a_constrained_model_writes_its_diagnostics_and_the_same_weights_without
     lines = (root / "metrics/train/tabletop/constrained-0_diag.csv").read_text().splitlines()
     assert lines[0] == ",".join(diag_columns()) and [ln.split(",")[0] for ln in lines[1:]] == ["2", "4", "6"]
     assert (root / "plots/train/tabletop/constrained-0_diag.png").read_bytes()[:4] == b"\x89PNG"
+    # the validation curve (val_every 1: six rows), the numbers of the model file's val_history to 6 digits
+    val = pd.read_csv(root / "metrics/train/tabletop/constrained-0_val.csv")
+    history = torch.load(root / "models/tabletop/constrained-0.pt", weights_only=True)["val_history"]
+    assert tuple(val.columns) == training.VAL_COLUMNS and list(val.epoch) == [1, 2, 3, 4, 5, 6]
+    assert val.ema_l_diff.tolist() == pytest.approx([h["ema"]["l_diff"] for h in history], rel=1e-5)
+    assert val.raw_l_vio.tolist() == pytest.approx([h["raw"]["l_vio"] for h in history], rel=1e-5)
+    assert (val.raw_l_vio > 0).all()  # a constrained model: its term is in the validation loss
     off_done, off_weights, off_root = out[0]
     assert off_done["diag_history"] == [] and all(torch.equal(weights[k], off_weights[k]) for k in weights)
     assert (off_root / "metrics/train/tabletop/constrained-0_diag.csv").read_text().count("\n") == 1  # header only

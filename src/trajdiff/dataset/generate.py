@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import torch
 
 from trajdiff.infra.config import keyword_group, no_other_keywords
 from trajdiff.infra.io import DataError, read_parquet, write_parquet
@@ -41,6 +40,8 @@ def random_starts(problem: Problem, instances: pd.DataFrame, *, starts: int, tes
 
 def violation_of(problem: Problem, x: np.ndarray, p: np.ndarray, batch: int = 4096) -> np.ndarray:
     """Torch V in float64 for many (x, p) pairs; NaN rows give NaN."""
+    import torch  # here, not at the top: the stages that only read the data (evaluate, report) never load torch
+
     out = []
     for i in range(0, len(x), batch):
         with torch.no_grad():

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 
 from trajdiff.arms import get_arm, label, ordered, root
 from trajdiff.evaluation.bootstrap import json_float
@@ -148,6 +147,8 @@ def run_table(
         arrival), sample_s, ready_s (candidates drawn / refined), solver, status, success, fallback, iterations,
         violation, feasible (success and V < FEASIBLE_TOL), objective (t_f; NaN unless feasible).
     """
+    import torch  # here: the report stage imports this module for Table 3's statistics, and needs no torch
+
     runs = [(name, seed) for name, arm in arms.items() for seed in arm.sources]
     rng, rows, order = np.random.default_rng(order_seed), [], 0
     for pid, p in zip(ids, params):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import torch
 
 from trajdiff.dataset.generate import params_from_table
 from trajdiff.infra.config import DEFAULT_SOLVER, SolverParams
@@ -95,6 +94,8 @@ def warm_start(
         specs, P, X0, workers=workers, desc=f"warmstart {problem.name}", progress=progress, cluster=cluster
     )
     x = np.stack([r.x for r in res])
+    import torch  # here: the evaluate stage imports this module for its tables, and needs no torch
+
     with torch.no_grad():
         V = problem.violation(torch.as_tensor(np.nan_to_num(x)), torch.as_tensor(P)).numpy()
     V[~np.isfinite(x).all(1)] = np.nan

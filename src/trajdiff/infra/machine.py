@@ -6,6 +6,7 @@ import functools
 import os
 import platform
 import re
+import sys
 
 
 def _cpu_model() -> str:
@@ -71,21 +72,31 @@ def _mkl_version() -> str:
     return match.group(1) if match else "none"
 
 
-@functools.cache
 def machine_tags() -> dict[str, str]:
-    """The machine as string tags: machine.cpu, machine.isa, machine.cores, machine.cuda, torch, mkl, onednn."""
-    import torch
+    """The machine as string tags: machine.cpu, machine.isa, machine.cores, machine.cuda, torch, mkl, onednn.
 
-    cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
-    return {
-        "machine.cpu": str(cpu_info()["cpu"]),
-        "machine.isa": isa_level(),
-        "machine.cores": str(cpu_info()["cores"]),
-        "machine.cuda": cuda,
-        "machine.torch": torch.__version__,
-        "machine.mkl": _mkl_version(),
-        "machine.onednn": _onednn_version(),
-    }
+    The ISA level and torch's build (CUDA device, MKL, oneDNN) are torch's probes, read only where torch is loaded
+    already: a process that computes no torch (the evaluate stage) records the CPU, its cores and the installed
+    torch version, and "not loaded" for the rest, rather than pay the import for its tags.
+    """
+    return dict(_machine_tags("torch" in sys.modules))
+
+
+@functools.cache
+def _machine_tags(torch_loaded: bool) -> tuple[tuple[str, str], ...]:
+    tags = {"machine.cpu": _cpu_model(), "machine.cores": str(os.cpu_count() or 1)}
+    if torch_loaded:
+        import torch
+
+        cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+        tags |= {"machine.isa": isa_level(), "machine.cuda": cuda, "machine.torch": torch.__version__}
+        tags |= {"machine.mkl": _mkl_version(), "machine.onednn": _onednn_version()}
+    else:  # the ISA level is torch's probe too
+        from importlib.metadata import version
+
+        tags |= {"machine.isa": "not loaded", "machine.cuda": "not loaded", "machine.torch": version("torch")}
+        tags |= {"machine.mkl": "not loaded", "machine.onednn": "not loaded"}
+    return tuple(tags.items())
 
 
 def machine_key() -> str:

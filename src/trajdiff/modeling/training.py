@@ -28,6 +28,8 @@ from trajdiff.problems import problem_from
 
 logger = logging.getLogger(__name__)
 CURVE_COLUMNS = ("step", "loss", "l_diff", "l_vio", "ratio_mean", "floor_frac", "x0_ratio_mean", "grad_norm")
+# the validation losses every train.val_every epochs, of the raw and the EMA weights: what epochs are chosen against
+VAL_COLUMNS = ("epoch", "step") + tuple(f"{w}_{k}" for w in ("raw", "ema") for k in ("loss", "l_diff", "l_vio"))
 DIAG_EVERY = 100  # steps between the violation term's diagnostic rows (train.diag_every, when params have it)
 
 
@@ -46,14 +48,16 @@ class TrainJob:
         return f"{self.variant}-{self.seed}"
 
     def paths(self) -> dict[str, Path]:
-        """model (models/P/V-S.pt), checkpoint, metrics (.json), curve (.csv) and plot (.png) of this model, and
-        (written for every model with a violation term) its diagnostics' table (V-S_diag.csv) and figure (_diag.png)."""
+        """model (models/P/V-S.pt), checkpoint, metrics (.json), curve (.csv), validation curve (V-S_val.csv) and plot
+        (.png) of this model, and (written for every model with a violation term) its diagnostics' table
+        (V-S_diag.csv) and figure (_diag.png)."""
         metrics, plots = Path("metrics/train") / self.problem, Path("plots/train") / self.problem
         return {
             "model": Path("models") / self.problem / f"{self.name}.pt",
             "checkpoint": Path("checkpoints") / self.problem / f"{self.name}.pt",
             "metrics": metrics / f"{self.name}.json",
             "curve": metrics / f"{self.name}.csv",
+            "val_curve": metrics / f"{self.name}_val.csv",
             "plot": plots / f"{self.name}.png",
             "diag": metrics / f"{self.name}_diag.csv",
             "diag_plot": plots / f"{self.name}_diag.png",
@@ -282,6 +286,7 @@ def write_model_files(job: TrainJob, trainer: Trainer, summary: dict, *, config:
     write_json(metrics, paths["metrics"])
     title, constrained = f"{job.problem}-{job.name}", trainer.loss.constrained
     write_curve(summary["history"], paths["curve"], paths["plot"], title=title, constrained=constrained)
+    write_val_curve(summary["val_history"], paths["val_curve"])
     if constrained:  # header only when no diagnostic step came (fewer than diag_every steps, or diag_every 0)
         write_diagnostics(
             summary["diag_history"], paths["diag"], paths["diag_plot"], title=title, edges=trainer.diag_edges
@@ -307,6 +312,16 @@ def write_curve(rows: list[dict], csv: Path, plot: Path, *, title: str, constrai
         ax.plot([r["step"] for r in rows], [r["x0_ratio_mean"] for r in rows], label="w V(x^0) / s")
     ax.set_yscale("log"), ax.set_xlabel("step"), ax.legend(), ax.set_title(title)
     save_figure(fig, plot)
+
+
+def write_val_curve(rows: list[dict], csv: Path) -> None:
+    """The validation losses (Trainer.fit's val_history: {"epoch", "step", "raw": {..}, "ema": {..}} rows) as
+    VAL_COLUMNS; the header only when there is no val split."""
+    flat = [
+        {"epoch": r["epoch"], "step": r["step"], **{f"{w}_{k}": v for w in ("raw", "ema") for k, v in r[w].items()}}
+        for r in rows
+    ]
+    _write_csv(flat, VAL_COLUMNS, csv)
 
 
 def write_diagnostics(rows: list[dict], csv: Path, plot: Path, *, title: str, edges) -> None:

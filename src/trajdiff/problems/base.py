@@ -3,17 +3,35 @@
 from __future__ import annotations
 
 import abc
+import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 # Tolerance inside every hinge of V and the feasibility threshold (spec §1, the authors' code).
 HINGE_TOL = 1e-3
 FEASIBLE_TOL = 1e-3
 AGENT_RADIUS = 0.2
 GOAL_RADIUS = 0.2
+
+
+def is_tensor(x) -> bool:
+    """x is a torch tensor; never loads torch (no tensor exists before torch is imported)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def concat_like(ref):
+    """torch.cat for a tensor `ref`, np.concatenate for anything else (torch stays unloaded for arrays)."""
+    if is_tensor(ref):
+        import torch
+
+        return torch.cat
+    return np.concatenate
 
 
 def point_label(pt) -> str:
@@ -93,7 +111,9 @@ class Normaliser:
 
     @staticmethod
     def _like(ref, arr: np.ndarray):
-        if isinstance(ref, torch.Tensor):
+        if is_tensor(ref):
+            import torch
+
             return torch.as_tensor(arr, dtype=ref.dtype, device=ref.device)
         return arr
 

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import casadi as ca
 import numpy as np
-import torch
 
 from trajdiff.problems import register_problem
-from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, concat_like, point_label
 from trajdiff.problems.nlp import LiftedNLP, hinge
+
+if TYPE_CHECKING:
+    import torch  # the torch violation's types; torch itself loads where a function computes with it
 
 START = np.array([5.0, 5.0])
 CORNERS = np.array([[1.0, 1.0], [1.0, 9.0], [9.0, 1.0], [9.0, 9.0]])
@@ -107,12 +111,12 @@ class Tabletop(Problem):
     def condition_features(self, p):
         goal, obs = self.split_params(p)
         centres = obs[..., :2].reshape(*obs.shape[:-2], 8)
-        cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate
+        cat = concat_like(p)
         return cat([centres, obs[..., 2], goal], -1)
 
     def params_from_condition(self, c):
         B = c.shape[:-1]
-        cat = torch.cat if isinstance(c, torch.Tensor) else np.concatenate
+        cat = concat_like(c)
         centres = c[..., :8].reshape(*B, 4, 2)
         obs = cat([centres, c[..., 8:12, None]], -1).reshape(*B, 12)
         return cat([c[..., 12:14], obs], -1)
@@ -128,6 +132,8 @@ class Tabletop(Problem):
     # Torch violation (batched; exact Euler integration of p' = u is a cumulative sum)
     # ===================================================================================
     def rollout(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        import torch
+
         B, N = x.shape[0], self.n_steps
         dt = (x[:, 0] / N).view(B, 1, 1)
         u = x[:, 1:].reshape(B, N, 2)
@@ -136,6 +142,8 @@ class Tabletop(Problem):
         return pos.unsqueeze(2)  # one agent
 
     def violation_terms(self, x: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        import torch
+
         pos = self.rollout(x, p)[:, :, 0]  # [B, N+1, 2]
         goal, obs = self.split_params(p)
         # goal: max(0, |p_N - goal|^2 - r_goal^2 - tol)
@@ -253,6 +261,7 @@ class Tabletop(Problem):
     # ===================================================================================
     def plot(self, ax, p, xs=None, *, colors=None, alpha=0.6):
         import matplotlib.patches as mpatches
+        import torch
 
         goal, obs = self.split_params(np.asarray(p, float))
         ax.add_patch(mpatches.Rectangle((0, 0), 10, 10, fill=False, lw=1.0, color="0.3"))

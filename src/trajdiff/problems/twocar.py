@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import casadi as ca
 import numpy as np
-import torch
 
 from trajdiff.problems import register_problem
-from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, point_label
+from trajdiff.problems.base import AGENT_RADIUS, GOAL_RADIUS, HINGE_TOL, Problem, concat_like, point_label
 from trajdiff.problems.nlp import LiftedNLP, hinge
+
+if TYPE_CHECKING:
+    import torch  # the torch violation's types; torch itself loads where a function computes with it
 
 # Car c starts at rest with heading 0 at STARTS[c] and must reach GOALS[c] [C].
 STARTS = np.array([[0.0, 10.0], [10.0, 10.0]])
@@ -99,12 +103,12 @@ class TwoCar(Problem):
 
     def condition_features(self, p):
         obs = self.split_params(p)
-        cat = torch.cat if isinstance(p, torch.Tensor) else np.concatenate
+        cat = concat_like(p)
         return cat([obs[..., :2].reshape(*obs.shape[:-2], 4), obs[..., 2]], -1)
 
     def params_from_condition(self, c):
         B = c.shape[:-1]
-        cat = torch.cat if isinstance(c, torch.Tensor) else np.concatenate
+        cat = concat_like(c)
         return cat([c[..., :4].reshape(*B, 2, 2), c[..., 4:6, None]], -1).reshape(*B, 6)
 
     def cond_bounds(self):
@@ -126,6 +130,8 @@ class TwoCar(Problem):
         with f = v (cos th, sin th). That is the same arithmetic as the stepwise RK4 of the NLP
         (`_step_function`; tests compare the two), with no Python loop over the horizon.
         """
+        import torch
+
         B, N = x.shape[0], self.n_steps
         dt = (x[:, 0] / N).view(B, 1, 1)
         u = x[:, 1:].reshape(B, N, 2, 2)  # [B, n, car, (a, omega)]
@@ -143,6 +149,8 @@ class TwoCar(Problem):
         return torch.stack([px, py, v, th], -1)  # [B, N+1, car, (px, py, v, theta)]
 
     def violation_terms(self, x: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        import torch
+
         st = self.rollout(x, p)  # [B, N+1, 2, 4]
         pos, v = st[..., :2], st[..., 2]
         obs = self.split_params(p)  # [B, 2, 3]
@@ -224,6 +232,8 @@ class TwoCar(Problem):
 
     def lifted_nlp(self) -> LiftedNLP:
         """min t_f s.t. lifted RK4 dynamics, p_N = goal per car, clearances, |v| <= 2."""
+        import torch
+
         N, step = self.n_steps, self._step_function()
         tf, U, p = self._symbols()
         S = ca.SX.sym("s", 8, N)  # lifted states s_1..s_N: car 1 (px, py, v, th), car 2 (...)
@@ -292,6 +302,7 @@ class TwoCar(Problem):
     # ===================================================================================
     def plot(self, ax, p, xs=None, *, colors=("tab:blue", "tab:orange"), alpha=0.6):
         import matplotlib.patches as mpatches
+        import torch
 
         for ox, oy, r in self.split_params(np.asarray(p, float)):
             ax.add_patch(mpatches.Circle((ox, oy), r, color="tab:red", alpha=0.45))
