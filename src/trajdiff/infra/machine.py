@@ -76,8 +76,9 @@ def machine_tags() -> dict[str, str]:
     """The machine as string tags: machine.cpu, machine.isa, machine.cores, machine.cuda, torch, mkl, onednn.
 
     The ISA level and torch's build (CUDA device, MKL, oneDNN) are torch's probes, read only where torch is loaded
-    already: a process that computes no torch (the evaluate stage) records the CPU, its cores and the installed
-    torch version, and "not loaded" for the rest, rather than pay the import for its tags.
+    already: a process that has not loaded it (the evaluate stage; generate and warmstart when their run opens)
+    records the CPU, its cores and the installed torch version, and "not loaded" for the rest, rather than pay the
+    import for its tags.
     """
     return dict(_machine_tags("torch" in sys.modules))
 
