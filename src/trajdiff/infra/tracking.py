@@ -220,7 +220,9 @@ def fail_stale_runs(client, exp_id: str, tags: dict, new_run: str) -> list[str]:
     return stale
 
 
-def _parent_run(client, exp_id: str, pid: str, profile: str, *, commit: str, dvc_exp: str) -> str:
+def _parent_run(client, exp_id: str, stage_tags: dict) -> str:
+    """The pipeline's parent run (found by its pipeline_id, else created from a stage run's tags)."""
+    pid, profile, commit = stage_tags["pipeline_id"], stage_tags["profile"], stage_tags["git_commit"]
     found = client.search_runs(
         [exp_id], filter_string=f"tags.pipeline_id = '{pid}' and tags.kind = 'pipeline'", max_results=1
     )
@@ -234,8 +236,8 @@ def _parent_run(client, exp_id: str, pid: str, profile: str, *, commit: str, dvc
         "mlflow.source.git.commit": commit,
         "mlflow.runName": f"pipeline {pid}",
     }
-    if dvc_exp:
-        tags["dvc_exp"] = dvc_exp
+    if stage_tags.get("dvc_exp"):
+        tags["dvc_exp"] = stage_tags["dvc_exp"]
     return client.create_run(exp_id, tags=tags).info.run_id
 
 
@@ -303,7 +305,7 @@ def stage_run(
     tags = _stage_tags(stage, problem=problem, variant=variant, seed=seed, profile=profile, pipeline=pid)
     tags["mlflow.runName"] = run_name
     opened = _live_run if live or logging_mode(uri) == "direct" else _journal_run
-    with opened(tags, flatten(params), profile=profile, pipeline=pid) as run:
+    with opened(tags, flatten(params)) as run:
         run.log_inputs(inputs, context=stage)
         # the process's first run: from process start (imports, params, MLflow); a later one: its own set-up
         setup_s = time.perf_counter() - t_enter
@@ -318,15 +320,14 @@ def stage_run(
 
 
 @contextlib.contextmanager
-def _live_run(tags: dict, params: dict, *, profile: str, pipeline: str) -> Iterator[StageRun]:
+def _live_run(tags: dict, params: dict) -> Iterator[StageRun]:
     """The run opened in the store now, under the pipeline's parent; FINISHED or FAILED as the body ends."""
     client = _client()  # the first MLflow import of the process
     try:
         exp_id = _experiment_id(client)
     except TrackingError as err:
         raise SystemExit(f"mlflow: {err}") from None
-    dvc_exp = os.environ.get("DVC_EXP_NAME", "")
-    parent = _parent_run(client, exp_id, pipeline, profile, commit=tags["git_commit"], dvc_exp=dvc_exp)
+    parent = _parent_run(client, exp_id, tags)
     tags = {**tags, "mlflow.parentRunId": parent}
     run_id = client.create_run(exp_id, tags=tags).info.run_id
     fail_stale_runs(client, exp_id, tags, run_id)
@@ -347,11 +348,9 @@ def _live_run(tags: dict, params: dict, *, profile: str, pipeline: str) -> Itera
 
 
 @contextlib.contextmanager
-def _journal_run(tags: dict, params: dict, *, profile: str, pipeline: str) -> Iterator[JournalRun]:
+def _journal_run(tags: dict, params: dict) -> Iterator[JournalRun]:
     """The run recorded for a replay (journal.JournalRun), closed FINISHED or FAILED as the body ends."""
-    entry = {"tags": dict(tags), "params": {k: str(v)[:6000] for k, v in params.items()}, "pipeline": pipeline}
-    entry.update(profile=profile, commit=tags["git_commit"], dvc_exp=os.environ.get("DVC_EXP_NAME", ""))
-    run = JournalRun(tracking_uri(), entry)
+    run = JournalRun(tracking_uri(), {"tags": dict(tags), "params": {k: str(v)[:6000] for k, v in params.items()}})
     try:
         yield run
     except BaseException:
@@ -373,8 +372,7 @@ def replay(entry: dict, files: Path) -> str:
     exp_id = _experiment_id(client)
     for old in client.search_runs([exp_id], filter_string=f"tags.journal_id = '{entry['id']}'"):
         client.delete_run(old.info.run_id)
-    pid, profile = entry["pipeline"], entry["profile"]
-    parent = _parent_run(client, exp_id, pid, profile, commit=entry["commit"], dvc_exp=entry["dvc_exp"])
+    parent = _parent_run(client, exp_id, entry["tags"])
     tags = {**entry["tags"], "mlflow.parentRunId": parent, "journal_id": entry["id"]}
     run_id = client.create_run(exp_id, start_time=entry["start_ms"], tags=tags).info.run_id
     _log_params(client, run_id, entry["params"])
