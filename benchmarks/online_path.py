@@ -1,7 +1,8 @@
 """Benchmark: the per-instance path's parts at Table 3's k, in one run: the candidates (draw_candidates: the CFG
 DDIM passes of the profile's denoiser), one denoiser pass of those rows alone, and the projection's cost per Adam
-step (torch V and its gradient at a batch of k), beside V and its gradient from the problem's CasADi function (the
-NLP's own V, `Problem.casadi_violation`), as a solver-side projection would evaluate it.
+step at a batch of k: torch's fp32 (the batch path's arithmetic) and the CasADi engine's fp64 (the per-instance
+path's, `project(..., engine="casadi")`), beside V and its gradient from the problem's CasADi function alone (the
+NLP's own V, `Problem.casadi_violation`).
 
 The denoiser has the profile's size and random weights: its time does not depend on the weights. The projection
 runs every step (no stop rule), so its time per step is the cost a feasible-at-once candidate never pays.
@@ -59,10 +60,13 @@ def problem_row(params, name: str, *, k: int, repeats: int) -> str:
         one_pass = median_ms(lambda: model(xt, t, y, drop), repeats)
     p = np.repeat(ps[:1], k, 0)
     lr = params.projection.lr
-    step = median_ms(lambda: project(problem, norm, x0, p, steps=20, lr=lr, stop_below=-1.0), 5) / 20
+    step = median_ms(lambda: project(problem, norm, x0, p, steps=20, lr=lr, stop_below=-1.0, precision="fp32"), 5) / 20
+    cas_kw = dict(steps=200, lr=lr, stop_below=-1.0, precision="fp64", engine="casadi")
+    project(problem, norm, x0, p, **cas_kw)  # builds (and caches) the CasADi step function
+    cas_step = median_ms(lambda: project(problem, norm, x0, p, **cas_kw), 5) / 200
     f = casadi_v_grad(problem, k)
     cas = median_ms(lambda: [np.asarray(out) for out in f(x0.T, p.T)], repeats)
-    return f"| {name} | {cand:.2f} ({sampler}, {steps}) | {one_pass:.2f} | {step:.3f} | {cas:.3f} |"
+    return f"| {name} | {cand:.2f} ({sampler}, {steps}) | {one_pass:.2f} | {step:.3f} | {cas_step:.3f} | {cas:.3f} |"
 
 
 def main() -> None:
@@ -76,8 +80,11 @@ def main() -> None:
     params = validate(render_profile(args.profile))
     info = cpu_info()
     print(f"# {info['cpu']}, {info['cores']} cores, {isa_level()}, {args.threads} thread(s); k = {args.k}, ms medians")
-    print("| problem | candidates (sampler, steps) | one pass, 2k rows | projection per Adam step | CasADi V, grad |")
-    print("|---|---|---|---|---|")
+    print(
+        "| problem | candidates (sampler, steps) | one pass, 2k rows | projection per Adam step, torch fp32 | "
+        "the same, CasADi fp64 | CasADi V, grad |"
+    )
+    print("|---|---|---|---|---|---|")
     for name in params.problems:
         print(problem_row(params, name, k=args.k, repeats=args.repeats))
 

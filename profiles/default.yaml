@@ -133,3 +133,6 @@ time_to_solution:             # Table 3 (spec 6b): one test instance at a time, 
       constrained, constrained_proj, uniform, uniform_proj, nearest, nearest_proj], rank: {nearest: {draw: 16,
         solve: 2, penalty: 1.0}}}
   twocar: {n_problems: 100, k: 4, order_seed: 0, sampler: ddim, steps: 5, arms: *table3_arms}
+  # project_precision (default fp64): the *_proj arms' per-instance projection; fp64 runs in CasADi row by row
+  # (projection.project engine casadi), torch's fp64 Adam path within 1e-11 and 2-3x faster than torch's fp32 at
+  # a batch of k = 4 (docs/benchmarks.md#online_pathpy)

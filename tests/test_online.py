@@ -230,7 +230,7 @@ def test_solve_online_projects_uniform_candidates_and_reports_feasibility_before
         v_raw = problem.violation(torch.as_tensor(raw), torch.as_tensor(np.repeat(p[None], 4, 0))).numpy()
         v = problem.violation(torch.as_tensor(res.candidates), torch.as_tensor(np.repeat(p[None], 4, 0))).numpy()
     assert res.candidates.shape == raw.shape and not np.array_equal(res.candidates, raw)  # solved from projected
-    np.testing.assert_allclose(res.candidate_violation, v, rtol=1e-12)
+    np.testing.assert_allclose(res.candidate_violation, v, rtol=1e-9, atol=1e-14)  # the projection's: CasADi's V
     assert (v < v_raw).all() and res.project_steps == steps and res.project_lr == 0.03 and res.project_s > 0
     n_ok = int((v < FEASIBLE_TOL).sum())
     assert res.n_feasible_before_solve == n_ok

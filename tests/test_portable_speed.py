@@ -158,12 +158,12 @@ def test_time_to_solution_estimate_by_hand(tmp_path, monkeypatch):
     }  # fmt: skip
     (tmp_path / "params.yaml").write_text(json.dumps(raw))
     params = load_params(tmp_path / "params.yaml")
-    cal = Calibration(solve_s=0.1, forward_call_s=0.002, forward_per_row_s=0.001, v_grad_call_s=0.003)
+    cal = Calibration(solve_s=0.1, forward_call_s=0.002, forward_per_row_s=0.001, instance_step_s=0.003)
     est = stage_estimates(params, {"tabletop": cal}, 2.0, ["time_to_solution@tabletop"], dvc_s=3.0)
     warm = 0.35 * 0.1  # WARM_SOLVE_FRACTION x a solve from a uniform guess
     sample = 2 * (0.002 + 3 * 0.001)  # 2 DDIM steps of a batch of k = 3
     constrained = 2 * (2 * warm + sample)  # per model seed (2): ceil(3 / 2) = 2 rounds of solves, the sampling
-    projected = 2 * (2 * warm + sample + 10 * 0.003)  # and 10 projection steps
+    projected = 2 * (2 * warm + sample + 10 * 0.003)  # and 10 steps of the per-instance projection
     uniform, nearest = 2 * 0.1, 1 * warm  # one run each; nearest ranks 8 neighbours and solves the best 1
     per_instance = constrained + projected + uniform + nearest
     assert est["time_to_solution@tabletop"] == pytest.approx(3.0 + 1.5 * 2.0 + 2.0 + 5 * per_instance)

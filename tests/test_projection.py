@@ -240,6 +240,8 @@ def test_the_params_options_are_project_keywords_and_reach_it_through_project_ta
         ({"stall_window": -1}, "stall_window must be >= 0"),
         ({"stall_ratio": 0.0}, "stall_ratio in"),
         ({"stall_ratio": 1.5}, "stall_ratio in"),
+        ({"engine": "numpy"}, "engine must be one of"),
+        ({"engine": "casadi", "precision": "fp32"}, "casadi: fp64 only"),
     ],
 )
 def test_bad_projection_options_are_refused_by_name(bad, match, small_data):
@@ -264,3 +266,54 @@ def test_adam_constants_are_the_old_betas_and_eps_keywords():
     assert not np.array_equal(project(problem, norm, x, pp, **kw).x, old.x)
     with pytest.raises(TypeError, match="unexpected keyword argument 'beta'"):
         project(problem, norm, x, pp, beta=(0.9, 0.9))
+
+
+@pytest.mark.parametrize("name", ["tabletop", "twocar"])
+@pytest.mark.parametrize("steps, window", [(300, 0), (37, 0), (120, 10)])  # a partial last chunk; the stall stop
+def test_the_casadi_engine_follows_the_torch_fp64_path_row_by_row(name, steps, window, small_data):
+    """engine="casadi" (CasADi's V, float64, frozen rows instead of compaction) takes the torch fp64 path: the same
+    steps per sample, x within 1e-9, untouched samples bit for bit."""
+    problem = get_problem(name)
+    norm = normalisation_from(problem, small_data[name])
+    x, p, _ = load_split(problem, small_data[name], "train")
+    rng = np.random.default_rng(5)
+    noisy = norm.x_from_unit(np.clip(norm.x_to_unit(x[:4]) + rng.normal(0, 0.05, (4, problem.x_dim)), -1, 1))
+    guesses = norm.x_from_unit(rng.uniform(-1, 1, size=(3, problem.x_dim)))
+    with torch.no_grad():
+        ok = np.flatnonzero(problem.violation(torch.as_tensor(x), torch.as_tensor(p)).numpy() < 1e-5)[:2]
+    xs, ps = np.concatenate([noisy, guesses, x[ok]]), np.concatenate([p[:7], p[ok]])  # the last two: feasible
+    kw = dict(steps=steps, lr=0.03, precision="fp64", stall_window=window, betas=(0.85, 0.995))
+    ref = project(problem, norm, xs, ps, **kw)
+    got = project(problem, norm, xs, ps, engine="casadi", **kw)
+    np.testing.assert_array_equal(got.steps_taken, ref.steps_taken)
+    assert len(set(ref.steps_taken.tolist())) >= 3 and ref.steps_taken[-2:].tolist() == [0, 0]
+    np.testing.assert_allclose(got.x, ref.x, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(got.violation, ref.violation, rtol=1e-8, atol=1e-12)
+    assert np.array_equal(got.x[-2:], xs[-2:])
+
+
+@pytest.mark.parametrize(
+    "name, taken, row_sums",
+    [  # torch's fp64 projection of these 4 guesses when the casadi engine was added (2026-12-25), 300 steps, lr 0.03
+        (
+            "tabletop",
+            [215, 239, 244, 190],
+            [-110.90667851741628, -110.81259017762689, -111.32018401481093, -110.90766385012931],
+        ),  # fmt: skip
+        ("twocar", [91, 98, 70, 91], [5.979391668915176, 9.345038343194213, 12.593619711904136, 7.799264098373423]),
+    ],
+)
+def test_golden_per_instance_projection_of_four_uniform_guesses(name, taken, row_sums):
+    """The per-instance path's projection (OnlineProjection fp64 -> engine casadi) of k = 4 fixed guesses: every
+    sample feasible, after the recorded steps, at the recorded x (row sums within 1e-9)."""
+    from trajdiff.online.instance import OnlineProjection, refine
+
+    problem, norm = get_problem(name), get_problem(name).normaliser()
+    _, p = problem.sample_instances(1, 2026)
+    x = problem.random_guesses(np.random.default_rng(7), 4)
+    res = refine(problem, norm, p[0], x, OnlineProjection(steps=300, lr=0.03, precision="fp64"))
+    assert res.steps_taken.tolist() == taken and (res.violation == 0).all()
+    np.testing.assert_allclose(res.x.sum(1), row_sums, rtol=0, atol=1e-9)
+    fp32 = refine(problem, norm, p[0], x, OnlineProjection(steps=300, lr=0.03, precision="fp32"))  # torch's
+    ref32 = project(problem, norm, x, np.repeat(p, 4, 0), steps=300, lr=0.03, precision="fp32")
+    assert np.array_equal(fp32.x, ref32.x)

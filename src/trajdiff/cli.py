@@ -129,7 +129,7 @@ def recipe_for(params, problem, variant: str, *, project: bool | None = None) ->
 
     name = problem.name
     if name not in params.problems:
-        return Recipe("", 16, 1, 4.0, "ddpm", 50, 0, 0.03, "fp32", "ipopt", 500)
+        return Recipe("", 16, 1, 4.0, "ddpm", 50, 0, 0.03, "fp64", "ipopt", 500)
     tts = params.time_to_solution.get(name)
     project = (tts.project if tts else True) if project is None else project
     arm = f"{variant}_proj" if project and f"{variant}_proj" in ARMS else variant

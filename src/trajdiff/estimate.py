@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from trajdiff.arms import get_arm, present, root
@@ -31,6 +32,7 @@ from trajdiff.infra.runinfo import process_age_s
 from trajdiff.modeling.models import build_model
 from trajdiff.modeling.sampler import sampling_precision
 from trajdiff.modeling.training import train_workers
+from trajdiff.online.projection import CASADI_CHUNK, project
 from trajdiff.problems import get_problem
 from trajdiff.solving.parallel import SolverSpec
 
@@ -62,6 +64,7 @@ class Calibration:
     v_grad_per_row_s: float = 0.0  # V and its gradient, per row (projection, guidance)
     v_grad_call_s: float = 0.0  # the same for one row (with the projection's Adam step, per step)
     v_per_row_s: float = 0.0  # V alone, per row (gt_violation)
+    instance_step_s: float = 0.0  # one step of the per-instance projection at Table 3's k (the CasADi engine)
     precision: dict[str, str] = field(default_factory=dict)
     kept_per_start: float = 0.75  # the problem's prior (Problem.kept_per_start)
 
@@ -147,6 +150,13 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
     out.v_grad_call_s = 2 * median_time(lambda: v_grad(1))  # x2: the Adam update and bookkeeping of each step
     with torch.no_grad():
         out.v_per_row_s = median_time(lambda: vfn(xs.double(), ys.double())) / rows
+    tts = params.time_to_solution.get(problem.name)
+    k, precision = (tts.k, tts.project_precision) if tts else (4, "fp64")
+    x, p = problem.random_guesses(np.random.default_rng(0), k), np.repeat(problem.sample_instances(1, 0)[1], k, 0)
+    opts = dict(steps=CASADI_CHUNK, lr=0.03, stop_below=-1.0, precision=precision)  # every step taken
+    opts["engine"] = "casadi" if precision == "fp64" else "torch"
+    project(problem, norm, x, p, **opts)  # builds the CasADi step once, as the stage does
+    out.instance_step_s = median_time(lambda: project(problem, norm, x, p, **opts)) / CASADI_CHUNK
 
 
 def startup_s() -> float:
@@ -258,7 +268,7 @@ def _time_to_solution_s(params: Params, name: str, c: Calibration) -> float:
             steps = params.model.diffusion_steps if sampling.sampler == "ddpm" else sampling.ddim_steps
             passes = steps * (2 if sampling.guidance > 0 else 1)  # CFG: a conditional and an unconditional pass
             t += passes * (c.forward_call_s + draw * c.forward_per_row_s)
-        t += projection.steps * c.v_grad_call_s
+        t += projection.steps * c.instance_step_s
         per_instance += t * (len(params.seeds) if trained else 1)
     return tts.n_problems * per_instance
 

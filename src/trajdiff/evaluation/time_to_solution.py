@@ -98,8 +98,9 @@ def arm_recipe(params: Params, problem_name: str, arm: str) -> tuple[OnlineSampl
 
     The sampler and its steps are time_to_solution.<problem>'s (else the sampling section's), the CFG weight and
     EMA choice the sampling section's, the violation guidance its problem's entry for a guided arm (else none),
-    and the projection the problem's projection params for a refine arm (else steps 0). The precision is fp32
-    here; prepare_arms resolves a model's own (sampler.sampling_precision at batch k).
+    and the projection the problem's projection params for a refine arm (else steps 0), in the arithmetic of
+    time_to_solution.<problem>.project_precision (fp64: CasADi, row by row). The sampling precision is fp32 here;
+    prepare_arms resolves a model's own (sampler.sampling_precision at batch k).
     """
     s, tp = params.sampling, params.time_to_solution.get(problem_name)
     chain = [arm]
@@ -113,7 +114,7 @@ def arm_recipe(params: Params, problem_name: str, arm: str) -> tuple[OnlineSampl
     projection = OnlineProjection(
         steps=proj.steps if get_arm(arm).source == "refine" else 0,
         lr=proj.lr,
-        precision=proj.precision,
+        precision=tp.project_precision if tp else proj.precision,
         stall_window=proj.stall_window,
         stall_ratio=proj.stall_ratio,
     )

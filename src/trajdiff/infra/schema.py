@@ -6,6 +6,8 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
+PROJECTION_PRECISIONS = ("fp64", "fp32")  # the arithmetic of the projection's Adam steps
+
 
 class StrictSection(BaseModel):
     """Unknown keys, NaN / inf, and true / false where a number belongs are errors, not silent conversions."""
@@ -107,6 +109,11 @@ class TimeToSolutionParams(StrictSection):
     project: bool = Field(
         default=True,
         description="`trajdiff solve`'s default refinement: the arm <variant>_proj (true) or the raw <variant> (false)",
+    )
+    project_precision: Literal[PROJECTION_PRECISIONS] = Field(
+        "fp64",
+        description="the per-instance projection's arithmetic (the *_proj arms' steps and lr are projection's): fp64 "
+        "runs in CasADi, row by row, faster at a batch of k than torch's fp32 (projection.project, engine casadi)",
     )
 
 
@@ -327,9 +334,6 @@ class SamplingParams(StrictSection):
     precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
         description="denoiser under autocast; auto: bf16 only where native and measured faster; fp16 needs CUDA"
     )
-
-
-PROJECTION_PRECISIONS = ("fp64", "fp32")  # the arithmetic of the projection's Adam steps
 
 
 class ProjectionParams(_PerProblem):

@@ -91,12 +91,14 @@ class OnlineProjection:
 
     Attributes:
         steps: Adam steps at most (0: no projection; the pipeline's params: 300); lr: Adam step size in the
-        normalised box (> 0; the pipeline's params: 0.03); precision: "fp32" (the pipeline's params) or "fp64".
+        normalised box (> 0; the pipeline's params: 0.03); precision: "fp64" (the pipeline's
+        time_to_solution.<problem>.project_precision: CasADi, row by row, the faster at a batch of k) or "fp32"
+        (torch).
     """
 
     steps: int = 0
     lr: float = 0.03
-    precision: str = "fp32"
+    precision: str = "fp64"
     stall_window: int = 0  # projection.project's stall stop (0: off)
     stall_ratio: float = 0.5
 
@@ -339,6 +341,7 @@ def refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjecti
         precision=projection.precision,
         stall_window=projection.stall_window,
         stall_ratio=projection.stall_ratio,
+        engine="casadi" if projection.precision == "fp64" else "torch",
     )
 
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 import pyarrow as pa
 import torch
@@ -14,6 +16,8 @@ from trajdiff.modeling.sampler import samples_table
 from trajdiff.problems import FEASIBLE_TOL, Normaliser, Problem
 
 PRECISIONS = dict(zip(PROJECTION_PRECISIONS, (torch.float64, torch.float32)))  # config name -> torch dtype
+ENGINES = ("torch", "casadi")  # project()'s: torch batches (any precision), CasADi rows (fp64, small batches)
+CASADI_CHUNK = 20  # Adam steps per CasADi call; the loop stops after the chunk in which the last row stopped
 
 
 @dataclass(frozen=True)
@@ -54,6 +58,7 @@ def project(
     precision: str = "fp64",
     stall_window: int = 0,
     stall_ratio: float = 0.5,
+    engine: str = "torch",
     adam: AdamConstants | None = None,
     **adam_keywords,
 ) -> ProjectionResult:
@@ -72,6 +77,9 @@ def project(
         batch_size: samples optimised together (memory); precision: "fp64" or "fp32", the arithmetic of the
         optimisation (the returned x and V are float64: V is evaluated again in float64 on the result);
         stall_window: W, 0 = never stop a sample before `steps` unless it is feasible; stall_ratio: in (0, 1].
+        engine: "torch" (batches of batch_size rows) or "casadi" (precision fp64 only: the same Adam path row by
+        row through the problem's CasADi V, equal to torch's fp64 to about 1e-11 and several times faster at the
+        few rows of one instance, where torch's per-operation cost dominates; batch_size is not used).
         adam: AdamConstants, or its fields as keywords (betas, eps).
     Returns:
         ProjectionResult (x in physical units, float64).
@@ -79,7 +87,13 @@ def project(
     adam = keyword_group(AdamConstants, adam, adam_keywords)
     no_other_keywords(adam_keywords, "project")
     _check_options(steps, lr, precision, stall_window, stall_ratio)
+    if engine not in ENGINES or (engine == "casadi" and precision != "fp64"):
+        raise ValueError(f"engine must be one of {list(ENGINES)} (casadi: fp64 only), got {engine!r}, {precision!r}")
     t0 = time.perf_counter()
+    if engine == "casadi" and steps > 0 and len(x):
+        opts = dict(lr=lr, stop_below=stop_below, stall_window=stall_window, stall_ratio=stall_ratio)
+        xb, vb, kb = _project_casadi(problem, norm, np.asarray(x, float), np.asarray(p, float), steps, adam, **opts)
+        return ProjectionResult(xb, vb, kb, time.perf_counter() - t0)
     out, viol, taken = [], [], []
     for i in range(0, len(x), batch_size):
         xb, vb, kb = _project_batch(
@@ -162,6 +176,64 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps, dt
     with torch.no_grad():
         v = problem.violation(x_out, p_in)
     return x_out.numpy(), v.numpy(), taken.numpy()
+
+
+def _project_casadi(problem, norm, x, p, steps, adam, **opts):
+    """project() with engine "casadi": (x [M, D], V [M], steps taken [M]), numpy float64.
+
+    Every row runs the Adam path of _project_batch in float64, CASADI_CHUNK steps per call of
+    _adam_chunk(...).map(M); a stopped row's state is frozen inside the step (if_else), so the rows need no
+    compaction, and the loop ends after the chunk in which the last row stopped (or took its `steps`).
+    """
+    bounds = tuple(b.tobytes() for b in (norm.x_lo, norm.x_hi, norm.box_lo, norm.box_hi))
+    chunk, violation = _adam_chunk(problem, *bounds, adam, **opts)
+    chunk = chunk.map(len(x))
+    z_lo, z_hi = norm.unit_bounds()
+    rows = np.ones((1, len(x)))
+    state = [np.clip(norm.x_to_unit(x), z_lo, z_hi).T, np.zeros(x.shape[::-1]), np.zeros(x.shape[::-1])]
+    state += [0 * rows, rows, 0 * rows, steps * rows, p.T]  # k, alive, v_then, the step budget, p
+    for _ in range(0, steps, CASADI_CHUNK):
+        state = [np.asarray(o)[:, CASADI_CHUNK - 1 :: CASADI_CHUNK] for o in chunk(*state)]  # after the last step
+        if not state[4].any():
+            break
+    taken = state[3].ravel().astype(np.int64)
+    x_out = norm.x_from_unit(state[0].T)
+    x_out[taken == 0] = x[taken == 0]  # samples that never moved keep their exact input, as in _project_batch
+    v = np.asarray(violation.map(len(x))(x_out.T, p.T)[0]).ravel()
+    return x_out, v, taken
+
+
+@functools.lru_cache(maxsize=16)
+def _adam_chunk(problem, x_lo, x_hi, box_lo, box_hi, adam, *, lr, stop_below, stall_window, stall_ratio):
+    """CASADI_CHUNK Adam steps of one row of _project_batch as a CasADi Function (mapaccum of one step), and the
+    problem's CasADi V (built once: building either costs about 0.1 s).
+
+    The normaliser comes as the bytes of its float64 arrays (hashable, for the cache). The state is (z [D],
+    m [D], s [D], k: steps the row took, alive: 1 until it stops, v_then: its V at its last stall check, k_max: its
+    step budget, p [P]); a row stops, as in _project_batch, once V < stop_below, when it stalls, or at k_max steps.
+    """
+    lo, hi, blo, bhi = (np.frombuffer(b) for b in (x_lo, x_hi, box_lo, box_hi))
+    z_lo, z_hi = 2.0 * (blo - lo) / (hi - lo) - 1.0, 2.0 * (bhi - lo) / (hi - lo) - 1.0  # Normaliser.unit_bounds
+    D, P = problem.x_dim, problem.param_dim
+    z, m, s, p = ca.SX.sym("z", D), ca.SX.sym("m", D), ca.SX.sym("s", D), ca.SX.sym("p", P)
+    k, alive, v_then, k_max = ca.SX.sym("k"), ca.SX.sym("alive"), ca.SX.sym("v_then"), ca.SX.sym("k_max")
+    violation = problem.casadi_violation()
+    v = violation(ca.DM(lo) + (z + 1.0) * 0.5 * ca.DM(hi - lo), p)[0]  # V(x_from_unit(z), p)
+    g = ca.gradient(v, z)
+    go = ca.logic_and(ca.logic_and(alive, k < k_max), v >= stop_below)
+    v_next = v_then
+    if stall_window:  # every W steps the row's V against its V W steps before (none at k = 0)
+        check = ca.fmod(k, stall_window) == 0
+        go = ca.logic_and(go, ca.logic_or(ca.logic_not(ca.logic_and(check, k > 0)), v <= stall_ratio * v_then))
+        v_next = ca.if_else(check, v, v_then)
+    (b1, b2), k1 = adam.betas, k + 1
+    m1 = b1 * m + (1 - b1) * g  # Adam's first and second moments (Kingma & Ba, 2015, Alg. 1)
+    s1 = b2 * s + (1 - b2) * g * g
+    step = lr * (m1 / (1 - b1**k1)) / (ca.sqrt(s1 / (1 - b2**k1)) + adam.eps)  # bias-corrected step
+    z1 = ca.fmin(ca.fmax(z - step, ca.DM(z_lo)), ca.DM(z_hi))
+    frozen = [ca.if_else(go, new, old) for new, old in ((z1, z), (m1, m), (s1, s))]
+    f = ca.Function("adam_step", [z, m, s, k, alive, v_then, k_max, p], [*frozen, k + go, go, v_next, k_max, p])
+    return f.mapaccum("adam_chunk", CASADI_CHUNK, range(8), range(8)), violation
 
 
 def project_table(
