@@ -1,7 +1,7 @@
 # Rendered from profiles/ by `python -m trajdiff.infra.config use default`; sweep with dvc exp run -S key=value.
 profile: default
 problems: [tabletop, twocar]
-variants: [vanilla, constrained]
+variants: [vanilla, constrained, constrained_both]
 seeds: [0, 1, 2]
 runtime: {threads: 2, device: auto, train_workers: auto, model_threads: 1}
 problem:

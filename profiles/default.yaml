@@ -2,7 +2,8 @@
 # docs/decisions.md
 profile: default
 problems: [tabletop, twocar]
-variants: [vanilla, constrained]  # the trained arms (src/trajdiff/arms.py); baselines uniform, nearest always run
+variants: [vanilla, constrained, constrained_both]  # the trained arms (src/trajdiff/arms.py; constrained_both:
+                              # docs/decisions.md#both-terms); the baselines uniform, nearest always run
 seeds: [0, 1, 2]
 runtime: {threads: 2, device: auto, train_workers: auto, model_threads: 1}   # torch threads of every stage;
                               # device auto = CUDA when present; train_workers: models the train stage trains at
@@ -77,9 +78,8 @@ loss:                         # per trained arm: vanilla has no options; constra
     guided: false             # true = the authors' guided x~ (two extra passes)
     guide_scale: 6.0
     guide_rescale: 0.7
-  constrained_both:           # beyond the paper, not in variants (6 more models): constrained's term plus the
-    <<: *paper_term           # x0-estimate term beside it (docs/decisions.md#both-terms):
-                              # variants=[vanilla,constrained,constrained_both]
+  constrained_both:           # beyond the paper (in variants since 2026-12-25, issue 35 item 7): constrained's
+    <<: *paper_term           # term plus the x0-estimate term beside it (docs/decisions.md#both-terms)
     x0: {lam: 3.0e-4}         # the x0 term's options (config.X0TermParams); its lambda is chosen per problem on val
     per_problem:              # a problem's overrides of these keys (x0: the whole mapping)
       twocar: {x0: {lam: 1.0e-3}}

@@ -1,4 +1,6 @@
 # The `smoke` profile (CI): the whole pipeline in a few minutes on 2 CPUs. Overrides default.yaml.
+variants: [vanilla, constrained]  # the paper's two trained arms: a third (default's constrained_both) would add 12
+                                  # stages to every CI run; tests/test_both_terms.py trains and samples it
 generate:
   tabletop: {n_train: 16, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
   twocar: {n_train: 12, n_val: 4, n_test: 6, starts: 3, test_starts: 2}

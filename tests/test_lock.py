@@ -10,7 +10,14 @@ from __future__ import annotations
 import yaml
 from conftest import ROOT
 
-NOT_YET_RUN = ("sample_nearest@", "time_to_solution@")  # added after the committed default run
+# added after the committed default run: sample_nearest and time_to_solution, and constrained_both's sample stages
+# (in the default variants since 2026-12-25)
+NOT_YET_RUN = (
+    "sample_nearest@",
+    "time_to_solution@",
+    "sample@tabletop-constrained_both-",
+    "sample@twocar-constrained_both-",
+)
 
 
 def _pipeline() -> dict[str, tuple[str, list[str]]]:

@@ -101,7 +101,7 @@ def test_a_code_edit_after_the_record_makes_the_line_false_until_it_is_regenerat
     before = readme.read_text()
     assert main([*args, "--check"]) == 1 and readme.read_text() == before  # and so does `--check`, writing nothing
     assert main(args) == 0  # `make readme`
-    assert "predates the code of 2 of 49 stages: generate@* (2)" in _block(readme.read_text())
+    assert f"predates the code of 2 of {len(lock)} stages: generate@* (2)" in _block(readme.read_text())
     assert _line_is_true(root, changes)
 
 

@@ -154,3 +154,33 @@ def test_a_constrained_model_writes_its_diagnostics_and_the_same_weights_without
     off_done, off_weights, off_root = out[0]
     assert off_done["diag_history"] == [] and all(torch.equal(weights[k], off_weights[k]) for k in weights)
     assert (off_root / "metrics/train/tabletop/constrained-0_diag.csv").read_text().count("\n") == 1  # header only
+
+
+def test_the_arm_with_both_terms_trains_and_samples_through_the_stage_path(small_data, tmp_path, monkeypatch):
+    """constrained_both (default variants; the smoke profile leaves it out): train_models logs its x0 term beside the
+    paper's, and its model file loads and samples finite candidates."""
+    import numpy as np
+    import pandas as pd
+
+    from trajdiff.modeling.models import load_trained
+    from trajdiff.modeling.sampler import model_samples
+
+    root = _workspace(tmp_path / "both", small_data)
+    raw = yaml.safe_load((root / "params.yaml").read_text())
+    raw.update(variants=["vanilla", "constrained", "constrained_both"], seeds=[0])
+    raw["train"].update(epochs=4, log_every=1)  # one step per epoch, each one logged
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    (root / "gt/tabletop").mkdir(parents=True)
+    K = raw["model"]["diffusion_steps"]
+    pd.DataFrame({"t": np.arange(K), "mean": np.linspace(0.1, 5.0, K)}).to_parquet(root / "gt/tabletop/curve.parquet")
+    monkeypatch.chdir(root)
+    params, job, done = load_params("params.yaml"), TrainJob("tabletop", "constrained_both", 0, 1), {}
+    train_models(params, [job], workers=1, on_done=lambda j, res: done.update(res))
+    curve = pd.read_csv(root / "metrics/train/tabletop/constrained_both-0.csv")
+    assert (curve.l_vio > 0).any() and (curve.x0_ratio_mean > 0).any()  # both terms in its loss
+    problem = get_problem("tabletop")
+    model, schedule, norm, _ = load_trained(job.paths()["model"], problem, use_ema=True)
+    _, p = problem.sample_instances(2, 0)
+    x, _ = model_samples(problem, model, schedule, norm, p, n_samples=2, prediction=params.model.prediction,
+                         cfg=params.sampling, generator=torch.Generator().manual_seed(0), progress=False)  # fmt: skip
+    assert x.shape == (4, problem.x_dim) and np.isfinite(x).all()
