@@ -7,7 +7,7 @@ import torch
 
 from trajdiff.dataset.generate import load_split, normalisation_from
 from trajdiff.modeling.sampler import samples_table
-from trajdiff.online.projection import AdamConstants, project, project_table
+from trajdiff.online.projection import STALL_KEYWORDS, AdamConstants, project, project_table
 from trajdiff.problems import get_problem
 
 
@@ -223,7 +223,7 @@ def test_the_params_options_are_project_keywords_and_reach_it_through_project_ta
     from trajdiff.infra.config import ProjectionParams
 
     cfg = ProjectionParams(steps=20, lr=0.03, batch_size=64, precision="fp32", per_problem={})
-    assert set(cfg.options()) <= set(inspect.signature(project).parameters)
+    assert set(cfg.options()) <= set(inspect.signature(project).parameters) | set(STALL_KEYWORDS)
     problem = get_problem("tabletop")
     norm = normalisation_from(problem, small_data["tabletop"])
     _, p, _ = load_split(problem, small_data["tabletop"], "train")

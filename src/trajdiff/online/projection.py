@@ -45,6 +45,18 @@ class AdamConstants:
     eps: float = 1e-8
 
 
+@dataclass(frozen=True)
+class StallStop:
+    """The projection's stall stop: every `window` steps (0: never) a sample whose V is above `ratio` times its V
+    `window` steps before stops where it is. project() also takes its fields as stall_window and stall_ratio."""
+
+    window: int = 0
+    ratio: float = 0.5
+
+
+STALL_KEYWORDS = {"stall_window": "window", "stall_ratio": "ratio"}
+
+
 def project(
     problem: Problem,
     norm: Normaliser,
@@ -56,11 +68,10 @@ def project(
     stop_below: float = 0.1 * FEASIBLE_TOL,
     batch_size: int = 8192,
     precision: str = "fp64",
-    stall_window: int = 0,
-    stall_ratio: float = 0.5,
     engine: str = "torch",
+    stall: StallStop | None = None,
     adam: AdamConstants | None = None,
-    **adam_keywords,
+    **keywords,
 ) -> ProjectionResult:
     """Minimise V in the model's normalised box with Adam, every sample on its own, all of them at once.
 
@@ -76,7 +87,8 @@ def project(
         lr: Adam step size in the normalised box; stop_below: the V at which a sample stops;
         batch_size: samples optimised together (memory); precision: "fp64" or "fp32", the arithmetic of the
         optimisation (the returned x and V are float64: V is evaluated again in float64 on the result);
-        stall_window: W, 0 = never stop a sample before `steps` unless it is feasible; stall_ratio: in (0, 1].
+        stall: StallStop, or its fields as the keywords stall_window (W, 0 = never stop a sample before `steps`
+        unless it is feasible) and stall_ratio (in (0, 1]).
         engine: "torch" (batches of batch_size rows) or "casadi" (precision fp64 only: the same Adam path row by
         row through the problem's CasADi V, equal to torch's fp64 to about 1e-11 and several times faster at the
         few rows of one instance, where torch's per-operation cost dominates; batch_size is not used).
@@ -84,16 +96,23 @@ def project(
     Returns:
         ProjectionResult (x in physical units, float64).
     """
-    adam = keyword_group(AdamConstants, adam, adam_keywords)
-    no_other_keywords(adam_keywords, "project")
-    _check_options(steps, lr, precision, stall_window, stall_ratio)
+    stall = keyword_group(StallStop, stall, keywords, rename=STALL_KEYWORDS)
+    adam = keyword_group(AdamConstants, adam, keywords)
+    no_other_keywords(keywords, "project")
+    _check_options(steps, lr, precision, stall.window, stall.ratio)
     if engine not in ENGINES or (engine == "casadi" and precision != "fp64"):
         raise ValueError(f"engine must be one of {list(ENGINES)} (casadi: fp64 only), got {engine!r}, {precision!r}")
     t0 = time.perf_counter()
+    opts = dict(steps=steps, lr=lr, stop_below=stop_below, stall_window=stall.window, stall_ratio=stall.ratio)
     if engine == "casadi" and steps > 0 and len(x):
-        opts = dict(lr=lr, stop_below=stop_below, stall_window=stall_window, stall_ratio=stall_ratio)
-        xb, vb, kb = _project_casadi(problem, norm, np.asarray(x, float), np.asarray(p, float), steps, adam, **opts)
+        xb, vb, kb = _project_casadi(problem, norm, np.asarray(x, float), np.asarray(p, float), adam, **opts)
         return ProjectionResult(xb, vb, kb, time.perf_counter() - t0)
+    xb, vb, kb = _project_torch(problem, norm, x, p, batch_size, adam, dtype=PRECISIONS[precision], **opts)
+    return ProjectionResult(xb, vb, kb, time.perf_counter() - t0)
+
+
+def _project_torch(problem, norm, x, p, batch_size, adam, **opts):
+    """project() with engine "torch": _project_batch on each batch of batch_size rows, (x [M, D], V [M], steps [M])."""
     out, viol, taken = [], [], []
     for i in range(0, len(x), batch_size):
         xb, vb, kb = _project_batch(
@@ -101,20 +120,13 @@ def project(
             norm,
             torch.as_tensor(x[i : i + batch_size], dtype=torch.float64),
             torch.as_tensor(p[i : i + batch_size], dtype=torch.float64),
-            steps=steps,
-            lr=lr,
-            stop_below=stop_below,
             betas=adam.betas,
             eps=adam.eps,
-            dtype=PRECISIONS[precision],
-            stall_window=stall_window,
-            stall_ratio=stall_ratio,
+            **opts,
         )
         out.append(xb), viol.append(vb), taken.append(kb)
     cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
-    return ProjectionResult(
-        cat(out, (0, problem.x_dim)), cat(viol, (0,)), cat(taken, (0,)).astype(np.int64), time.perf_counter() - t0
-    )
+    return cat(out, (0, problem.x_dim)), cat(viol, (0,)), cat(taken, (0,)).astype(np.int64)
 
 
 def _check_options(steps, lr, precision, stall_window, stall_ratio) -> None:
@@ -178,7 +190,7 @@ def _project_batch(problem, norm, x, p, *, steps, lr, stop_below, betas, eps, dt
     return x_out.numpy(), v.numpy(), taken.numpy()
 
 
-def _project_casadi(problem, norm, x, p, steps, adam, **opts):
+def _project_casadi(problem, norm, x, p, adam, *, steps, **opts):
     """project() with engine "casadi": (x [M, D], V [M], steps taken [M]), numpy float64.
 
     Every row runs the Adam path of _project_batch in float64, CASADI_CHUNK steps per call of
