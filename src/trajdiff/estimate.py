@@ -62,7 +62,7 @@ class Calibration:
     forward_per_row_s: float = 0.0  # one denoiser pass, per row, at the sampling batch and precision
     forward_call_s: float = 0.0  # one denoiser pass of one row: the per-step cost a small batch still pays
     v_grad_per_row_s: float = 0.0  # V and its gradient, per row (projection, guidance)
-    v_grad_call_s: float = 0.0  # the same for one row (with the projection's Adam step, per step)
+    v_grad_call_s: float = 0.0  # one step of the sample stages' projection on 2 rows (V, gradient, Adam update)
     v_per_row_s: float = 0.0  # V alone, per row (gt_violation)
     instance_step_s: float = 0.0  # one step of the per-instance projection at Table 3's k (the CasADi engine)
     precision: dict[str, str] = field(default_factory=dict)
@@ -147,7 +147,11 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
         torch.autograd.grad(vfn(z, ys[:n].double()).sum(), z)
 
     out.v_grad_per_row_s = median_time(v_grad) / rows
-    out.v_grad_call_s = 2 * median_time(lambda: v_grad(1))  # x2: the Adam update and bookkeeping of each step
+    # a step of the sample stages' projection on few rows (its tail): project() itself, V, gradient and Adam update
+    proj = params.projection.for_problem(problem.name)
+    x1, p1 = problem.random_guesses(np.random.default_rng(1), 2), np.repeat(problem.sample_instances(1, 1)[1], 2, 0)
+    tail = dict(steps=CASADI_CHUNK, lr=proj.lr, stop_below=-1.0, precision=proj.precision)  # every step taken
+    out.v_grad_call_s = median_time(lambda: project(problem, norm, x1, p1, **tail)) / CASADI_CHUNK
     with torch.no_grad():
         out.v_per_row_s = median_time(lambda: vfn(xs.double(), ys.double())) / rows
     tts = params.time_to_solution.get(problem.name)
