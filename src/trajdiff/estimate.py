@@ -157,7 +157,7 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
     tts = params.time_to_solution.get(problem.name)
     k, precision = (tts.k, tts.project_precision) if tts else (4, "fp64")
     x, p = problem.random_guesses(np.random.default_rng(0), k), np.repeat(problem.sample_instances(1, 0)[1], k, 0)
-    opts = dict(steps=CASADI_CHUNK, lr=0.03, stop_below=-1.0, precision=precision)  # every step taken
+    opts = dict(steps=CASADI_CHUNK, lr=proj.lr, stop_below=-1.0, precision=precision)  # every step taken
     opts["engine"] = "casadi" if precision == "fp64" else "torch"
     project(problem, norm, x, p, **opts)  # builds the CasADi step once, as the stage does
     out.instance_step_s = median_time(lambda: project(problem, norm, x, p, **opts)) / CASADI_CHUNK
