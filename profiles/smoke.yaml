@@ -1,7 +1,6 @@
 # The `smoke` profile (CI): the whole pipeline in a few minutes on 2 CPUs. Overrides default.yaml.
 variants: [vanilla, constrained]  # the paper's two trained arms: a third (default's constrained_both) would add 12
                                   # stages to every CI run; tests/test_training.py trains and samples it
-seeds: [0, 1]                     # two model seeds are what the seed-aware intervals need: 37 stages, not 49
 generate:
   tabletop: {n_train: 16, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
   twocar: {n_train: 12, n_val: 4, n_test: 6, starts: 3, test_starts: 2}
