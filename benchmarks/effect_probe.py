@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--warmup-steps", type=int)
     ap.add_argument("--lam", type=float)
     ap.add_argument("--mu-mode", choices=["curve", "per_sample"])
+    ap.add_argument("--mu-draws", type=int, help="per_sample mu_GT's forward draws per row (the term's own cost)")
     ap.add_argument("--k-max", type=int, help="the constraint term only on 0-based steps t <= K (either term)")
     ap.add_argument("--x0-lam", type=float, help="lambda of constrained_x0's x0-estimate term")
     ap.add_argument("--x0-weight", choices=["alpha_bar", "snr", "none"], help="w(k) of the x0-estimate term")
@@ -199,7 +200,8 @@ def variant_term(params, variant: str, args):
         term = params.loss_term(variant, args.problem) if own else X0TermParams()
         return term.model_copy(update=x0_update)
     term = params.loss_term(variant if own else "constrained", args.problem)
-    update = {k: v for k, v in dict(lam=args.lam, mu_mode=args.mu_mode, k_max=args.k_max).items() if v is not None}
+    own_keys = dict(lam=args.lam, mu_mode=args.mu_mode, mu_draws=args.mu_draws, k_max=args.k_max)
+    update = {k: v for k, v in own_keys.items() if v is not None}
     if arm.x0_term:
         update["x0"] = (term.x0 or X0TermParams()).model_copy(update=x0_update)
     return term.model_copy(update=update)
