@@ -2,9 +2,11 @@
 
 A prototype, not the pipeline's solver: the tabletop NLP of `Tabletop.lifted_nlp` written again stage by stage, as
 fatrop's structure detection needs it (x_k = (p_k, t_f), u_k; in each stage the gap-closing constraint first, then
-that stage's path constraints: the start at k = 0, the four discs at k >= 1; the goal with the last state). Both
-solvers start from the same uniform random guesses on the first val instances; the probe prints each one's success
-rate, median wall time and iterations, and how often both reach the same optimum (t_f within a relative 1e-5).
+that stage's path constraints: the start at k = 0, the four discs at k >= 1; the goal with the last state), from
+the problem's own step (`Tabletop._step`) and discs (`Tabletop._obstacles`). Both solvers start from the same
+uniform random guesses on the first val instances; the probe prints each one's success rate, median wall time and
+iterations, how often both reach the same optimum (t_f within a relative 1e-5), and, as a check that the two
+transcriptions are one NLP, the largest violation of the stage constraints at IPOPT's converged optima.
 
     .venv/bin/python benchmarks/fatrop_probe.py --instances 10 --starts 3
 """
@@ -27,7 +29,7 @@ def stage_nlp(problem):
     N, p = problem.n_steps, ca.SX.sym("p", problem.param_dim)
     X = [ca.SX.sym(f"x{k}", 3) for k in range(N + 1)]  # (p_x, p_y, t_f)
     U = [ca.SX.sym(f"u{k}", 2) for k in range(N)]
-    discs = [(p[2 + 3 * j], p[3 + 3 * j], p[4 + 3 * j]) for j in range(problem.n_obstacles)]
+    discs = problem._obstacles(p)
 
     def clearance(x):  # the lifted NLP's disc constraints, >= 0
         return [ca.sqrt((x[0] - ox) ** 2 + (x[1] - oy) ** 2 + 1e-8) - (AGENT_RADIUS + r) for ox, oy, r in discs]
@@ -41,7 +43,7 @@ def stage_nlp(problem):
     nd = len(discs)
     for k in range(N):
         w += [X[k], U[k]]
-        add(X[k + 1] - ca.vertcat(X[k][:2] + X[k][2] / N * U[k], X[k][2]), [0] * 3, [0] * 3, [True] * 3)
+        add(X[k + 1] - ca.vertcat(problem._step(X[k][:2], U[k], X[k][2] / N), X[k][2]), [0] * 3, [0] * 3, [True] * 3)
         if k == 0:
             add(X[0][:2] - ca.DM(START), [0, 0], [0, 0], [True, True])
         else:
@@ -77,11 +79,16 @@ def main() -> None:
     opts = {"structure_detection": "auto", "equality": eq, "expand": True, "print_time": False}
     fatrop = ca.nlpsol("fatrop", "fatrop", nlp, {**opts, "fatrop.print_level": 0, "fatrop.tol": 1e-6})
     ipopt = SolverSpec.for_problem(problem, method="ipopt", max_iter=500).build()
+    g_of = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+    worst = 0.0  # the stage constraints' largest violation at IPOPT's converged optima
     val = split_instances(problem, seed=0, n_train=0, n_val=args.instances, n_test=0)
     rng, rows = np.random.default_rng(0), []
     for p in val.p:
         for x0 in problem.random_guesses(rng, args.starts):
             ref = ipopt.solve(p, x0)
+            if ref.success:
+                g = np.asarray(g_of(stage_guess(problem, ref.x), p)).ravel()
+                worst = max(worst, float(np.max(np.maximum(lbg - g, 0) + np.maximum(g - ubg, 0))))
             t0 = time.perf_counter()
             sol = fatrop(x0=np.clip(stage_guess(problem, x0), lbw, ubw), p=p, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
             wall, st = time.perf_counter() - t0, fatrop.stats()
@@ -97,6 +104,7 @@ def main() -> None:
     print(
         f"fatrop: success {a[:, 4].mean():.3f}, median {1e3 * np.median(a[:, 6]):.1f} ms, {np.median(a[:, 7]):.0f} it"
     )
+    print(f"stage constraints at IPOPT's optima: largest violation {worst:.1e}")
     print(f"same optimum {same.mean():.3f}; fatrop's t_f lower {(both & (a[:, 5] < a[:, 1] * (1 - 1e-5))).mean():.3f}")
 
 

@@ -32,6 +32,7 @@ from trajdiff.infra.runinfo import process_age_s
 from trajdiff.modeling.models import build_model
 from trajdiff.modeling.sampler import sampling_precision
 from trajdiff.modeling.training import train_workers
+from trajdiff.online.instance import instance_engine
 from trajdiff.online.projection import CASADI_CHUNK, project
 from trajdiff.problems import get_problem
 from trajdiff.solving.parallel import SolverSpec
@@ -158,7 +159,7 @@ def _time_sampling(params: Params, problem, model, norm, out: Calibration) -> No
     k, precision = (tts.k, tts.project_precision) if tts else (4, "fp64")
     x, p = problem.random_guesses(np.random.default_rng(0), k), np.repeat(problem.sample_instances(1, 0)[1], k, 0)
     opts = dict(steps=CASADI_CHUNK, lr=proj.lr, stop_below=-1.0, precision=precision)  # every step taken
-    opts["engine"] = "casadi" if precision == "fp64" else "torch"
+    opts["engine"] = instance_engine(precision)
     project(problem, norm, x, p, **opts)  # builds the CasADi step once, as the stage does
     out.instance_step_s = median_time(lambda: project(problem, norm, x, p, **opts)) / CASADI_CHUNK
 

@@ -327,6 +327,11 @@ def draw_candidates(problem: Problem, p, model_path, n_samples: int, seed: int, 
     return x0, loaded.norm, load_s
 
 
+def instance_engine(precision: str) -> str:
+    """project()'s engine of the per-instance projection: CasADi for fp64 (the faster at a batch of k), torch else."""
+    return "casadi" if precision == "fp64" else "torch"
+
+
 def refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjection):
     """The candidates' terminal projection (a ProjectionResult; x0 physical [k, D], p [P]), or None (steps == 0)."""
     if projection.steps == 0:
@@ -341,7 +346,7 @@ def refine(problem: Problem, norm: Normaliser, p, x0, projection: OnlineProjecti
         precision=projection.precision,
         stall_window=projection.stall_window,
         stall_ratio=projection.stall_ratio,
-        engine="casadi" if projection.precision == "fp64" else "torch",
+        engine=instance_engine(projection.precision),
     )
 
 

@@ -225,12 +225,13 @@ def _adam_chunk(problem, x_lo, x_hi, box_lo, box_hi, adam, *, lr, stop_below, st
     step budget, p [P]); a row stops, as in _project_batch, once V < stop_below, when it stalls, or at k_max steps.
     """
     lo, hi, blo, bhi = (np.frombuffer(b) for b in (x_lo, x_hi, box_lo, box_hi))
-    z_lo, z_hi = 2.0 * (blo - lo) / (hi - lo) - 1.0, 2.0 * (bhi - lo) / (hi - lo) - 1.0  # Normaliser.unit_bounds
+    norm = Normaliser(x_lo=lo, x_hi=hi, y_lo=np.zeros(0), y_hi=np.zeros(0), box_lo=blo, box_hi=bhi)  # x's maps only
+    z_lo, z_hi = norm.unit_bounds()
     D, P = problem.x_dim, problem.param_dim
     z, m, s, p = ca.SX.sym("z", D), ca.SX.sym("m", D), ca.SX.sym("s", D), ca.SX.sym("p", P)
     k, alive, v_then, k_max = ca.SX.sym("k"), ca.SX.sym("alive"), ca.SX.sym("v_then"), ca.SX.sym("k_max")
     violation = problem.casadi_violation()
-    v = violation(ca.DM(lo) + (z + 1.0) * 0.5 * ca.DM(hi - lo), p)[0]  # V(x_from_unit(z), p)
+    v = violation(norm.x_from_unit(z), p)[0]
     g = ca.gradient(v, z)
     go = ca.logic_and(ca.logic_and(alive, k < k_max), v >= stop_below)
     v_next = v_then
